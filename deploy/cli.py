@@ -1,0 +1,154 @@
+"""The ``setloc`` command line: one program, one subcommand per job."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from urllib.parse import quote
+
+from shared import keys
+from shared.bus import Bus, BusError, stop_event
+from shared.config import ConfigError, load_config
+from shared.messages import PoseDomain, ServiceStatus, to_jsonable
+from shared.service import ServiceConfig, setup_logging
+
+
+def _base_config(args: argparse.Namespace) -> ServiceConfig:
+    sets = list(getattr(args, "set", []) or [])
+    if getattr(args, "vehicle", None):
+        sets.append(f"vehicle={json.dumps(args.vehicle)}")
+    return load_config(ServiceConfig, None, sets)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from deploy.launcher import up
+
+    return up(args.stack, args.vehicle, args.run_dir, args.duration, args.ready_timeout, args.quiet)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from deploy.router import run_router
+
+    base = _base_config(args)
+    setup_logging(f"router/{args.instance}", base.log_level, base.log_format)
+    listen = args.listen or base.bus.connect
+    try:
+        run_router(listen, args.connect or [], args.instance, stop_event())
+    except BusError as err:
+        logging.getLogger("setloc.router").error("%s", err)
+        return 2
+    return 0
+
+
+def _print_pose(key: str, pose: PoseDomain) -> None:
+    print(f"{key}  t={pose.t:.3f}  mode={pose.mode}  source={pose.source}  R={pose.R:.3g}  "
+          f"age={pose.age_s:.2f}s  boxes={pose.boxes.shape[0]}")
+    if pose.point is not None:
+        e, n, psi = pose.point
+        print(f"  point  e={e:.2f} m  n={n:.2f} m  heading={psi:.4f} rad")
+    if pose.hull is not None:
+        h = pose.hull
+        print(f"  hull   e∈[{h[0]:.2f}, {h[1]:.2f}]  n∈[{h[2]:.2f}, {h[3]:.2f}]  ψ∈[{h[4]:.4f}, {h[5]:.4f}]")
+    if pose.pl is not None:
+        pl = pose.pl
+        print(f"  PL     horizontal {pl.horizontal:.2f} m  along {pl.along:.2f} m  cross {pl.cross:.2f} m  "
+              f"heading {pl.heading:.4f} rad")
+
+
+def cmd_pose(args: argparse.Namespace) -> int:
+    base = _base_config(args)
+    key = keys.stream(base.vehicle, "pose")
+    selector = key if args.at is None else f"{key}?t={quote(repr(args.at))}"
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        with Bus(base.bus) as bus:
+            replies = bus.get(selector, PoseDomain, timeout=args.timeout)
+    except BusError as err:
+        print(f"setloc pose: {err}", file=sys.stderr)
+        return 1
+    if not replies:
+        print(f"setloc pose: no pose service answered on {key} within {args.timeout:g} s "
+              f"(is the stack running? see 'setloc up')", file=sys.stderr)
+        return 1
+    for k, pose in replies:
+        if args.json:
+            print(json.dumps({"key": k, **to_jsonable(pose)}))
+        else:
+            _print_pose(k, pose)
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    base = _base_config(args)
+    scope = args.scope or base.vehicle
+    selector = f"{keys.ROOT}/{scope}/status/**"
+    try:
+        with Bus(base.bus) as bus:
+            replies = bus.get(selector, ServiceStatus, timeout=args.timeout)
+    except BusError as err:
+        print(f"setloc status: {err}", file=sys.stderr)
+        return 1
+    if not replies:
+        print(f"setloc status: no process answered on {selector} within {args.timeout:g} s", file=sys.stderr)
+        return 1
+    for k, st in sorted(replies, key=lambda r: r[0]):
+        if args.json:
+            print(json.dumps({"key": k, **to_jsonable(st)}))
+        else:
+            c = st.counters
+            print(f"{st.service}/{st.instance}  pid {st.pid}  up {st.uptime_s:.0f}s  in {c.get('in', 0)}  "
+                  f"out {c.get('out', 0)}  dropped {c.get('dropped', 0)}  errors {c.get('errors', 0)}")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="setloc", description="Guaranteed localization confidence domains.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    up = sub.add_parser("up", help="run a stack of processes (default: the local stack)")
+    up.add_argument("--stack", default="local", help="stack name in deploy/stacks, or a stack file path")
+    up.add_argument("--vehicle", help="vehicle id (default: SETLOC_VEHICLE or car1)")
+    up.add_argument("--run-dir", help="run folder (default: runs/<date-time>)")
+    up.add_argument("--duration", type=float, help="stop after this many seconds")
+    up.add_argument("--ready-timeout", type=float, default=60.0, help="seconds each process has to come up")
+    up.add_argument("--quiet", action="store_true", help="do not stream the processes' logs")
+    up.set_defaults(fn=cmd_up)
+
+    router = sub.add_parser("router", help="run a Zenoh router (Python process)")
+    router.add_argument("--listen", action="append", help="endpoint to listen on (default: the bus connect list)")
+    router.add_argument("--connect", action="append", help="other router to join")
+    router.add_argument("--instance", default="0")
+    router.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    router.set_defaults(fn=cmd_router)
+
+    pose = sub.add_parser("pose", help="ask the stack for a vehicle's pose domain")
+    pose.add_argument("--vehicle")
+    pose.add_argument("--at", type=float, help="data time (s) to answer from the pose ring buffer")
+    pose.add_argument("--timeout", type=float, default=2.0)
+    pose.add_argument("--json", action="store_true", help="one JSON object per answer")
+    pose.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    pose.set_defaults(fn=cmd_pose)
+
+    status = sub.add_parser("status", help="counters of every process of a vehicle (or of the pool)")
+    status.add_argument("--vehicle")
+    status.add_argument("--scope", help="'pool' for the shared processes")
+    status.add_argument("--timeout", type=float, default=2.0)
+    status.add_argument("--json", action="store_true")
+    status.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    status.set_defaults(fn=cmd_status)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (ConfigError, keys.InvalidKey) as err:
+        print(f"setloc {args.command}: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

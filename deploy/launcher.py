@@ -1,0 +1,337 @@
+"""``setloc up``: start a stack of processes, wait until each is alive, stream their logs, stop cleanly.
+
+A stack file (TOML, in ``deploy/stacks/`` or any path) lists processes in start order::
+
+    [[process]]
+    name = "recorder"                      # log prefix; also the service name in its liveliness key
+    cmd = ["python", "-m", "services.recorder", "--set", "run_dir={run_dir}"]
+    ready = "alive"                        # wait for setloc/<veh>/alive/<name>/<instance>; or a key; or "none"
+    restart = "no"                         # or "on-failure"
+    max_restarts = 3
+
+``python`` in ``cmd`` is this interpreter; ``{vehicle}``, ``{run_dir}`` and ``{instance}`` are
+substituted. Every process gets the launcher's environment plus ``SETLOC_VEHICLE``.
+
+Exit codes: 0 the run was healthy (every process started and stopped cleanly); 1 a process crashed
+(or had to be killed) while running; 2 the stack could not start (bad stack file, a process that
+exited or did not announce liveliness in time — named, with its last log lines).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from shared import keys
+from shared.bus import Bus, BusConfig, stop_event
+from shared.config import load_config
+
+STACKS_DIR = Path(__file__).with_name("stacks")
+
+
+class ProcessSpec(BaseModel):
+    """One process of a stack file."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str
+    cmd: list[str] = Field(min_length=1)
+    instance: str = "0"
+    ready: str = "alive"
+    restart: Literal["no", "on-failure"] = "no"
+    max_restarts: int = Field(3, ge=0)
+    stop_timeout_s: float = Field(5.0, gt=0)
+
+
+class StackSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    description: str = ""
+    process: list[ProcessSpec] = Field(min_length=1)
+
+
+class StackError(RuntimeError):
+    """A stack that cannot be loaded or started."""
+
+
+def find_stack(name_or_path: str) -> Path:
+    """A stack file by name (``deploy/stacks/<name>.toml``) or by path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.exists():
+            raise StackError(f"stack file {path} does not exist")
+        return path
+    candidate = STACKS_DIR / f"{name_or_path}.toml"
+    if not candidate.exists():
+        known = ", ".join(sorted(p.stem for p in STACKS_DIR.glob("*.toml")))
+        raise StackError(f"unknown stack {name_or_path!r}; known stacks: {known}")
+    return candidate
+
+
+def load_stack(path: Path) -> StackSpec:
+    try:
+        spec = StackSpec.model_validate(tomllib.loads(path.read_text()))
+    except tomllib.TOMLDecodeError as exc:
+        raise StackError(f"{path}: not valid TOML: {exc}") from None
+    except ValidationError as err:
+        lines = [f"  {'.'.join(map(str, e['loc']))}: {e['msg']}" for e in err.errors(include_url=False)]
+        raise StackError(f"{path}: invalid stack file:\n" + "\n".join(lines)) from None
+    names = [p.name for p in spec.process]
+    if len(set(names)) != len(names):
+        raise StackError(f"{path}: process names must be unique")
+    return spec
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: get SIGTERM if the launcher dies, so that no process is orphaned."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    spec: ProcessSpec
+    argv: list[str]
+    ready_key: str | None
+    proc: subprocess.Popen[bytes] | None = None
+    tail: deque[str] = field(default_factory=lambda: deque(maxlen=40))
+    restarts: int = 0
+    state: str = "pending"
+    exit_code: int | None = None
+    reader: threading.Thread | None = None
+
+
+class Launcher:
+    """Runs one stack (see the module docstring)."""
+
+    def __init__(
+        self,
+        stack: StackSpec,
+        vehicle: str,
+        run_dir: Path,
+        ready_timeout_s: float = 60.0,
+        bus_config: BusConfig | None = None,
+        quiet: bool = False,
+        out: object = None,
+    ) -> None:
+        self.stack = stack
+        self.vehicle = keys.check_vehicle(vehicle)
+        self.run_dir = run_dir
+        self.ready_timeout_s = ready_timeout_s
+        self.bus_config = bus_config or BusConfig()
+        self.quiet = quiet
+        self._out = out or sys.stdout
+        self._print_lock = threading.Lock()
+        self.children = [self._child(p) for p in stack.process]
+        self.env = dict(os.environ, SETLOC_VEHICLE=vehicle, PYTHONUNBUFFERED="1")
+        self.width = max(len(c.spec.name) for c in self.children)
+
+    def _child(self, spec: ProcessSpec) -> Child:
+        subst = {"vehicle": self.vehicle, "run_dir": str(self.run_dir), "instance": spec.instance}
+        argv = [sys.executable if a == "python" else a.format(**subst) for a in spec.cmd]
+        if spec.ready == "none":
+            ready = None
+        elif spec.ready == "alive":
+            ready = keys.alive(self.vehicle, spec.name, spec.instance)
+        else:
+            ready = spec.ready.format(**subst)
+        return Child(spec, argv, ready)
+
+    # -- output -----------------------------------------------------------------------------------------
+    def say(self, text: str) -> None:
+        with self._print_lock:
+            print(f"{'setloc':>{self.width}} | {text}", file=self._out, flush=True)
+
+    def _pump(self, child: Child) -> None:
+        assert child.proc is not None and child.proc.stdout is not None
+        for raw in child.proc.stdout:
+            line = raw.decode(errors="replace").rstrip("\n")
+            child.tail.append(line)
+            if not self.quiet:
+                with self._print_lock:
+                    print(f"{child.spec.name:>{self.width}} | {line}", file=self._out, flush=True)
+
+    def _last_lines(self, child: Child, n: int = 15) -> str:
+        if child.reader is not None:
+            child.reader.join(timeout=1.0)
+        lines = list(child.tail)[-n:]
+        return "\n".join(f"    {line}" for line in lines) if lines else "    (no output)"
+
+    # -- processes --------------------------------------------------------------------------------------
+    def _spawn(self, child: Child) -> None:
+        child.proc = subprocess.Popen(
+            child.argv,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            env=self.env,
+            start_new_session=True,  # Ctrl-C reaches the launcher only; it stops the others in order
+            preexec_fn=_die_with_parent,
+        )
+        child.state = "starting"
+        child.exit_code = None
+        child.reader = threading.Thread(target=self._pump, args=(child,), daemon=True)
+        child.reader.start()
+
+    def _wait_ready(self, bus: Bus, child: Child, stop: threading.Event) -> None:
+        assert child.proc is not None
+        deadline = time.monotonic() + self.ready_timeout_s
+        while child.ready_key is not None:
+            if child.proc.poll() is not None:
+                child.state, child.exit_code = "failed", child.proc.returncode
+                raise StackError(
+                    f"{child.spec.name} exited with code {child.proc.returncode} during start-up; "
+                    f"its last lines:\n{self._last_lines(child)}"
+                )
+            if bus.alive(child.ready_key, timeout=0.5):
+                break
+            if stop.is_set():
+                raise StackError("interrupted during start-up")
+            if time.monotonic() > deadline:
+                child.state = "failed"
+                raise StackError(
+                    f"{child.spec.name} did not announce liveliness on {child.ready_key} within "
+                    f"{self.ready_timeout_s:g} s; its last lines:\n{self._last_lines(child)}"
+                )
+            time.sleep(0.05)
+        child.state = "running"
+        self.say(f"{child.spec.name} is up (pid {child.proc.pid})")
+
+    def _stop_all(self) -> bool:
+        """SIGTERM every live process (the last started first), SIGKILL it after its stop timeout.
+
+        Returns True when every process stopped by itself with exit code 0.
+        """
+        clean = True
+        for child in reversed(self.children):
+            proc = child.proc
+            if proc is None or proc.poll() is not None:
+                continue
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=child.spec.stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                self.say(f"{child.spec.name} ignored SIGTERM for {child.spec.stop_timeout_s:g} s: killing it")
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+                child.state = "killed"
+                clean = False
+            child.exit_code = proc.returncode
+            if child.state != "killed":
+                child.state = "stopped" if proc.returncode == 0 else "failed"
+                if proc.returncode != 0:
+                    clean = False
+                    self.say(f"{child.spec.name} exited with code {proc.returncode} on stop")
+            if child.reader is not None:
+                child.reader.join(timeout=1.0)
+        return clean
+
+    def run(self, duration_s: float | None = None, stop: threading.Event | None = None) -> int:
+        """Start the stack, supervise it until ``stop`` (SIGINT/SIGTERM) or ``duration_s``; exit code."""
+        stop = stop or stop_event()
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        healthy = True
+        code = 0
+        with Bus(self.bus_config) as bus:
+            try:
+                for child in self.children:
+                    self.say(f"starting {child.spec.name}: {' '.join(child.argv)}")
+                    self._spawn(child)
+                    self._wait_ready(bus, child, stop)
+            except StackError as err:
+                self.say(f"stack failed to start: {err}")
+                self._stop_all()
+                self._report()
+                return 2
+            self.say(f"stack is up ({len(self.children)} processes); Ctrl-C stops it")
+            t_end = time.monotonic() + duration_s if duration_s else None
+            while not stop.is_set():
+                if t_end is not None and time.monotonic() >= t_end:
+                    self.say(f"duration of {duration_s:g} s reached")
+                    break
+                if not self._supervise(bus, stop):
+                    healthy = False
+                    break
+                stop.wait(0.1)
+            self.say("stopping")
+            if not self._stop_all():
+                healthy = False
+        code = 0 if healthy else 1
+        self._report()
+        self.say("run was healthy" if healthy else "run was NOT healthy")
+        return code
+
+    def _supervise(self, bus: Bus, stop: threading.Event) -> bool:
+        """Check every process once; restart by policy. False when the stack must stop unhealthy."""
+        for child in self.children:
+            proc = child.proc
+            if proc is None or proc.poll() is None:
+                continue
+            child.exit_code = proc.returncode
+            self.say(f"{child.spec.name} crashed with exit code {proc.returncode}; last lines:\n"
+                     f"{self._last_lines(child)}")
+            can_restart = child.spec.restart == "on-failure" and child.restarts < child.spec.max_restarts
+            if proc.returncode != 0 and can_restart:
+                child.restarts += 1
+                self.say(f"restarting {child.spec.name} ({child.restarts}/{child.spec.max_restarts})")
+                time.sleep(0.5)
+                self._spawn(child)
+                try:
+                    self._wait_ready(bus, child, stop)
+                except StackError as err:
+                    self.say(f"restart failed: {err}")
+                    return False
+                continue
+            child.state = "crashed"
+            return False
+        return True
+
+    def _report(self) -> None:
+        for child in self.children:
+            pid = child.proc.pid if child.proc else "-"
+            code = "-" if child.exit_code is None else child.exit_code
+            self.say(f"  {child.spec.name:<{self.width}}  pid {pid}  {child.state}  exit {code}  "
+                     f"restarts {child.restarts}")
+
+
+def up(
+    stack: str,
+    vehicle: str | None = None,
+    run_dir: str | None = None,
+    duration_s: float | None = None,
+    ready_timeout_s: float = 60.0,
+    quiet: bool = False,
+) -> int:
+    """Entry point of ``setloc up``."""
+    from shared.service import ServiceConfig
+
+    base = load_config(ServiceConfig)  # vehicle and bus settings from the environment
+    vehicle = vehicle or base.vehicle
+    try:
+        spec = load_stack(find_stack(stack))
+        launcher = Launcher(
+            spec,
+            vehicle,
+            Path(run_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}"),
+            ready_timeout_s=ready_timeout_s,
+            bus_config=base.bus,
+            quiet=quiet,
+        )
+    except (StackError, keys.InvalidKey) as err:
+        print(f"setloc up: {err}", file=sys.stderr)
+        return 2
+    return launcher.run(duration_s)

@@ -1,0 +1,5 @@
+import sys
+
+from services.recorder.service import Recorder
+
+sys.exit(Recorder.main())

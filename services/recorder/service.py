@@ -1,0 +1,70 @@
+"""The recorder process: validates and writes all traffic of ``setloc/<veh>/**`` to a run folder.
+
+``<run_dir>/bus.msgpack`` is a stream of msgpack arrays ``[t_received, key, payload]`` holding every
+valid message as it came over the bus; ``<run_dir>/recording.json`` counts them per key, with the
+drops, when the recorder stops. Invalid messages are not written: they are counted and logged.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+from typing import IO
+
+import msgpack
+
+from shared import keys
+from shared.messages import Message, encode
+from shared.service import Service, ServiceConfig
+
+
+class RecorderConfig(ServiceConfig):
+    run_dir: str = "runs/latest"
+    flush_period_s: float = 1.0
+
+
+class Recorder(Service):
+    """Records every valid message of one vehicle into a run folder."""
+
+    name = "recorder"
+    config_model = RecorderConfig
+    tick_period_s = 1.0
+
+    def setup(self) -> None:
+        cfg: RecorderConfig = self.config  # type: ignore[assignment]
+        self.run_dir = Path(cfg.run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._file: IO[bytes] | None = (self.run_dir / "bus.msgpack").open("wb")
+        self.per_key: dict[str, int] = {}
+        self.bus.subscribe(keys.vehicle_streams(cfg.vehicle), keys.model_for_key, self._on_message)
+        self.log.info("recording %s into %s", keys.vehicle_streams(cfg.vehicle), self.run_dir)
+
+    def _on_message(self, msg: Message, key: str) -> None:
+        record = msgpack.packb([time.time(), key, encode(msg)], use_bin_type=True)
+        with self._lock:
+            if self._file is None:  # stopping: the recording is closed
+                return
+            self._file.write(record)
+            self.per_key[key] = self.per_key.get(key, 0) + 1
+        self.counters.inc("in")
+
+    def tick(self) -> None:
+        with self._lock:
+            if self._file is not None:
+                self._file.flush()
+
+    def teardown(self) -> None:
+        with self._lock:
+            if self._file is not None:
+                self._file.close()
+                self._file = None
+            summary = {
+                "messages": dict(sorted(self.per_key.items())),
+                "dropped": self.bus.drops.snapshot(),
+                "duration_s": time.monotonic() - self.started,
+            }
+        (self.run_dir / "recording.json").write_text(json.dumps(summary, indent=2) + "\n")
+        self.log.info("wrote %s (%d messages)", self.run_dir / "recording.json", sum(self.per_key.values()))

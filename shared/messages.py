@@ -1,0 +1,399 @@
+"""Messages of the setloc bus (DESIGN §3) and their msgpack codec.
+
+Every payload is a msgpack map made from one of these pydantic models and carries the schema version
+``v``. Box lists travel as flat little-endian float64 arrays (msgpack ``bin``) and are decoded straight
+into numpy arrays of shape ``(k, 2·d)``: one row per box, columns ``(lo₀, hi₀, lo₁, hi₁, …)``, so that
+``boxes.reshape(k, d, 2)`` is the interval view used by the interval engine.
+
+Validation on receipt is strict: wrong types, unknown fields, non-finite numbers, a lower bound above
+its upper bound, more than :data:`MAX_SATELLITES` satellites, more than :data:`MAX_BOXES` boxes and an
+unknown schema version are all rejected with one exception, :class:`MessageError`, carrying the reason.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import partial
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+
+SCHEMA_VERSION = 1
+MAX_SATELLITES = 64
+MAX_BOXES = 20_000
+MAX_ROWS = 200_000
+MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected kind.
+
+    ``kind`` names the expected message type, ``reason`` says what was wrong in a few words.
+    """
+
+    def __init__(self, kind: str, reason: str) -> None:
+        super().__init__(f"invalid {kind}: {reason}")
+        self.kind = kind
+        self.reason = reason
+
+
+# --------------------------------------------------------------------------------------------------------
+# numpy array fields
+
+
+def _as_float_matrix(value: Any, cols: int, what: str) -> np.ndarray:
+    """Turn wire bytes, a list or an array into a finite float64 matrix of ``cols`` columns."""
+    if isinstance(value, bytes | bytearray | memoryview):
+        raw = bytes(value)
+        if len(raw) % (8 * cols):
+            raise ValueError(f"{what}: {len(raw)} bytes is not a whole number of {cols}-column float64 rows")
+        arr = np.frombuffer(raw, dtype="<f8").reshape(-1, cols).copy()
+    elif isinstance(value, np.ndarray | list):
+        try:
+            arr = np.array(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{what}: not numeric ({exc})") from None
+        if arr.ndim == 1 and arr.size == 0:
+            arr = arr.reshape(0, cols)
+        if arr.ndim != 2 or arr.shape[1] != cols:
+            raise ValueError(f"{what}: shape {arr.shape}, expected (k, {cols})")
+    else:
+        raise ValueError(f"{what}: expected float64 bytes or an array, got {type(value).__name__}")
+    if arr.shape[0] > MAX_ROWS:
+        raise ValueError(f"{what}: {arr.shape[0]} rows, at most {MAX_ROWS}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{what}: non-finite number")
+    return arr
+
+
+def _to_boxes(value: Any, d: int) -> np.ndarray:
+    arr = _as_float_matrix(value, 2 * d, f"{d}-D boxes")
+    if arr.shape[0] > MAX_BOXES:
+        raise ValueError(f"{arr.shape[0]} boxes, at most {MAX_BOXES}")
+    if (arr[:, 0::2] > arr[:, 1::2]).any():
+        raise ValueError("a lower bound is above its upper bound")
+    return arr
+
+
+def _to_box(value: Any, d: int) -> np.ndarray:
+    if isinstance(value, np.ndarray | list) and np.ndim(value) == 1:
+        value = np.asarray(value, dtype=np.float64).reshape(1, -1)
+    arr = _to_boxes(value, d)
+    if arr.shape[0] != 1:
+        raise ValueError(f"expected exactly one {d}-D box, got {arr.shape[0]}")
+    return arr[0]
+
+
+def _to_columns(value: Any, cols: int) -> np.ndarray:
+    return _as_float_matrix(value, cols, f"{cols}-column array")
+
+
+def _to_vector(value: Any) -> np.ndarray:
+    if isinstance(value, np.ndarray | list) and np.ndim(value) == 1:
+        value = np.asarray(value, dtype=np.float64).reshape(-1, 1)
+    return _as_float_matrix(value, 1, "vector")[:, 0]
+
+
+def Boxes(d: int) -> Any:  # noqa: N802 (a type factory reads like a type)
+    """A list of ``d``-dimensional boxes: float64 array of shape ``(k, 2·d)``, ``0 ≤ k ≤ MAX_BOXES``."""
+    return Annotated[np.ndarray, BeforeValidator(partial(_to_boxes, d=d))]
+
+
+def Box(d: int) -> Any:  # noqa: N802
+    """One ``d``-dimensional box: float64 array of shape ``(2·d,)``."""
+    return Annotated[np.ndarray, BeforeValidator(partial(_to_box, d=d))]
+
+
+def Columns(cols: int) -> Any:  # noqa: N802
+    """A finite float64 matrix of shape ``(k, cols)`` (e.g. odometry samples)."""
+    return Annotated[np.ndarray, BeforeValidator(partial(_to_columns, cols=cols))]
+
+
+Vector = Annotated[np.ndarray, BeforeValidator(_to_vector)]
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Risk = Annotated[float, Field(ge=0.0, le=1.0)]
+NonNeg = Annotated[float, Field(ge=0.0)]
+Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(
+        strict=True, extra="forbid", allow_inf_nan=False, arbitrary_types_allowed=True, frozen=False
+    )
+
+    def __eq__(self, other: object) -> bool:
+        """Field-by-field equality that compares numpy arrays by value (bit for bit)."""
+        if type(other) is not type(self):
+            return NotImplemented
+        for name in type(self).model_fields:
+            a, b = getattr(self, name), getattr(other, name)
+            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+                if not (isinstance(a, np.ndarray) and isinstance(b, np.ndarray)):
+                    return False
+                if a.shape != b.shape or a.tobytes() != b.tobytes():
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+class Message(_Model):
+    """Base of every bus message: schema version ``v`` and the data time ``t`` (s) it is valid for."""
+
+    v: Literal[1] = SCHEMA_VERSION
+    t: float
+
+
+# --------------------------------------------------------------------------------------------------------
+# sensor side
+
+
+class Satellite(_Model):
+    """One tracked satellite of an epoch: position (ENU, m, at emission time) and its pseudorange."""
+
+    prn: Annotated[str, Field(pattern=r"^[A-Z][0-9]{2}$")]
+    pos: Vec3
+    rho: float
+    sigma: Annotated[float, Field(gt=0.0)]
+    cn0: Annotated[float, Field(ge=0.0, le=100.0)]
+
+
+class GnssEpoch(Message):
+    """Corrected pseudoranges of one GNSS epoch (DESIGN §3)."""
+
+    sats: Annotated[list[Satellite], Field(max_length=MAX_SATELLITES)]
+
+    @model_validator(mode="after")
+    def _unique_prns(self) -> GnssEpoch:
+        prns = [s.prn for s in self.sats]
+        if len(set(prns)) != len(prns):
+            raise ValueError("a satellite appears twice in one epoch")
+        return self
+
+
+class Odometry(Message):
+    """Raw odometry sample: speed of the rear-axle midpoint (m/s) and yaw rate (rad/s)."""
+
+    speed: float
+    yaw_rate: float
+
+
+class Truth(Message):
+    """True pose, published by the simulator only (ENU, m; heading ψ in rad, east = 0, counter-clockwise)."""
+
+    e: float
+    n: float
+    u: float
+    heading: float
+    speed: float = 0.0
+
+
+# --------------------------------------------------------------------------------------------------------
+# estimator side
+
+FixStatus = Literal["ok", "inconsistent", "insufficient", "timeout"]
+PoseMode = Literal["initializing", "robust", "predicting", "degraded"]
+
+
+class Fix(Message):
+    """Tightly coupled GPS–map position domain of one epoch (§IV): hull (e, n, u) and (e, n) subpaving."""
+
+    status: FixStatus
+    n_sats: Annotated[int, Field(ge=0, le=MAX_SATELLITES)]
+    prns: Annotated[list[str], Field(max_length=MAX_SATELLITES)] = []
+    risk: Risk
+    hull: Box(3) | None = None
+    boxes: Boxes(2)
+    compute_ms: NonNeg = 0.0
+
+
+class ProtectionLevels(_Model):
+    """Protection levels of a pose domain (m, and rad for the heading half-width)."""
+
+    horizontal: NonNeg
+    along: NonNeg
+    cross: NonNeg
+    heading: NonNeg
+
+
+class PoseDomain(Message):
+    """Pose confidence domain: boxes in (e, n, ψ) holding the true pose with risk ``R`` (§V–VI)."""
+
+    source: Name
+    mode: PoseMode
+    boxes: Boxes(3)
+    hull: Box(3) | None = None
+    point: Vec3 | None = None
+    pl: ProtectionLevels | None = None
+    R: Risk
+    age_s: NonNeg = 0.0
+    compute_ms: NonNeg = 0.0
+    timed_out: bool = False
+    o: Annotated[int, Field(ge=0)] | None = None
+    q: Annotated[int, Field(ge=0)] | None = None
+    workers_used: Annotated[int, Field(ge=0)] = 0
+    workers_lost: Annotated[int, Field(ge=0)] = 0
+
+
+class Integrity(Message):
+    """Integrity monitor output at the pose rate (§VI, §VII-C); ``true_error`` etc. only in simulation."""
+
+    R: Risk
+    pl: ProtectionLevels | None = None
+    alert_limit: NonNeg
+    available: bool
+    stale: bool
+    alarms: Annotated[list[str], Field(max_length=256)] = []
+    counters: dict[str, int] = {}
+    true_error: NonNeg | None = None
+    truth_inside: bool | None = None
+
+
+class SiviaJob(Message):
+    """A chunk of a horizon round's initial domain for a pool worker (§VII-B, parallel SIVIA).
+
+    ``fixes`` are the buffered (e, n) position boxes at times ``fix_t``; ``odom`` holds the odometry
+    samples (t, speed, yaw_rate) from the oldest fix to ``t``; ``bounds`` the odometry error bounds.
+    """
+
+    job_id: Name
+    vehicle: Name
+    budget_s: Annotated[float, Field(gt=0.0, le=60.0)]
+    eps: Vec3
+    max_boxes: Annotated[int, Field(ge=1, le=10_000_000)]
+    q: Annotated[int, Field(ge=0)]
+    boxes: Boxes(3)
+    fix_t: Vector
+    fixes: Boxes(2)
+    odom: Columns(3)
+    bounds: dict[str, float] = {}
+    map_id: Name | None = None
+
+    @model_validator(mode="after")
+    def _fixes_have_times(self) -> SiviaJob:
+        if self.fix_t.shape[0] != self.fixes.shape[0]:
+            raise ValueError(f"{self.fixes.shape[0]} fixes but {self.fix_t.shape[0]} fix times")
+        return self
+
+
+class SiviaResult(Message):
+    """A worker's partial subpaving for one job; ``boxes`` include every box still pending at the deadline."""
+
+    job_id: Name
+    worker: Name
+    boxes: Boxes(3)
+    n_processed: Annotated[int, Field(ge=0)] = 0
+    n_pending: Annotated[int, Field(ge=0)] = 0
+    timed_out: bool = False
+    compute_ms: NonNeg = 0.0
+
+
+class ServiceStatus(Message):
+    """Counters of one process, published on its status key and answered by its status queryable."""
+
+    service: Name
+    instance: Name
+    vehicle: Name
+    pid: Annotated[int, Field(ge=0)] = 0
+    uptime_s: NonNeg
+    counters: dict[str, int]
+    drops: dict[str, int] = {}
+    proc_ms: dict[str, float] = {}
+
+
+M = TypeVar("M", bound=_Model)
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.__name__: cls
+    for cls in (
+        GnssEpoch,
+        Odometry,
+        Truth,
+        Fix,
+        PoseDomain,
+        Integrity,
+        SiviaJob,
+        SiviaResult,
+        ServiceStatus,
+    )
+}
+
+
+# --------------------------------------------------------------------------------------------------------
+# codec
+
+
+def _pack_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return np.ascontiguousarray(obj, dtype="<f8").tobytes()
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def encode(msg: Message) -> bytes:
+    """Encode a message as a msgpack map; numpy arrays become flat float64 ``bin`` fields."""
+    return msgpack.packb(msg.model_dump(), default=_pack_default, use_bin_type=True)
+
+
+def _reason(err: ValidationError) -> str:
+    first = err.errors(include_url=False)[0]
+    where = ".".join(str(p) for p in first["loc"]) or "payload"
+    more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    return f"{where}: {first['msg']}{more}"
+
+
+def validate(obj: Any, model: type[M]) -> M:
+    """Validate an already unpacked map (msgpack or JSON) as ``model``; raise :class:`MessageError`."""
+    kind = model.__name__
+    if not isinstance(obj, dict):
+        raise MessageError(kind, f"payload is a {type(obj).__name__}, not a map")
+    if issubclass(model, Message) and obj.get("v") != SCHEMA_VERSION:
+        raise MessageError(kind, f"unknown schema version {obj.get('v')!r} (this build reads {SCHEMA_VERSION})")
+    try:
+        return model.model_validate(obj)
+    except ValidationError as err:
+        raise MessageError(kind, _reason(err)) from None
+
+
+def decode(raw: bytes | bytearray | memoryview, model: type[M]) -> M:
+    """Decode and validate a msgpack payload as ``model``; raise :class:`MessageError` on any defect."""
+    kind = model.__name__
+    if len(raw) > MAX_PAYLOAD_BYTES:
+        raise MessageError(kind, f"payload of {len(raw)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        obj = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise MessageError(kind, f"not msgpack ({type(exc).__name__})") from None
+    return validate(obj, model)
+
+
+def to_jsonable(msg: _Model) -> dict[str, Any]:
+    """Plain JSON-ready dict of a message: arrays become nested lists."""
+
+    def conv(x: Any) -> Any:
+        if isinstance(x, np.ndarray):
+            return x.tolist()
+        if isinstance(x, dict):
+            return {k: conv(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [conv(v) for v in x]
+        return x
+
+    return conv(msg.model_dump())
+
+
+def encode_json(msg: _Model) -> bytes:
+    """Encode a message as JSON text (for generic tools and ``--json`` output)."""
+    return json.dumps(to_jsonable(msg), separators=(",", ":")).encode()
+
+
+def decode_json(raw: bytes | str, model: type[M]) -> M:
+    """Decode and validate a JSON payload as ``model``; raise :class:`MessageError` on any defect."""
+    try:
+        obj = json.loads(raw)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise MessageError(model.__name__, f"not JSON ({exc.__class__.__name__})") from None
+    return validate(obj, model)

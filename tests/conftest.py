@@ -1,0 +1,103 @@
+"""Shared fixtures: a private Zenoh router per test on a free loopback port, real processes, a bus."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from shared.bus import Bus, BusConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def endpoint(monkeypatch: pytest.MonkeyPatch) -> str:
+    """A fresh router endpoint; every process started by the test inherits it via SETLOC_BUS__CONNECT."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    monkeypatch.setenv("SETLOC_BUS__CONNECT", ep)
+    return ep
+
+
+class Procs:
+    """Real processes started by a test, stopped (and, if need be, killed) at teardown."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def start(self, *argv: str, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+        proc = subprocess.Popen(
+            [sys.executable, *argv],
+            cwd=ROOT,
+            env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
+        self.procs.append(proc)
+        return proc
+
+    def stop(self, proc: subprocess.Popen[bytes], timeout: float = 10.0) -> str:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        out = proc.stdout.read().decode(errors="replace") if proc.stdout else ""
+        return out
+
+    def stop_all(self) -> None:
+        for proc in reversed(self.procs):
+            self.stop(proc)
+
+
+@pytest.fixture
+def procs() -> Iterator[Procs]:
+    p = Procs()
+    try:
+        yield p
+    finally:
+        p.stop_all()
+
+
+@pytest.fixture
+def bus(endpoint: str) -> Iterator[Bus]:
+    """The test's own peer on the test's bus (closed at teardown: an open session hangs exit)."""
+    with Bus(BusConfig(connect=[endpoint])) as b:
+        yield b
+
+
+@pytest.fixture
+def router(procs: Procs, bus: Bus) -> subprocess.Popen[bytes]:
+    proc = procs.start("-m", "deploy.cli", "router")
+    if not bus.wait_alive("setloc/pool/alive/router/0", timeout=20):
+        pytest.fail(f"router did not come up:\n{procs.stop(proc)}")
+    return proc
+
+
+@pytest.fixture
+def wait_for() -> Callable[..., bool]:
+    def wait(cond: Callable[[], bool], timeout: float = 10.0, period: float = 0.02) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if cond():
+                return True
+            time.sleep(period)
+        return cond()
+
+    return wait
