@@ -43,8 +43,10 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def _print_pose(key: str, pose: PoseDomain) -> None:
-    print(f"{key}  t={pose.t:.3f}  mode={pose.mode}  source={pose.source}  R={pose.R:.3g}  "
-          f"age={pose.age_s:.2f}s  boxes={pose.boxes.shape[0]}")
+    print(
+        f"{key}  t={pose.t:.3f}  mode={pose.mode}  source={pose.source}  R={pose.R:.3g}  "
+        f"age={pose.age_s:.2f}s  boxes={pose.boxes.shape[0]}"
+    )
     if pose.point is not None:
         e, n, psi = pose.point
         print(f"  point  e={e:.2f} m  n={n:.2f} m  heading={psi:.4f} rad")
@@ -53,8 +55,10 @@ def _print_pose(key: str, pose: PoseDomain) -> None:
         print(f"  hull   e∈[{h[0]:.2f}, {h[1]:.2f}]  n∈[{h[2]:.2f}, {h[3]:.2f}]  ψ∈[{h[4]:.4f}, {h[5]:.4f}]")
     if pose.pl is not None:
         pl = pose.pl
-        print(f"  PL     horizontal {pl.horizontal:.2f} m  along {pl.along:.2f} m  cross {pl.cross:.2f} m  "
-              f"heading {pl.heading:.4f} rad")
+        print(
+            f"  PL     horizontal {pl.horizontal:.2f} m  along {pl.along:.2f} m  cross {pl.cross:.2f} m  "
+            f"heading {pl.heading:.4f} rad"
+        )
 
 
 def cmd_pose(args: argparse.Namespace) -> int:
@@ -64,13 +68,16 @@ def cmd_pose(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING)
     try:
         with Bus(base.bus) as bus:
-            replies = bus.get(selector, PoseDomain, timeout=args.timeout)
+            replies = bus.get(selector, PoseDomain, timeout=args.timeout, wait=True)
     except BusError as err:
         print(f"setloc pose: {err}", file=sys.stderr)
         return 1
     if not replies:
-        print(f"setloc pose: no pose service answered on {key} within {args.timeout:g} s "
-              f"(is the stack running? see 'setloc up')", file=sys.stderr)
+        print(
+            f"setloc pose: no pose service answered on {key} within {args.timeout:g} s "
+            f"(is the stack running? see 'setloc up')",
+            file=sys.stderr,
+        )
         return 1
     for k, pose in replies:
         if args.json:
@@ -86,7 +93,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     selector = f"{keys.ROOT}/{scope}/status/**"
     try:
         with Bus(base.bus) as bus:
-            replies = bus.get(selector, ServiceStatus, timeout=args.timeout)
+            replies = bus.get(selector, ServiceStatus, timeout=args.timeout, wait=True)
     except BusError as err:
         print(f"setloc status: {err}", file=sys.stderr)
         return 1
@@ -98,8 +105,10 @@ def cmd_status(args: argparse.Namespace) -> int:
             print(json.dumps({"key": k, **to_jsonable(st)}))
         else:
             c = st.counters
-            print(f"{st.service}/{st.instance}  pid {st.pid}  up {st.uptime_s:.0f}s  in {c.get('in', 0)}  "
-                  f"out {c.get('out', 0)}  dropped {c.get('dropped', 0)}  errors {c.get('errors', 0)}")
+            print(
+                f"{st.service}/{st.instance}  pid {st.pid}  up {st.uptime_s:.0f}s  in {c.get('in', 0)}  "
+                f"out {c.get('out', 0)}  dropped {c.get('dropped', 0)}  errors {c.get('errors', 0)}"
+            )
     return 0
 
 
@@ -117,7 +126,9 @@ def parser() -> argparse.ArgumentParser:
     up.set_defaults(fn=cmd_up)
 
     router = sub.add_parser("router", help="run a Zenoh router (Python process)")
-    router.add_argument("--listen", action="append", help="endpoint to listen on (default: the bus connect list)")
+    router.add_argument(
+        "--listen", action="append", help="endpoint to listen on (default: the bus connect list)"
+    )
     router.add_argument("--connect", action="append", help="other router to join")
     router.add_argument("--instance", default="0")
     router.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")

@@ -5,7 +5,7 @@ A stack file (TOML, in ``deploy/stacks/`` or any path) lists processes in start 
     [[process]]
     name = "recorder"                      # log prefix; also the service name in its liveliness key
     cmd = ["python", "-m", "services.recorder", "--set", "run_dir={run_dir}"]
-    ready = "alive"                        # wait for setloc/<veh>/alive/<name>/<instance>; or a key; or "none"
+    ready = "alive"             # wait for setloc/<veh>/alive/<name>/<instance>; or a key; or "none"
     restart = "no"                         # or "on-failure"
     max_restarts = 3
 
@@ -19,6 +19,7 @@ exited or did not announce liveliness in time — named, with its last log lines
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import signal
@@ -96,10 +97,8 @@ def load_stack(path: Path) -> StackSpec:
 
 def _die_with_parent() -> None:
     """In the child before exec: get SIGTERM if the launcher dies, so that no process is orphaned."""
-    try:
+    with contextlib.suppress(OSError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
 
 
 @dataclass
@@ -282,8 +281,10 @@ class Launcher:
             if proc is None or proc.poll() is None:
                 continue
             child.exit_code = proc.returncode
-            self.say(f"{child.spec.name} crashed with exit code {proc.returncode}; last lines:\n"
-                     f"{self._last_lines(child)}")
+            self.say(
+                f"{child.spec.name} crashed with exit code {proc.returncode}; last lines:\n"
+                f"{self._last_lines(child)}"
+            )
             can_restart = child.spec.restart == "on-failure" and child.restarts < child.spec.max_restarts
             if proc.returncode != 0 and can_restart:
                 child.restarts += 1
@@ -304,8 +305,10 @@ class Launcher:
         for child in self.children:
             pid = child.proc.pid if child.proc else "-"
             code = "-" if child.exit_code is None else child.exit_code
-            self.say(f"  {child.spec.name:<{self.width}}  pid {pid}  {child.state}  exit {code}  "
-                     f"restarts {child.restarts}")
+            self.say(
+                f"  {child.spec.name:<{self.width}}  pid {pid}  {child.state}  exit {code}  "
+                f"restarts {child.restarts}"
+            )
 
 
 def up(

@@ -19,6 +19,7 @@ Never ``fork`` a process after opening a session (it deadlocks the child): use `
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import signal
@@ -78,9 +79,7 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     zc.insert_json5("scouting/delay", "0")
     zc.insert_json5("connect/endpoints", json.dumps(cfg.connect))
     zc.insert_json5("listen/endpoints", json.dumps(cfg.listen))
-    zc.insert_json5(
-        "connect/retry", "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}"
-    )
+    zc.insert_json5("connect/retry", "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}")
     if cfg.connect_timeout_ms:
         zc.insert_json5("connect/timeout_ms", str(cfg.connect_timeout_ms))
     return zc
@@ -146,11 +145,14 @@ class Publisher(Generic[M]):
         self._encoding = _encoding(model)
         self.sent = 0
 
-    def put(self, msg: M) -> None:
-        """Encode and publish one message (which must be of this publisher's type)."""
+    def put(self, msg: M, attachment: bytes | None = None) -> None:
+        """Encode and publish one message (which must be of this publisher's type).
+
+        ``attachment`` travels beside the payload, unvalidated (e.g. a trace stamp).
+        """
         if not isinstance(msg, self.model):
             raise TypeError(f"{self.key} carries {self.model.__name__}, not {type(msg).__name__}")
-        self._pub.put(encode(msg), encoding=self._encoding)
+        self._pub.put(encode(msg), encoding=self._encoding, attachment=attachment)
         self.sent += 1
 
     def put_raw(self, payload: bytes) -> None:
@@ -232,10 +234,8 @@ class Bus:
             return
         self._closed = True
         for ent in reversed(self._entities):
-            try:
+            with contextlib.suppress(Exception):  # already gone with a closing session
                 ent.undeclare()
-            except Exception:  # already gone with a closing session
-                pass
         self._entities.clear()
         self.session.close()
 
@@ -350,9 +350,7 @@ class Bus:
                 if reply is None:
                     return
                 body = encode_json(reply) if req.wants_json else encode(reply)
-                query.reply(
-                    key_expr if concrete else key, body, encoding=_encoding(reply, req.wants_json)
-                )
+                query.reply(key_expr if concrete else key, body, encoding=_encoding(reply, req.wants_json))
 
         q = self.session.declare_queryable(key_expr, on_query, complete=complete)
         return self._keep(q)
@@ -364,12 +362,30 @@ class Bus:
         *,
         payload: Message | bytes | None = None,
         timeout: float = 2.0,
+        wait: bool = False,
     ) -> list[tuple[str, M]]:
         """Query and return the valid replies as ``(key, message)``; invalid replies are counted drops.
 
         An empty list means nobody answered (in Zenoh 1.10 a queryable that dies mid-query also gives
-        no reply). Error replies raise :class:`BusError` when no valid reply came.
+        no reply). Error replies raise :class:`BusError` when no valid reply came. ``wait`` first waits
+        (within ``timeout``) for a matching queryable to be reachable, as a freshly opened session must.
         """
+        key_expr = selector.partition("?")[0]
+        if wait and "*" in key_expr:
+            # queriers only report matching for queryables that cover the whole expression: ask again
+            # until someone answers
+            deadline = time.monotonic() + timeout
+            while True:
+                left = deadline - time.monotonic()
+                replies = self.get(selector, model, payload=payload, timeout=max(0.05, min(left, 0.5)))
+                if replies or time.monotonic() >= deadline:
+                    return replies
+                time.sleep(0.05)
+        if wait:
+            t0 = time.monotonic()
+            if not self.wait_queryable(key_expr, timeout):
+                return []
+            timeout = max(0.05, timeout - (time.monotonic() - t0))
         body = encode(payload) if isinstance(payload, Message) else payload
         kwargs: dict[str, Any] = {"timeout": timeout}
         if body is not None:
@@ -393,8 +409,28 @@ class Bus:
             raise BusError(f"{selector}: {'; '.join(errors)}")
         return out
 
-    def get_raw(self, selector: str, *, timeout: float = 2.0) -> list[tuple[str, bytes, bool]]:
+    def wait_queryable(self, key_expr: str, timeout: float) -> bool:
+        """Wait until a complete queryable for ``key_expr`` is reachable (a query sent before gets no reply).
+
+        Zenoh reports this only for queryables that cover the whole expression: use it with concrete keys.
+        """
+        querier = self.session.declare_querier(key_expr)
+        try:
+            deadline = time.monotonic() + timeout
+            while not querier.matching_status.matching:
+                if time.monotonic() > deadline:
+                    return False
+                time.sleep(0.01)
+            return True
+        finally:
+            querier.undeclare()
+
+    def get_raw(
+        self, selector: str, *, timeout: float = 2.0, wait: bool = False
+    ) -> list[tuple[str, bytes, bool]]:
         """Query and return every reply as ``(key, payload, ok)``, undecoded (for tools)."""
+        if wait and not self.wait_queryable(selector.partition("?")[0], timeout):
+            return []
         out = []
         for reply in self.session.get(selector, timeout=timeout):
             if reply.ok is not None:
@@ -447,7 +483,7 @@ class Bus:
         maxsize: int = 1000,
         loop: asyncio.AbstractEventLoop | None = None,
     ) -> asyncio.Queue[tuple[M, str]]:
-        """Subscribe into an asyncio queue of ``(msg, key)``; when it is full, new messages are counted drops."""
+        """Subscribe into an asyncio queue of ``(msg, key)``; when full, new messages are counted drops."""
         loop = loop or asyncio.get_running_loop()
         queue: asyncio.Queue[tuple[M, str]] = asyncio.Queue(maxsize=maxsize)
 

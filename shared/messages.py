@@ -17,6 +17,7 @@ from functools import partial
 from typing import Annotated, Any, Literal, TypeVar
 
 import msgpack
+import numba
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
@@ -43,13 +44,36 @@ class MessageError(ValueError):
 # numpy array fields
 
 
-def _as_float_matrix(value: Any, cols: int, what: str) -> np.ndarray:
-    """Turn wire bytes, a list or an array into a finite float64 matrix of ``cols`` columns."""
+@numba.njit(cache=True, nogil=True)
+def _defect(a: np.ndarray, boxes: bool) -> int:  # pragma: no cover (compiled)
+    """0 if every entry is finite (and, for boxes, every lo ≤ hi); 1 non-finite; 2 inverted bounds.
+
+    One compiled pass: on receipt this is the whole numeric check, kept to one call because every
+    extra numpy call costs tens of µs when a message arrives after an idle gap (cold caches).
+    """
+    n, c = a.shape
+    for i in range(n):
+        for j in range(c):
+            if not np.isfinite(a[i, j]):
+                return 1
+        if boxes:
+            for j in range(0, c, 2):
+                if a[i, j] > a[i, j + 1]:
+                    return 2
+    return 0
+
+
+def _as_float_matrix(value: Any, cols: int, what: str, boxes: bool = False) -> np.ndarray:
+    """Turn wire bytes, a list or an array into a finite float64 matrix of ``cols`` columns.
+
+    Arrays decoded from wire bytes are read-only views of the payload (no copy).
+    """
     if isinstance(value, bytes | bytearray | memoryview):
-        raw = bytes(value)
-        if len(raw) % (8 * cols):
-            raise ValueError(f"{what}: {len(raw)} bytes is not a whole number of {cols}-column float64 rows")
-        arr = np.frombuffer(raw, dtype="<f8").reshape(-1, cols).copy()
+        if len(value) % (8 * cols):
+            raise ValueError(
+                f"{what}: {len(value)} bytes is not a whole number of {cols}-column float64 rows"
+            )
+        arr = np.frombuffer(value, dtype="<f8").reshape(-1, cols)
     elif isinstance(value, np.ndarray | list):
         try:
             arr = np.array(value, dtype=np.float64)
@@ -61,20 +85,19 @@ def _as_float_matrix(value: Any, cols: int, what: str) -> np.ndarray:
             raise ValueError(f"{what}: shape {arr.shape}, expected (k, {cols})")
     else:
         raise ValueError(f"{what}: expected float64 bytes or an array, got {type(value).__name__}")
-    if arr.shape[0] > MAX_ROWS:
-        raise ValueError(f"{what}: {arr.shape[0]} rows, at most {MAX_ROWS}")
-    if not np.isfinite(arr).all():
+    limit = MAX_BOXES if boxes else MAX_ROWS
+    if arr.shape[0] > limit:
+        raise ValueError(f"{what}: {arr.shape[0]} rows, at most {limit}")
+    defect = _defect(arr, boxes)
+    if defect == 1:
         raise ValueError(f"{what}: non-finite number")
+    if defect == 2:
+        raise ValueError(f"{what}: a lower bound is above its upper bound")
     return arr
 
 
 def _to_boxes(value: Any, d: int) -> np.ndarray:
-    arr = _as_float_matrix(value, 2 * d, f"{d}-D boxes")
-    if arr.shape[0] > MAX_BOXES:
-        raise ValueError(f"{arr.shape[0]} boxes, at most {MAX_BOXES}")
-    if (arr[:, 0::2] > arr[:, 1::2]).any():
-        raise ValueError("a lower bound is above its upper bound")
-    return arr
+    return _as_float_matrix(value, 2 * d, f"{d}-D boxes", boxes=True)
 
 
 def _to_box(value: Any, d: int) -> np.ndarray:
@@ -96,17 +119,17 @@ def _to_vector(value: Any) -> np.ndarray:
     return _as_float_matrix(value, 1, "vector")[:, 0]
 
 
-def Boxes(d: int) -> Any:  # noqa: N802 (a type factory reads like a type)
+def Boxes(d: int) -> Any:
     """A list of ``d``-dimensional boxes: float64 array of shape ``(k, 2·d)``, ``0 ≤ k ≤ MAX_BOXES``."""
     return Annotated[np.ndarray, BeforeValidator(partial(_to_boxes, d=d))]
 
 
-def Box(d: int) -> Any:  # noqa: N802
+def Box(d: int) -> Any:
     """One ``d``-dimensional box: float64 array of shape ``(2·d,)``."""
     return Annotated[np.ndarray, BeforeValidator(partial(_to_box, d=d))]
 
 
-def Columns(cols: int) -> Any:  # noqa: N802
+def Columns(cols: int) -> Any:
     """A finite float64 matrix of shape ``(k, cols)`` (e.g. odometry samples)."""
     return Annotated[np.ndarray, BeforeValidator(partial(_to_columns, cols=cols))]
 
@@ -330,12 +353,18 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
 def _pack_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return np.ascontiguousarray(obj, dtype="<f8").tobytes()
+    if isinstance(obj, _Model):
+        return obj.__dict__
     raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
 def encode(msg: Message) -> bytes:
-    """Encode a message as a msgpack map; numpy arrays become flat float64 ``bin`` fields."""
-    return msgpack.packb(msg.model_dump(), default=_pack_default, use_bin_type=True)
+    """Encode a message as a msgpack map; numpy arrays become flat float64 ``bin`` fields.
+
+    The packer walks the models' field dicts directly (validated on construction, extra fields
+    forbidden), which is what ``model_dump`` would give, at a fraction of its cost.
+    """
+    return msgpack.packb(msg.__dict__, default=_pack_default, use_bin_type=True)
 
 
 def _reason(err: ValidationError) -> str:
@@ -351,7 +380,9 @@ def validate(obj: Any, model: type[M]) -> M:
     if not isinstance(obj, dict):
         raise MessageError(kind, f"payload is a {type(obj).__name__}, not a map")
     if issubclass(model, Message) and obj.get("v") != SCHEMA_VERSION:
-        raise MessageError(kind, f"unknown schema version {obj.get('v')!r} (this build reads {SCHEMA_VERSION})")
+        raise MessageError(
+            kind, f"unknown schema version {obj.get('v')!r} (this build reads {SCHEMA_VERSION})"
+        )
     try:
         return model.model_validate(obj)
     except ValidationError as err:

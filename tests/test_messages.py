@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import msgpack
@@ -114,9 +115,7 @@ def test_rejects_inconsistent_content() -> None:
     assert "twice" in _reason(msgpack.packb(obj), GnssEpoch)
     job = samples()["sivia_job"]
     assert "fix times" in _reason(_tamper(job, fix_t=np.zeros(3).tobytes()), SiviaJob)
-    assert "sigma" in _reason(
-        _tamper(epoch, sats=[dict(obj["sats"][0], sigma=0.0)]), GnssEpoch
-    )
+    assert "sigma" in _reason(_tamper(epoch, sats=[dict(obj["sats"][0], sigma=0.0)]), GnssEpoch)
 
 
 finite = st.floats(-1e9, 1e9, allow_nan=False, allow_infinity=False)
@@ -141,10 +140,8 @@ def test_pose_round_trip_property(t: float, lo: list, w: float, risk: float) -> 
 @given(st.binary(max_size=200))
 def test_random_bytes_never_escape_as_other_errors(raw: bytes) -> None:
     for model in (PoseDomain, GnssEpoch, Odometry):
-        try:
+        with contextlib.suppress(MessageError):
             decode(raw, model)
-        except MessageError:
-            pass
 
 
 def test_satellite_prn_format() -> None:

@@ -24,7 +24,9 @@ class Echo(Service):
         cfg: EchoConfig = self.config  # type: ignore[assignment]
         for stream, model in keys.STREAMS.items():
             pub = self.bus.publisher(keys.stream(cfg.dst, stream), model, block=True)
-            self.bus.subscribe(keys.stream(cfg.src, stream), model, lambda m, _k, pub=pub: self._relay(m, pub))
+            self.bus.subscribe(
+                keys.stream(cfg.src, stream), model, lambda m, _k, pub=pub: self._relay(m, pub)
+            )
         self.bus.queryable(keys.sivia_job_queryable(f"echo{cfg.instance}"), self._job)
 
     def _relay(self, msg, pub) -> None:

@@ -1,0 +1,203 @@
+"""`setloc up`: start-up failures are named, crashes reported, Ctrl-C stops everything, no orphans."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import ROOT
+
+ROUTER = """
+[[process]]
+name = "router"
+cmd = ["python", "-m", "deploy.cli", "router"]
+ready = "setloc/pool/alive/router/0"
+"""
+
+
+def _stack(tmp_path: Path, body: str) -> Path:
+    path = tmp_path / "stack.toml"
+    path.write_text(ROUTER + body)
+    return path
+
+
+def _up(stack: Path, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "up",
+            "--stack",
+            str(stack),
+            "--run-dir",
+            str(stack.parent / "run"),
+            *extra,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+
+
+def _pids_of(out: str) -> list[int]:
+    pids = []
+    for line in out.splitlines():
+        if " is up (pid " in line:
+            pids.append(int(line.rsplit("(pid ", 1)[1].rstrip(")")))
+    return pids
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    # a zombie still answers kill(0): look at its state
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+def test_process_dying_at_start_up_is_named(tmp_path: Path, endpoint: str) -> None:
+    stack = _stack(
+        tmp_path,
+        """
+[[process]]
+name = "broken"
+cmd = ["python", "-c", "import sys; print('cannot read my map file'); sys.exit(3)"]
+""",
+    )
+    proc = _up(stack)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2, out
+    assert "broken exited with code 3 during start-up" in out
+    assert "cannot read my map file" in out
+    assert _pids_of(out) and all(_gone(p) for p in _pids_of(out)), "the router was left running"
+
+
+def test_process_never_alive_times_out(tmp_path: Path, endpoint: str) -> None:
+    stack = _stack(
+        tmp_path,
+        """
+[[process]]
+name = "silent"
+cmd = ["python", "-c", "import time; print('warming up forever', flush=True); time.sleep(60)"]
+""",
+    )
+    proc = _up(stack, "--ready-timeout", "2")
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2, out
+    assert "silent did not announce liveliness on setloc/car1/alive/silent/0 within 2 s" in out
+    assert "warming up forever" in out
+
+
+def _wait_line(proc: subprocess.Popen[str], text: str, timeout: float = 60) -> str:
+    seen = []
+    deadline = time.monotonic() + timeout
+    assert proc.stdout is not None
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        seen.append(line)
+        if text in line:
+            return "".join(seen)
+    raise AssertionError(f"never saw {text!r}:\n{''.join(seen)}")
+
+
+def test_sigint_stops_everything_cleanly(tmp_path: Path, endpoint: str) -> None:
+    stack = _stack(
+        tmp_path,
+        """
+[[process]]
+name = "recorder"
+cmd = ["python", "-m", "services.recorder", "--set", "run_dir={run_dir}"]
+
+[[process]]
+name = "crasher"
+cmd = ["python", "-m", "tests.procs.crasher", "--set", "crash_after_s=1000"]
+""",
+    )
+    proc = _up(stack)
+    head = _wait_line(proc, "stack is up")
+    pids = _pids_of(head)
+    assert len(pids) == 3
+    proc.send_signal(signal.SIGINT)
+    rest, _ = proc.communicate(timeout=60)
+    out = head + rest
+    assert proc.returncode == 0, out
+    assert "run was healthy" in out
+    assert all(_gone(p) for p in pids), f"orphans left: {[p for p in pids if not _gone(p)]}"
+    assert (tmp_path / "run" / "recording.json").exists()
+
+
+def test_crash_is_reported_with_exit_code(tmp_path: Path, endpoint: str) -> None:
+    stack = _stack(
+        tmp_path,
+        """
+[[process]]
+name = "crasher"
+cmd = ["python", "-m", "tests.procs.crasher", "--set", "crash_after_s=0.5"]
+""",
+    )
+    proc = _up(stack, "--duration", "30")
+    out, _ = proc.communicate(timeout=90)
+    assert proc.returncode == 1, out
+    assert "crasher crashed with exit code 7" in out
+    assert "run was NOT healthy" in out
+    assert all(_gone(p) for p in _pids_of(out))
+
+
+def test_restart_on_failure(tmp_path: Path, endpoint: str) -> None:
+    marker = tmp_path / "crashed"
+    stack = _stack(
+        tmp_path,
+        f"""
+[[process]]
+name = "crasher"
+cmd = ["python", "-m", "tests.procs.crasher", "--set", "crash_after_s=0.3", "--set", "once_file={marker}"]
+restart = "on-failure"
+""",
+    )
+    proc = _up(stack, "--duration", "6")
+    out, _ = proc.communicate(timeout=90)
+    assert "crasher crashed with exit code 7" in out
+    assert "restarting crasher (1/3)" in out
+    assert proc.returncode == 0, out
+    assert "restarts 1" in out
+
+
+@pytest.mark.parametrize(
+    ("body", "message"),
+    [
+        ('[[process]]\nname = "x"\n', "cmd"),
+        ('[[process]]\nname = "router"\ncmd = ["true"]\n', "unique"),
+        ("[[process]\n", "not valid TOML"),
+    ],
+)
+def test_bad_stack_files(tmp_path: Path, body: str, message: str) -> None:
+    stack = _stack(tmp_path, body)
+    proc = _up(stack)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and message in out, out
+
+
+def test_unknown_stack_name() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "up", "--stack", "nosuch"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and "known stacks: local" in proc.stderr
