@@ -1,0 +1,225 @@
+"""Compiled (numba) versions of the hot contractors; the numpy code in ``shared.contractors`` is the
+reference they are tested against.
+
+Each kernel walks one box at a time with scalar interval arithmetic, rounding every bound outward
+exactly as :mod:`shared.interval` does (``r ∓ (|r|·2⁻⁵² + 2⁻¹⁰⁷⁴)``), and runs the boxes of a batch
+in parallel (``prange``). Kernels are compiled once and cached on disk (``cache=True``); call
+:func:`warm_up` before a service announces itself alive.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numba
+import numpy as np
+
+Array = np.ndarray
+
+_EPS = 2.0**-52
+_TINY = 2.0**-1074
+
+
+@numba.njit(cache=True, inline="always")
+def _dn(x: float) -> float:
+    return x - (abs(x) * _EPS + _TINY)
+
+
+@numba.njit(cache=True, inline="always")
+def _up(x: float) -> float:
+    return x + (abs(x) * _EPS + _TINY)
+
+
+@numba.njit(cache=True, inline="always")
+def _sqr(lo: float, hi: float) -> tuple[float, float]:
+    a = lo * lo
+    b = hi * hi
+    if lo <= 0.0 <= hi:
+        rlo = 0.0
+    else:
+        rlo = max(_dn(min(a, b)), 0.0)
+    return rlo, _up(max(a, b))
+
+
+@numba.njit(cache=True, inline="always")
+def _bwd_sqr(xlo: float, xhi: float, ylo: float, yhi: float) -> tuple[float, float]:
+    """``[x] ∩ (−√[y] ∪ √[y])`` as a hull; empty as (inf, -inf)."""
+    if yhi < 0.0 or not (ylo <= yhi):
+        return np.inf, -np.inf
+    rlo = max(_dn(np.sqrt(max(ylo, 0.0))), 0.0)
+    rhi = _up(np.sqrt(yhi))
+    plo, phi = max(xlo, rlo), min(xhi, rhi)
+    nlo, nhi = max(xlo, -rhi), min(xhi, -rlo)
+    p_ok = plo <= phi
+    n_ok = nlo <= nhi
+    if p_ok and n_ok:
+        return min(plo, nlo), max(phi, nhi)
+    if p_ok:
+        return plo, phi
+    if n_ok:
+        return nlo, nhi
+    return np.inf, -np.inf
+
+
+@numba.njit(cache=True, parallel=True)
+def pseudorange_linear_kernel(
+    boxes: Array,
+    sats: Array,
+    rho_lo: Array,
+    rho_hi: Array,
+    lin_a: Array,
+    lin_lo: Array,
+    lin_hi: Array,
+    dims: Array,
+) -> Array:  # pragma: no cover (compiled)
+    """One forward-backward pass over every pseudorange (Eq. 2) then every linear constraint."""
+    out = boxes.copy()
+    k = boxes.shape[0]
+    m = sats.shape[0]
+    nl = lin_a.shape[0]
+    d = boxes.shape[1]
+    de, dn_, du, db = dims[0], dims[1], dims[2], dims[3]
+    for j in numba.prange(k):
+        x = out[j]
+        ok = True
+        for i in range(d):
+            if not (x[i, 0] <= x[i, 1]):
+                ok = False
+        for i in range(m):
+            if not ok:
+                break
+            se, sn, su = sats[i, 0], sats[i, 1], sats[i, 2]
+            a1l, a1h = _dn(x[de, 0] - se), _up(x[de, 1] - se)
+            a2l, a2h = _dn(x[dn_, 0] - sn), _up(x[dn_, 1] - sn)
+            a3l, a3h = _dn(x[du, 0] - su), _up(x[du, 1] - su)
+            s1l, s1h = _sqr(a1l, a1h)
+            s2l, s2h = _sqr(a2l, a2h)
+            s3l, s3h = _sqr(a3l, a3h)
+            s12l, s12h = _dn(s1l + s2l), _up(s1h + s2h)
+            sl, sh = _dn(s12l + s3l), _up(s12h + s3h)
+            rl = max(_dn(np.sqrt(max(sl, 0.0))), 0.0)
+            rh = _up(np.sqrt(sh))
+            bl, bh = x[db, 0], x[db, 1]
+            pl = max(_dn(rl + bl), rho_lo[i])
+            ph = min(_up(rh + bh), rho_hi[i])
+            if not (pl <= ph):
+                ok = False
+                break
+            # backward
+            rl, rh = max(rl, _dn(pl - bh)), min(rh, _up(ph - bl))
+            bl, bh = max(bl, _dn(pl - rh)), min(bh, _up(ph - rl))
+            rl = max(rl, 0.0)
+            if not (rl <= rh and bl <= bh):
+                ok = False
+                break
+            ql, qh = _sqr(rl, rh)
+            sl, sh = max(sl, ql), min(sh, qh)
+            s12l, s12h = max(s12l, _dn(sl - s3h)), min(s12h, _up(sh - s3l))
+            s3l, s3h = max(s3l, _dn(sl - s12h)), min(s3h, _up(sh - s12l))
+            s1l, s1h = max(s1l, _dn(s12l - s2h)), min(s1h, _up(s12h - s2l))
+            s2l, s2h = max(s2l, _dn(s12l - s1h)), min(s2h, _up(s12h - s1l))
+            if not (sl <= sh and s12l <= s12h and s1l <= s1h and s2l <= s2h and s3l <= s3h):
+                ok = False
+                break
+            a1l, a1h = _bwd_sqr(a1l, a1h, s1l, s1h)
+            a2l, a2h = _bwd_sqr(a2l, a2h, s2l, s2h)
+            a3l, a3h = _bwd_sqr(a3l, a3h, s3l, s3h)
+            x[de, 0], x[de, 1] = max(x[de, 0], _dn(a1l + se)), min(x[de, 1], _up(a1h + se))
+            x[dn_, 0], x[dn_, 1] = max(x[dn_, 0], _dn(a2l + sn)), min(x[dn_, 1], _up(a2h + sn))
+            x[du, 0], x[du, 1] = max(x[du, 0], _dn(a3l + su)), min(x[du, 1], _up(a3h + su))
+            x[db, 0], x[db, 1] = bl, bh
+            for c in (de, dn_, du):
+                if not (x[c, 0] <= x[c, 1]):
+                    ok = False
+        for c in range(nl):
+            if not ok:
+                break
+            # forward: t_i = a_i·x_i, total = Σ t_i
+            tl = np.empty(d)
+            th = np.empty(d)
+            totl, toth = 0.0, 0.0
+            for i in range(d):
+                ai = lin_a[c, i]
+                if ai == 0.0:
+                    tl[i], th[i] = 0.0, 0.0
+                    continue
+                p, q = ai * x[i, 0], ai * x[i, 1]
+                tl[i], th[i] = _dn(min(p, q)), _up(max(p, q))
+                totl, toth = _dn(totl + tl[i]), _up(toth + th[i])
+            totl, toth = max(totl, lin_lo[c]), min(toth, lin_hi[c])
+            if not (totl <= toth):
+                ok = False
+                break
+            for i in range(d):
+                ai = lin_a[c, i]
+                if ai == 0.0:
+                    continue
+                ol, oh = 0.0, 0.0
+                for r in range(d):
+                    if r != i and lin_a[c, r] != 0.0:
+                        ol, oh = _dn(ol + tl[r]), _up(oh + th[r])
+                tl[i], th[i] = max(tl[i], _dn(totl - oh)), min(th[i], _up(toth - ol))
+                if not (tl[i] <= th[i]):
+                    ok = False
+                    break
+                inv = 1.0 / ai
+                p, q = tl[i] * inv, th[i] * inv
+                xl, xh = min(p, q), max(p, q)
+                xl, xh = _dn(xl - abs(xl) * _EPS), _up(xh + abs(xh) * _EPS)
+                x[i, 0], x[i, 1] = max(x[i, 0], xl), min(x[i, 1], xh)
+                if not (x[i, 0] <= x[i, 1]):
+                    ok = False
+                    break
+        if not ok:
+            for i in range(d):
+                x[i, 0], x[i, 1] = np.inf, -np.inf
+    return out
+
+
+class PseudorangeKernel:
+    """Compiled contractor: pseudoranges (Eq. 2) then linear constraints (e.g. map planes), one pass.
+
+    Same constraints as ``Chain([Pseudorange(...), Linear(...), ...])`` of :mod:`shared.contractors`.
+    """
+
+    def __init__(
+        self,
+        sats: Array,
+        rho_lo: Array,
+        rho_hi: Array,
+        linear: Sequence[tuple[Array, float, float]] = (),
+        dims: tuple[int, int, int, int] = (0, 1, 2, 3),
+        d: int = 4,
+    ) -> None:
+        self.sats = np.ascontiguousarray(np.asarray(sats, dtype=float).reshape(-1, 3))
+        self.rho_lo = np.ascontiguousarray(np.asarray(rho_lo, dtype=float).reshape(-1))
+        self.rho_hi = np.ascontiguousarray(np.asarray(rho_hi, dtype=float).reshape(-1))
+        if not (self.sats.shape[0] == self.rho_lo.size == self.rho_hi.size):
+            raise ValueError("one satellite position and one pseudorange interval per satellite")
+        self.lin_a = np.zeros((len(linear), d))
+        self.lin_lo = np.zeros(len(linear))
+        self.lin_hi = np.zeros(len(linear))
+        for c, (a, lo, hi) in enumerate(linear):
+            self.lin_a[c, : len(a)] = a
+            self.lin_lo[c], self.lin_hi[c] = lo, hi
+        self.dims = np.asarray(dims, dtype=np.int64)
+
+    def __call__(self, boxes: Array) -> Array:
+        return pseudorange_linear_kernel(
+            np.ascontiguousarray(boxes, dtype=float),
+            self.sats,
+            self.rho_lo,
+            self.rho_hi,
+            self.lin_a,
+            self.lin_lo,
+            self.lin_hi,
+            self.dims,
+        )
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel of this module on a tiny problem."""
+    box = np.array([[[-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0]]])
+    PseudorangeKernel(np.array([[0.0, 0.0, 2.0e7]]), [2.0e7 - 5.0], [2.0e7 + 5.0], [([0, 0, 1.0], -1, 1)])(
+        box
+    )
