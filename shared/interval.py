@@ -26,6 +26,7 @@ _TR = TRANSCENDENTAL_ULPS * EPS_REL
 #: absolute widening of sin, cos and atan2 results, for implementations whose error is absolute near 0
 TR_ABS = 2.0**-70
 INF = np.inf
+FLOAT_MAX = float(np.finfo(np.float64).max)
 
 # π and 2π enclosed by adjacent floats (np.pi is the float just below π)
 PI_LO = np.pi
@@ -41,23 +42,31 @@ HALF_PI_HI = np.nextafter(np.pi / 2.0, 2.0)
 
 
 def down(x: Array) -> Array:
-    """Round a computed lower bound outward (towards −∞) by at least one ulp."""
-    return x - (np.abs(x) * EPS_REL + TINY)
+    """Round a computed lower bound outward (towards −∞) by at least one ulp.
+
+    A lower bound that overflowed to +∞ becomes the largest float (the true value is finite), and a
+    NaN bound too (it only arises from empty intervals, which stay empty).
+    """
+    with np.errstate(invalid="ignore"):
+        return np.fmin(x - (np.abs(x) * EPS_REL + TINY), FLOAT_MAX)
 
 
 def up(x: Array) -> Array:
-    """Round a computed upper bound outward (towards +∞) by at least one ulp."""
-    return x + (np.abs(x) * EPS_REL + TINY)
+    """Round a computed upper bound outward (towards +∞) by at least one ulp (see :func:`down`)."""
+    with np.errstate(invalid="ignore"):
+        return np.fmax(x + (np.abs(x) * EPS_REL + TINY), -FLOAT_MAX)
 
 
 def down_tr(x: Array, absolute: float = TINY) -> Array:
     """Widen a transcendental function's lower bound by :data:`TRANSCENDENTAL_ULPS` ulps."""
-    return x - (np.abs(x) * _TR + absolute)
+    with np.errstate(invalid="ignore"):
+        return np.fmin(x - (np.abs(x) * _TR + absolute), FLOAT_MAX)
 
 
 def up_tr(x: Array, absolute: float = TINY) -> Array:
     """Widen a transcendental function's upper bound by :data:`TRANSCENDENTAL_ULPS` ulps."""
-    return x + (np.abs(x) * _TR + absolute)
+    with np.errstate(invalid="ignore"):
+        return np.fmax(x + (np.abs(x) * _TR + absolute), -FLOAT_MAX)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -122,11 +131,13 @@ def subset(alo: Array, ahi: Array, blo: Array, bhi: Array) -> Array:
 
 
 def add(alo: Array, ahi: Array, blo: Array, bhi: Array) -> tuple[Array, Array]:
-    return down(alo + blo), up(ahi + bhi)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return down(alo + blo), up(ahi + bhi)
 
 
 def sub(alo: Array, ahi: Array, blo: Array, bhi: Array) -> tuple[Array, Array]:
-    return down(alo - bhi), up(ahi - blo)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return down(alo - bhi), up(ahi - blo)
 
 
 def neg(lo: Array, hi: Array) -> tuple[Array, Array]:
@@ -135,7 +146,7 @@ def neg(lo: Array, hi: Array) -> tuple[Array, Array]:
 
 def mul(alo: Array, ahi: Array, blo: Array, bhi: Array) -> tuple[Array, Array]:
     """Product: min and max of the four endpoint products (0·∞ is taken as 0)."""
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", over="ignore"):
         p = np.stack(np.broadcast_arrays(alo * blo, alo * bhi, ahi * blo, ahi * bhi))
     p = np.where(np.isnan(p), 0.0, p)
     lo, hi = down(p.min(axis=0)), up(p.max(axis=0))
@@ -188,7 +199,8 @@ def div(alo: Array, ahi: Array, blo: Array, bhi: Array) -> tuple[Array, Array]:
 
 def sqr(lo: Array, hi: Array) -> tuple[Array, Array]:
     """Square (tight: ``[0, …]`` when 0 is inside)."""
-    a, b = lo * lo, hi * hi
+    with np.errstate(over="ignore", invalid="ignore"):
+        a, b = lo * lo, hi * hi
     rlo = np.where((lo <= 0.0) & (hi >= 0.0), 0.0, down(np.minimum(a, b)))
     rlo = np.maximum(rlo, 0.0)
     rhi = up(np.maximum(a, b))
@@ -231,6 +243,11 @@ def _contains_grid(lo: Array, hi: Array, offset: float, period: float) -> Array:
 
 def cos(lo: Array, hi: Array) -> tuple[Array, Array]:
     """Cosine: endpoint values, and ±1 where a maximum (2kπ) or minimum ((2k+1)π) is inside."""
+    with np.errstate(invalid="ignore"):  # empty intervals (±inf bounds) stay empty
+        return _cos(lo, hi)
+
+
+def _cos(lo: Array, hi: Array) -> tuple[Array, Array]:
     full = ~(hi - lo < TWO_PI_LO)
     ca, cb = np.cos(lo), np.cos(hi)
     rlo = down_tr(np.minimum(ca, cb), TR_ABS)
@@ -243,6 +260,11 @@ def cos(lo: Array, hi: Array) -> tuple[Array, Array]:
 
 def sin(lo: Array, hi: Array) -> tuple[Array, Array]:
     """Sine: endpoint values, and ±1 where a maximum (π/2 + 2kπ) or minimum (−π/2 + 2kπ) is inside."""
+    with np.errstate(invalid="ignore"):  # empty intervals (±inf bounds) stay empty
+        return _sin(lo, hi)
+
+
+def _sin(lo: Array, hi: Array) -> tuple[Array, Array]:
     full = ~(hi - lo < TWO_PI_LO)
     sa, sb = np.sin(lo), np.sin(hi)
     rlo = down_tr(np.minimum(sa, sb), TR_ABS)

@@ -20,14 +20,19 @@ _EPS = 2.0**-52
 _TINY = 2.0**-1074
 
 
+_MAX = float(np.finfo(np.float64).max)
+
+
 @numba.njit(cache=True, inline="always")
 def _dn(x: float) -> float:
-    return x - (abs(x) * _EPS + _TINY)
+    r = x - (abs(x) * _EPS + _TINY)
+    return r if r == r else _MAX  # +inf (overflow) or NaN: see shared.interval.down
 
 
 @numba.njit(cache=True, inline="always")
 def _up(x: float) -> float:
-    return x + (abs(x) * _EPS + _TINY)
+    r = x + (abs(x) * _EPS + _TINY)
+    return r if r == r else -_MAX
 
 
 @numba.njit(cache=True, inline="always")
