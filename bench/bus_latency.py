@@ -256,7 +256,7 @@ def main() -> int:
     rows.append(("throughput", r["raw_throughput_msg_s"], r["typed_throughput_msg_s"], "msg/s"))
     for name, a, b, unit in rows:
         table.add_row(name, f"{a:,.0f} {unit}", f"{b:,.0f} {unit}", f"{b - a:+,.0f} {unit}", f"{b / a:.2f}")
-    Console().print(table)
+    Console(width=150).print(table)
     print(
         f"codec + validation overhead at p50: {overhead:.0f} µs at 20 Hz, {overhead_fast:.0f} µs at 200 Hz; "
         f"in-process encode+decode in a tight loop: {r['codec_us_in_process']:.0f} µs. "

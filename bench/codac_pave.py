@@ -59,13 +59,18 @@ def main() -> int:
         ctc = ctcs[0]
         for c in ctcs[1:]:
             ctc = ctc & c
-        times, boxes = [], None
+        times, boxes = [], []
+        x0 = run.get("x0", p["x0"])
         for _ in range(run["repeats"]):
             t0 = time.perf_counter()
-            paving = cd.pave(cd.IntervalVector(p["x0"]), ctc, run["eps"])
+            paving = cd.pave(cd.IntervalVector(x0), ctc, run["eps"])
             times.append(time.perf_counter() - t0)
-            boxes = paving.boxes(cd.PavingOut.outer)
-        hull = [[min(b[i].lb() for b in boxes), max(b[i].ub() for b in boxes)] for i in range(4)]
+            boxes = [b for b in paving.boxes(cd.PavingOut.outer) if not b.is_empty()]
+        hull = (
+            [[min(b[i].lb() for b in boxes), max(b[i].ub() for b in boxes)] for i in range(4)]
+            if boxes
+            else None
+        )
         out.append({**run, "n_boxes": len(boxes), "hull": hull, "time_s": statistics.median(times)})
     sys.stdout.write(json.dumps(pack(out)))
     return 0

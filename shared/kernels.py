@@ -39,10 +39,7 @@ def _up(x: float) -> float:
 def _sqr(lo: float, hi: float) -> tuple[float, float]:
     a = lo * lo
     b = hi * hi
-    if lo <= 0.0 <= hi:
-        rlo = 0.0
-    else:
-        rlo = max(_dn(min(a, b)), 0.0)
+    rlo = 0.0 if lo <= 0.0 <= hi else max(_dn(min(a, b)), 0.0)
     return rlo, _up(max(a, b))
 
 

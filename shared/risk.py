@@ -47,7 +47,7 @@ def pose_risk(o: int, q: int, r: float) -> float:
     return math.fsum(math.comb(o, j) * r**j * (1.0 - r) ** (o - j) for j in range(q + 1, o + 1))
 
 
-def position_risk_for(R: float, o: int, q: int) -> float:  # noqa: N803 (the paper's R)
+def position_risk_for(R: float, o: int, q: int) -> float:
     """The position risk ``r`` such that ``pose_risk(o, q, r) == R`` (Eq. 12 inverted numerically).
 
     ``pose_risk`` increases with ``r``; the root is found by bisection on ``log r`` to full precision.

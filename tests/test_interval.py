@@ -203,9 +203,7 @@ def test_atan2_branches():
 
 
 @settings(max_examples=60, deadline=None)
-@given(
-    st.floats(-20, 20), st.floats(0, 8), st.floats(-20, 20), st.floats(0, 6.2), st.integers(0, 2**32 - 1)
-)
+@given(st.floats(-20, 20), st.floats(0, 8), st.floats(-20, 20), st.floats(0, 6.2), st.integers(0, 2**32 - 1))
 def test_angle_inter_keeps_every_common_angle(p0, pw, t0, tw, seed):
     rng = np.random.default_rng(seed)
     plo, phi = np.array([p0]), np.array([p0 + pw])
@@ -246,7 +244,9 @@ def test_boxes_bisect_volume_hull_inflate():
     assert np.allclose(iv.box_volume(left) + iv.box_volume(right), iv.box_volume(boxes))
     assert iv.box_hull(boxes).tolist() == [[0.0, 4.0], [0.0, 9.0]]
     big = iv.inflate(boxes, 0.5)
-    assert (big[..., 0] < boxes[..., 0] - 0.5 + 1e-12).all() and (big[..., 1] > boxes[..., 1] + 0.5 - 1e-12).all()
+    assert (big[..., 0] < boxes[..., 0] - 0.5 + 1e-12).all() and (
+        big[..., 1] > boxes[..., 1] + 0.5 - 1e-12
+    ).all()
     assert iv.box_contains(boxes, np.array([[1.0, 1.0], [3.0, 6.0]])).tolist() == [True, False]
     with pytest.raises(ValueError):
         iv.as_boxes(np.zeros((3, 3)))

@@ -8,7 +8,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from shared.risk import position_risk_for, pose_risk, pseudorange_alpha, pseudorange_risk
+from shared.risk import pose_risk, position_risk_for, pseudorange_alpha, pseudorange_risk
 
 
 def test_paper_figures():

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bench import gps_problem as gp
 from shared import interval as iv
 from shared.contractors import Chain, Linear, Pseudorange
 from shared.kernels import PseudorangeKernel
 from shared.sivia import DimensionFirst, LargestFirst, sivia
-from bench import gps_problem as gp
 
 
 def covered(boxes: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -47,8 +47,12 @@ def test_numpy_and_kernel_give_the_same_subpaving(problem):
     numpy_ctc, kernel, _ = problem
     a, b = sivia(gp.X0, numpy_ctc, 0.5, ratio=0.49), sivia(gp.X0, kernel, 0.5, ratio=0.49)
     assert a.boxes.shape == b.boxes.shape
-    assert np.allclose(np.sort(a.boxes.reshape(a.boxes.shape[0], -1), axis=0),
-                       np.sort(b.boxes.reshape(b.boxes.shape[0], -1), axis=0), rtol=1e-12, atol=1e-9)
+    assert np.allclose(
+        np.sort(a.boxes.reshape(a.boxes.shape[0], -1), axis=0),
+        np.sort(b.boxes.reshape(b.boxes.shape[0], -1), axis=0),
+        rtol=1e-12,
+        atol=1e-9,
+    )
 
 
 def test_reproducible_bit_for_bit(problem):
@@ -83,7 +87,7 @@ def test_largest_first_explores_evenly(problem):
 
 
 def test_inconsistent_constraints_give_empty():
-    sats, rlo, rhi, plo, phi = gp.measurements()
+    sats, rlo, rhi, _, _ = gp.measurements()
     ctc = PseudorangeKernel(sats, rlo + np.array([0, 0, 0, 500.0]), rhi + np.array([0, 0, 0, 500.0]))
     sp = sivia(gp.X0, ctc, 0.5)
     assert sp.empty and sp.hull is None and sp.volume == 0.0
