@@ -17,8 +17,9 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/setloc up --stack local --duration 10 --run-dir $(DEMO_DIR)
-	@echo "report: $(DEMO_DIR)/recording.json"
+	$(VENV)/bin/setloc up --stack demo --run-dir $(DEMO_DIR)
+	$(VENV)/bin/setloc sim --scenario paris-short --plot $(DEMO_DIR)/scenario.png > /dev/null
+	@echo "report: $(DEMO_DIR)/recording.json (messages per key), $(DEMO_DIR)/sim.mcap, $(DEMO_DIR)/scenario.png"
 
 test: $(STAMP)
 	@$(PY) -m pytest; code=$$?; \

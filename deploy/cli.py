@@ -112,6 +112,82 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_run(args: argparse.Namespace):
+    from sim_feeder.generate import simulate
+    from sim_feeder.scenario import load_scenario
+
+    scn = load_scenario(args.scenario)
+    if getattr(args, "duration", None) is not None:
+        scn.route.duration_s = args.duration
+    return simulate(scn)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from sim_feeder.feeder import SimFeeder, histogram_text, record_offline
+    from sim_feeder.scenario import ScenarioError
+
+    try:
+        if args.offline or args.plot:
+            if args.offline and not args.record:
+                print("setloc sim: --offline needs --record FILE", file=sys.stderr)
+                return 2
+            run = _load_run(args)
+            print(histogram_text(run))
+            if args.plot:
+                from sim_feeder.plot import plot_run
+
+                print(f"plot: {plot_run(run, args.plot)}")
+            if args.offline:
+                vehicle = args.vehicle or _base_config(args).vehicle
+                n = record_offline(run, args.record, keys.check_vehicle(vehicle))
+                print(f"recorded {n} messages ({run.duration_s:.0f} s of data) to {args.record}")
+            return 0
+    except ScenarioError as err:
+        print(f"setloc sim: {err}", file=sys.stderr)
+        return 2
+    argv = [x for s in args.set for x in ("--set", s)]
+    argv += ["--set", f"scenario={json.dumps(args.scenario)}", "--set", f"speed={args.speed}"]
+    if args.vehicle:
+        argv += ["--vehicle", args.vehicle]
+    if args.record:
+        argv += ["--set", f"record={json.dumps(args.record)}"]
+    if args.replay:
+        argv += ["--set", f"replay={json.dumps(args.replay)}"]
+    if args.duration is not None:
+        argv += ["--set", f"duration_s={args.duration}"]
+    return SimFeeder.main(argv)
+
+
+def cmd_map_build(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from sim_feeder.city import build_city
+    from sim_feeder.scenario import ScenarioError, load_scenario
+
+    try:
+        scn = load_scenario(args.scenario)
+    except ScenarioError as err:
+        print(f"setloc map build: {err}", file=sys.stderr)
+        return 2
+    city = build_city(scn.city, scn.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "drivable.ply").write_bytes(city.drivable_ply)
+    (out / "buildings.ply").write_bytes(city.buildings_ply)
+    meta = {
+        "map_id": city.map_id,
+        "scenario": scn.name,
+        "origin": list(scn.city.origin),
+        "frame": "local ENU (m) at origin; the drivable mesh is at antenna height",
+        "drivable": {"vertices": len(city.drivable.vertices), "faces": len(city.drivable.faces)},
+        "buildings": len(city.footprints),
+        "bounds": city.drivable.bounds.tolist(),
+    }
+    (out / "map.json").write_text(json.dumps(meta, indent=2) + "\n")
+    print(f"map {city.map_id}: {out / 'drivable.ply'}, {out / 'buildings.ply'}, {out / 'map.json'}")
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="setloc", description="Guaranteed localization confidence domains.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -141,6 +217,27 @@ def parser() -> argparse.ArgumentParser:
     pose.add_argument("--json", action="store_true", help="one JSON object per answer")
     pose.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     pose.set_defaults(fn=cmd_pose)
+
+    sim = sub.add_parser("sim", help="run the simulator: publish a scenario on the bus, record it, plot it")
+    sim.add_argument("--scenario", default="paris-loop", help="built-in scenario name or TOML file")
+    sim.add_argument("--speed", type=float, default=1.0, help="speed factor against real time")
+    sim.add_argument("--duration", type=float, help="cut the scenario after this many seconds of data")
+    sim.add_argument("--record", help="record what is published to this MCAP file")
+    sim.add_argument(
+        "--offline", action="store_true", help="no bus: generate the recording as fast as it goes"
+    )
+    sim.add_argument("--replay", help="publish a recording instead of simulating")
+    sim.add_argument("--plot", help="write a PNG of the map, the route and a sky plot (no bus)")
+    sim.add_argument("--vehicle")
+    sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    sim.set_defaults(fn=cmd_sim)
+
+    mp = sub.add_parser("map", help="maps")
+    msub = mp.add_subparsers(dest="map_command", required=True)
+    build = msub.add_parser("build", help="write a scenario's drivable mesh and buildings (PLY) and map.json")
+    build.add_argument("--scenario", default="paris-loop")
+    build.add_argument("--out", default="runs/map")
+    build.set_defaults(fn=cmd_map_build)
 
     status = sub.add_parser("status", help="counters of every process of a vehicle (or of the pool)")
     status.add_argument("--vehicle")

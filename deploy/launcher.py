@@ -8,6 +8,7 @@ A stack file (TOML, in ``deploy/stacks/`` or any path) lists processes in start 
     ready = "alive"             # wait for setloc/<veh>/alive/<name>/<instance>; or a key; or "none"
     restart = "no"                         # or "on-failure"
     max_restarts = 3
+    ends_run = false                       # true: its clean exit ends the run (e.g. a feeder)
 
 ``python`` in ``cmd`` is this interpreter; ``{vehicle}``, ``{run_dir}`` and ``{instance}`` are
 substituted. Every process gets the launcher's environment plus ``SETLOC_VEHICLE``.
@@ -52,6 +53,7 @@ class ProcessSpec(BaseModel):
     instance: str = "0"
     ready: str = "alive"
     restart: Literal["no", "on-failure"] = "no"
+    ends_run: bool = False  # when this process exits with code 0, the run is complete: stop the stack
     max_restarts: int = Field(3, ge=0)
     stop_timeout_s: float = Field(5.0, gt=0)
 
@@ -262,8 +264,9 @@ class Launcher:
                 if t_end is not None and time.monotonic() >= t_end:
                     self.say(f"duration of {duration_s:g} s reached")
                     break
-                if not self._supervise(bus, stop):
-                    healthy = False
+                state = self._supervise(bus, stop)
+                if state != "running":
+                    healthy = state == "finished"
                     break
                 stop.wait(0.1)
             self.say("stopping")
@@ -274,13 +277,18 @@ class Launcher:
         self.say("run was healthy" if healthy else "run was NOT healthy")
         return code
 
-    def _supervise(self, bus: Bus, stop: threading.Event) -> bool:
-        """Check every process once; restart by policy. False when the stack must stop unhealthy."""
+    def _supervise(self, bus: Bus, stop: threading.Event) -> str:
+        """Check every process once; restart by policy. "running", "finished" (a process that ends the
+        run exited cleanly) or "failed"."""
         for child in self.children:
             proc = child.proc
             if proc is None or proc.poll() is None:
                 continue
             child.exit_code = proc.returncode
+            if proc.returncode == 0 and child.spec.ends_run:
+                child.state = "finished"
+                self.say(f"{child.spec.name} finished: the run is complete")
+                return "finished"
             self.say(
                 f"{child.spec.name} crashed with exit code {proc.returncode}; last lines:\n"
                 f"{self._last_lines(child)}"
@@ -295,11 +303,11 @@ class Launcher:
                     self._wait_ready(bus, child, stop)
                 except StackError as err:
                     self.say(f"restart failed: {err}")
-                    return False
+                    return "failed"
                 continue
             child.state = "crashed"
-            return False
-        return True
+            return "failed"
+        return "running"
 
     def _report(self) -> None:
         for child in self.children:

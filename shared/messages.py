@@ -12,6 +12,7 @@ unknown schema version are all rejected with one exception, :class:`MessageError
 
 from __future__ import annotations
 
+import base64
 import json
 from functools import partial
 from typing import Annotated, Any, Literal, TypeVar
@@ -19,7 +20,15 @@ from typing import Annotated, Any, Literal, TypeVar
 import msgpack
 import numba
 import numpy as np
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    WithJsonSchema,
+    model_validator,
+)
 
 SCHEMA_VERSION = 1
 MAX_SATELLITES = 64
@@ -119,22 +128,53 @@ def _to_vector(value: Any) -> np.ndarray:
     return _as_float_matrix(value, 1, "vector")[:, 0]
 
 
+def _matrix_schema(cols: int, what: str) -> WithJsonSchema:
+    """JSON Schema of an array field in its JSON form (nested lists), for recordings and tools."""
+    row = {"type": "array", "items": {"type": "number"}, "minItems": cols, "maxItems": cols}
+    return WithJsonSchema({"type": "array", "items": row, "description": what})
+
+
 def Boxes(d: int) -> Any:
     """A list of ``d``-dimensional boxes: float64 array of shape ``(k, 2·d)``, ``0 ≤ k ≤ MAX_BOXES``."""
-    return Annotated[np.ndarray, BeforeValidator(partial(_to_boxes, d=d))]
+    return Annotated[
+        np.ndarray,
+        BeforeValidator(partial(_to_boxes, d=d)),
+        _matrix_schema(2 * d, f"{d}-D boxes, rows (lo0, hi0, lo1, hi1, ...)"),
+    ]
 
 
 def Box(d: int) -> Any:
     """One ``d``-dimensional box: float64 array of shape ``(2·d,)``."""
-    return Annotated[np.ndarray, BeforeValidator(partial(_to_box, d=d))]
+    schema = {"type": "array", "items": {"type": "number"}, "minItems": 2 * d, "maxItems": 2 * d}
+    return Annotated[np.ndarray, BeforeValidator(partial(_to_box, d=d)), WithJsonSchema(schema)]
 
 
 def Columns(cols: int) -> Any:
     """A finite float64 matrix of shape ``(k, cols)`` (e.g. odometry samples)."""
-    return Annotated[np.ndarray, BeforeValidator(partial(_to_columns, cols=cols))]
+    return Annotated[
+        np.ndarray, BeforeValidator(partial(_to_columns, cols=cols)), _matrix_schema(cols, "rows of numbers")
+    ]
 
 
-Vector = Annotated[np.ndarray, BeforeValidator(_to_vector)]
+Vector = Annotated[
+    np.ndarray, BeforeValidator(_to_vector), WithJsonSchema({"type": "array", "items": {"type": "number"}})
+]
+
+
+def _to_blob(value: Any) -> bytes:
+    if isinstance(value, bytes | bytearray | memoryview):
+        return bytes(value)
+    if isinstance(value, str):  # the JSON form
+        try:
+            return base64.b64decode(value, validate=True)
+        except ValueError:
+            raise ValueError("not base64 text") from None
+    raise ValueError(f"expected bytes, got {type(value).__name__}")
+
+
+Blob = Annotated[
+    bytes, BeforeValidator(_to_blob), WithJsonSchema({"type": "string", "contentEncoding": "base64"})
+]
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Risk = Annotated[float, Field(ge=0.0, le=1.0)]
 NonNeg = Annotated[float, Field(ge=0.0)]
@@ -328,6 +368,20 @@ class ServiceStatus(Message):
     proc_ms: dict[str, float] = {}
 
 
+class MapData(Message):
+    """A map as served on ``setloc/map/<map_id>``: the drivable-space mesh and the buildings (PLY).
+
+    ``origin`` is the local ENU frame's origin (latitude °, longitude °, ellipsoidal height m).
+    """
+
+    map_id: Name
+    origin: Vec3
+    drivable_ply: Blob
+    buildings_ply: Blob = b""
+    vertex_sigma_h: NonNeg = 0.05
+    vertex_sigma_v: NonNeg = 0.05
+
+
 M = TypeVar("M", bound=_Model)
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
@@ -342,6 +396,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         SiviaJob,
         SiviaResult,
         ServiceStatus,
+        MapData,
     )
 }
 
@@ -402,11 +457,13 @@ def decode(raw: bytes | bytearray | memoryview, model: type[M]) -> M:
 
 
 def to_jsonable(msg: _Model) -> dict[str, Any]:
-    """Plain JSON-ready dict of a message: arrays become nested lists."""
+    """Plain JSON-ready dict of a message: arrays become nested lists, bytes base64 text."""
 
     def conv(x: Any) -> Any:
         if isinstance(x, np.ndarray):
             return x.tolist()
+        if isinstance(x, bytes):
+            return base64.b64encode(x).decode()
         if isinstance(x, dict):
             return {k: conv(v) for k, v in x.items()}
         if isinstance(x, list):

@@ -134,6 +134,7 @@ class Service:
         self.counters = Counters()
         self.started = time.monotonic()
         self.stop = threading.Event()
+        self.exit_code = 0  # what main() returns after a stop; a service that failed sets it
         keys.check_id(config.instance, "instance")
         if not self.pool:
             keys.check_vehicle(config.vehicle)
@@ -147,6 +148,9 @@ class Service:
 
     def tick(self) -> None:
         """Periodic work on the main thread, every :attr:`tick_period_s`."""
+
+    def start(self) -> None:
+        """Called once the process is alive (e.g. to start a publishing thread); set ``self.stop`` to end."""
 
     def teardown(self) -> None:
         """Release what :meth:`setup` took beyond bus entities (which the bus closes)."""
@@ -190,12 +194,14 @@ class Service:
     def run(self, stop: threading.Event | None = None) -> None:
         """Set up, warm up, announce liveliness, then publish status and tick until ``stop`` is set."""
         stop = stop or self.stop
+        self.stop = stop
         self.setup()
         self.warm_up()
         status_pub = self.bus.publisher(self.status_key, ServiceStatus)
         self.bus.queryable(self.status_key, self._answer_status)
         self.bus.token(self.alive_key)
         self.log.info("alive as %s (zid %s)", self.alive_key, self.bus.zid)
+        self.start()
         next_status = time.monotonic()
         next_tick = time.monotonic()
         try:
@@ -241,11 +247,13 @@ class Service:
             with Bus(config.bus, log) as bus:
                 service = cls(config, bus, log)
                 service.run(stop)
-        except (BusError, keys.InvalidKey) as err:
+        except (BusError, keys.InvalidKey, ValueError) as err:
             log.error("%s", err)
             return 2
-        log.info("stopped")
-        return 0
+        log.info(
+            "stopped" if service.exit_code == 0 else f"stopped after a failure (exit {service.exit_code})"
+        )
+        return service.exit_code
 
     @classmethod
     def configure(cls, **overrides: Any) -> ServiceConfig:

@@ -58,8 +58,9 @@ class Procs:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-        out = proc.stdout.read().decode(errors="replace") if proc.stdout else ""
-        return out
+        if proc.stdout is None or proc.stdout.closed:
+            return ""
+        return proc.stdout.read().decode(errors="replace")
 
     def stop_all(self) -> None:
         for proc in reversed(self.procs):

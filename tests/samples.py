@@ -8,6 +8,7 @@ from shared.messages import (
     Fix,
     GnssEpoch,
     Integrity,
+    MapData,
     Odometry,
     PoseDomain,
     ProtectionLevels,
@@ -112,6 +113,13 @@ def samples() -> dict[str, object]:
             n_pending=2,
             timed_out=True,
             compute_ms=400.0,
+        ),
+        "map": MapData(
+            t=0.0,
+            map_id="m0123",
+            origin=[48.84, 2.39, 35.0],
+            drivable_ply=b"ply\n\x00\x01",
+            buildings_ply=b"",
         ),
         "status": ServiceStatus(
             t=1.0,

@@ -200,4 +200,4 @@ def test_unknown_stack_name() -> None:
         text=True,
         timeout=60,
     )
-    assert proc.returncode == 2 and "known stacks: local" in proc.stderr
+    assert proc.returncode == 2 and "known stacks: demo, local" in proc.stderr

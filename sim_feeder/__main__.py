@@ -1,0 +1,5 @@
+import sys
+
+from sim_feeder.feeder import SimFeeder
+
+sys.exit(SimFeeder.main())

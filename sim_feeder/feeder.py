@@ -1,0 +1,152 @@
+"""The feeder process: publishes a simulated (or recorded) run on the bus, in real time or faster.
+
+It publishes ``gnss/epoch``, ``odom`` and ``truth`` of its vehicle at the scenario's rates, divided
+by ``speed``; serves the map on ``setloc/map/<map_id>``; can record what it publishes to an MCAP
+file; or replays a recording exactly (same messages, same order, same relative timing). It stops
+by itself at the end of the run (``exit_when_done``).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+from shared import keys
+from shared.bus import Publisher, Request
+from shared.messages import MapData, Message
+from shared.service import Service, ServiceConfig
+from sim_feeder.generate import SimRun, simulate
+from sim_feeder.record import Recorder, read_recording
+from sim_feeder.scenario import load_scenario
+
+
+class FeederConfig(ServiceConfig):
+    scenario: str = "paris-loop"
+    speed: float = 1.0
+    record: str | None = None
+    replay: str | None = None
+    wait_subscribers_s: float = 0.0
+    exit_when_done: bool = True
+    duration_s: float | None = None
+
+
+def histogram_text(run: SimRun) -> str:
+    """The satellites-in-use histogram (C/N0 ≥ 35 dB-Hz), one bar per count."""
+    hist = run.histogram()
+    total = sum(hist.values()) or 1
+    lines = [f"satellites in use (C/N0 >= 35 dB-Hz) over {total} epochs:"]
+    for n, c in hist.items():
+        lines.append(f"  {n:2d} | {'#' * round(50 * c / total):<50} {100 * c / total:5.1f}%")
+    n_in = run.sats_in_use()
+    lines.append(
+        f"  fewer than 4: {100 * (n_in < 4).mean():.0f}% of epochs; "
+        f"at most 2: {100 * (n_in <= 2).mean():.0f}%"
+    )
+    return "\n".join(lines)
+
+
+def record_offline(run: SimRun, path: str, vehicle: str) -> int:
+    """Write a whole run to an MCAP recording as fast as it goes (log time = data time); message count."""
+    with Recorder(path) as rec:
+        for t, stream, msg in run.events():
+            rec.write(keys.stream(vehicle, stream), msg, round(t * 1e9))
+        return rec.count
+
+
+class SimFeeder(Service):
+    """Publishes a simulated run (or replays a recording) on the bus."""
+
+    name = "sim_feeder"
+    config_model = FeederConfig
+
+    def setup(self) -> None:
+        cfg: FeederConfig = self.config  # type: ignore[assignment]
+        if cfg.speed <= 0:
+            raise ValueError("speed must be > 0")
+        self.pubs: dict[str, Publisher] = {}
+        self.map: MapData | None = None
+        if cfg.replay:
+            self.events = [(t / 1e9, key, msg) for t, key, msg in read_recording(cfg.replay)]
+            self.log.info("replaying %d messages from %s", len(self.events), cfg.replay)
+        else:
+            scn = load_scenario(cfg.scenario)
+            if cfg.duration_s is not None:
+                scn.route.duration_s = cfg.duration_s
+            t0 = time.perf_counter()
+            run = simulate(scn)
+            self.log.info(
+                "simulated %s: %.0f s of driving in %.1f s; map %s",
+                scn.name,
+                run.duration_s,
+                time.perf_counter() - t0,
+                run.city.map_id,
+            )
+            print(histogram_text(run), file=sys.stderr, flush=True)
+            self.map = run.map_data()
+            self.bus.queryable(keys.map_key(self.map.map_id), self._answer_map)
+            self.events = [(t, keys.stream(cfg.vehicle, s), m) for t, s, m in run.events()]
+        # every publisher up front, so that routes are up before the first message (else it is lost)
+        for _, key, msg in self.events:
+            self._publisher(key, msg)
+        self.recorder = Recorder(cfg.record) if cfg.record else None
+        self.published = 0
+
+    def _answer_map(self, _req: Request) -> MapData | None:
+        return self.map
+
+    def _publisher(self, key: str, msg: Message) -> Publisher:
+        pub = self.pubs.get(key)
+        if pub is None:
+            pub = self.pubs[key] = self.bus.publisher(key, type(msg), block=True)
+        return pub
+
+    def start(self) -> None:
+        threading.Thread(target=self._publish_all, name="feeder", daemon=True).start()
+
+    def _publish_all(self) -> None:
+        cfg: FeederConfig = self.config  # type: ignore[assignment]
+        try:
+            if cfg.wait_subscribers_s > 0:
+                deadline = time.monotonic() + cfg.wait_subscribers_s
+                for pub in self.pubs.values():
+                    if not pub.wait_matching(max(0.0, deadline - time.monotonic())):
+                        self.log.warning(
+                            "nobody subscribes to %s after %g s: publishing anyway",
+                            pub.key,
+                            cfg.wait_subscribers_s,
+                        )
+            n = len(self.events)
+            t_first = self.events[0][0] if n else 0.0
+            wall0 = time.monotonic()
+            next_report = 0.1
+            for i, (t, key, msg) in enumerate(self.events):
+                due = wall0 + (t - t_first) / cfg.speed
+                delay = due - time.monotonic()
+                if delay > 0 and self.stop.wait(delay):
+                    break
+                self._publisher(key, msg).put(msg)
+                self.counters.inc("out")
+                self.published += 1
+                if self.recorder is not None:
+                    self.recorder.write(key, msg, time.time_ns())
+                if (i + 1) / n >= next_report:
+                    self.log.info(
+                        "published %d/%d messages (%.0f%%), data time %.1f s",
+                        i + 1,
+                        n,
+                        100 * (i + 1) / n,
+                        t - t_first,
+                    )
+                    next_report += 0.1
+            self.log.info("done: %d messages published", self.published)
+        except Exception:
+            self.log.exception("feeder failed")
+            self.counters.inc("errors")
+            self.exit_code = 1
+        finally:
+            if self.recorder is not None:
+                self.recorder.close()
+                self.log.info("recorded %d messages to %s", self.recorder.count, self.recorder.path)
+            if cfg.exit_when_done:
+                self.stop.set()

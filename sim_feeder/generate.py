@@ -1,0 +1,67 @@
+"""One simulated run from a scenario: city, truth, GNSS epochs, odometry, in time order."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.messages import GnssEpoch, MapData, Message, Odometry, Truth
+from sim_feeder.city import City, build_city
+from sim_feeder.route import Truth as TruthTrack
+from sim_feeder.route import drive
+from sim_feeder.scenario import Scenario
+from sim_feeder.sensors import GnssDiagnostics, sats_in_use, simulate_gnss, simulate_odometry, truth_messages
+
+
+@dataclass
+class SimRun:
+    scenario: Scenario
+    city: City
+    track: TruthTrack
+    epochs: list[GnssEpoch]
+    odometry: list[Odometry]
+    truth: list[Truth]
+    diagnostics: GnssDiagnostics
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.track.t[-1])
+
+    def sats_in_use(self) -> np.ndarray:
+        return sats_in_use(self.epochs)
+
+    def histogram(self) -> dict[int, int]:
+        """Epochs per number of satellites in use (C/N0 ≥ 35 dB-Hz)."""
+        counts = np.bincount(self.sats_in_use())
+        return {i: int(c) for i, c in enumerate(counts)}
+
+    def map_data(self) -> MapData:
+        return MapData(
+            t=0.0,
+            map_id=self.city.map_id,
+            origin=list(self.scenario.city.origin),
+            drivable_ply=self.city.drivable_ply,
+            buildings_ply=self.city.buildings_ply,
+        )
+
+    def events(self) -> Iterator[tuple[float, str, Message]]:
+        """(t, stream, message) in publication order: at each odometry time, odometry, truth, then GNSS."""
+        step = round(self.scenario.odometry.rate_hz / self.scenario.gnss.rate_hz)
+        for k, (odo, tru) in enumerate(zip(self.odometry, self.truth, strict=True)):
+            yield odo.t, "odom", odo
+            yield tru.t, "truth", tru
+            if k % step == 0:
+                ep = self.epochs[k // step]
+                yield ep.t, "gnss/epoch", ep
+
+
+def simulate(scn: Scenario) -> SimRun:
+    """Generate everything a scenario describes (deterministic: the scenario's seed fixes it all)."""
+    city = build_city(scn.city, scn.seed)
+    track = drive(scn, city.height)
+    rng = np.random.default_rng([scn.seed, 1])
+    epochs, diag = simulate_gnss(scn, city, track, rng)
+    odometry = simulate_odometry(scn, track, np.random.default_rng([scn.seed, 2]))
+    return SimRun(scn, city, track, epochs, odometry, truth_messages(track), diag)
