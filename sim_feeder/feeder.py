@@ -38,6 +38,11 @@ def histogram_text(run: SimRun) -> str:
     lines = [f"satellites in use (C/N0 >= 35 dB-Hz) over {total} epochs:"]
     for n, c in hist.items():
         lines.append(f"  {n:2d} | {'#' * round(50 * c / total):<50} {100 * c / total:5.1f}%")
+    b = run.scenario.odometry.bounds()
+    lines.append(
+        f"odometry bounds an estimator should assume: |v - v_meas| <= {b['dv_rel']:.4f}*|v_meas| + "
+        f"{b['dv_abs']:.4f} m/s, |w - w_meas| <= {b['dw']:.4f} rad/s"
+    )
     n_in = run.sats_in_use()
     lines.append(
         f"  fewer than 4: {100 * (n_in < 4).mean():.0f}% of epochs; "

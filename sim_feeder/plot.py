@@ -68,11 +68,12 @@ def plot_run(run: SimRun, path: str | Path) -> Path:
         up = el > 0
         if not up.any():
             continue
-        sky.plot(az[up], 90 - np.degrees(el[up]), lw=1)
-        sky.annotate(prn, (az[up][-1], 90 - np.degrees(el[up][-1])), fontsize=7)
+        (line,) = sky.plot(az[up], 90 - np.degrees(el[up]), lw=1.5)
+        sky.plot(az[up][-1:], 90 - np.degrees(el[up][-1:]), "o", color=line.get_color(), ms=4)
+        sky.annotate(prn, (az[up][-1], 90 - np.degrees(el[up][-1])), fontsize=8)
     sky.set_rlim(0, 90)
-    sky.set_yticks([0, 30, 60, 90], labels=["90°", "60°", "30°", "0°"])
-    sky.set_title("sky plot over the run (elevation, azimuth)")
+    sky.set_yticks([30, 60], labels=["el 60°", "el 30°"])
+    sky.set_title("sky plot over the run (azimuth from north; dot: end of the run)")
     fig.text(
         0.5,
         0.02,
