@@ -64,11 +64,12 @@ def _env_overrides(model: type[BaseModel], env: Mapping[str, str]) -> dict[str, 
     return out
 
 
-def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+def merge_tree(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` updated by ``over``, section by section (nested dicts are merged, values replaced)."""
     merged = dict(base)
     for k, v in over.items():
         if isinstance(v, Mapping) and isinstance(merged.get(k), dict):
-            merged[k] = _merge(merged[k], v)
+            merged[k] = merge_tree(merged[k], v)
         else:
             merged[k] = v
     return merged
@@ -90,7 +91,7 @@ def load_config(
             raise ConfigError(f"config file {path} does not exist") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
-    tree = _merge(tree, _env_overrides(model, os.environ if env is None else env))
+    tree = merge_tree(tree, _env_overrides(model, os.environ if env is None else env))
     for item in sets:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():

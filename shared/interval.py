@@ -243,34 +243,24 @@ def _contains_grid(lo: Array, hi: Array, offset: float, period: float) -> Array:
 
 def cos(lo: Array, hi: Array) -> tuple[Array, Array]:
     """Cosine: endpoint values, and ±1 where a maximum (2kπ) or minimum ((2k+1)π) is inside."""
-    with np.errstate(invalid="ignore"):  # empty intervals (±inf bounds) stay empty
-        return _cos(lo, hi)
-
-
-def _cos(lo: Array, hi: Array) -> tuple[Array, Array]:
-    full = ~(hi - lo < TWO_PI_LO)
-    ca, cb = np.cos(lo), np.cos(hi)
-    rlo = down_tr(np.minimum(ca, cb), TR_ABS)
-    rhi = up_tr(np.maximum(ca, cb), TR_ABS)
-    rhi = np.where(full | _contains_grid(lo, hi, 0.0, 2.0 * np.pi), 1.0, rhi)
-    rlo = np.where(full | _contains_grid(lo, hi, np.pi, 2.0 * np.pi), -1.0, rlo)
-    empty = is_empty(lo, hi)
-    return np.where(empty, INF, np.maximum(rlo, -1.0)), np.where(empty, -INF, np.minimum(rhi, 1.0))
+    return _periodic(np.cos, lo, hi, 0.0, np.pi)
 
 
 def sin(lo: Array, hi: Array) -> tuple[Array, Array]:
     """Sine: endpoint values, and ±1 where a maximum (π/2 + 2kπ) or minimum (−π/2 + 2kπ) is inside."""
+    return _periodic(np.sin, lo, hi, 0.5 * np.pi, -0.5 * np.pi)
+
+
+def _periodic(fn, lo: Array, hi: Array, at_max: float, at_min: float) -> tuple[Array, Array]:
+    """Range of a 2π-periodic function with values in [−1, 1], maxima at ``at_max + 2kπ`` and minima
+    at ``at_min + 2kπ``: the hull of the endpoint values, widened, and ±1 where an extremum is inside."""
     with np.errstate(invalid="ignore"):  # empty intervals (±inf bounds) stay empty
-        return _sin(lo, hi)
-
-
-def _sin(lo: Array, hi: Array) -> tuple[Array, Array]:
-    full = ~(hi - lo < TWO_PI_LO)
-    sa, sb = np.sin(lo), np.sin(hi)
-    rlo = down_tr(np.minimum(sa, sb), TR_ABS)
-    rhi = up_tr(np.maximum(sa, sb), TR_ABS)
-    rhi = np.where(full | _contains_grid(lo, hi, 0.5 * np.pi, 2.0 * np.pi), 1.0, rhi)
-    rlo = np.where(full | _contains_grid(lo, hi, -0.5 * np.pi, 2.0 * np.pi), -1.0, rlo)
+        full = ~(hi - lo < TWO_PI_LO)
+        fa, fb = fn(lo), fn(hi)
+        rlo = down_tr(np.minimum(fa, fb), TR_ABS)
+        rhi = up_tr(np.maximum(fa, fb), TR_ABS)
+        rhi = np.where(full | _contains_grid(lo, hi, at_max, 2.0 * np.pi), 1.0, rhi)
+        rlo = np.where(full | _contains_grid(lo, hi, at_min, 2.0 * np.pi), -1.0, rlo)
     empty = is_empty(lo, hi)
     return np.where(empty, INF, np.maximum(rlo, -1.0)), np.where(empty, -INF, np.minimum(rhi, 1.0))
 

@@ -13,6 +13,8 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from shared.config import merge_tree
+
 SCENARIOS_DIR = Path(__file__).with_name("scenarios")
 
 Pos = Annotated[float, Field(gt=0.0)]
@@ -176,7 +178,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     base = tree.pop("extends", None)
     if base is not None:
         parent = load_scenario(base).model_dump()
-        tree = _merge(parent, tree)
+        tree = merge_tree(parent, tree)
     try:
         return Scenario.model_validate(tree)
     except ValidationError as err:
@@ -185,10 +187,3 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             where = ".".join(str(p) for p in e["loc"])
             lines.append(f"  {where}: {'unknown key' if e['type'] == 'extra_forbidden' else e['msg']}")
         raise ScenarioError(f"{path}: invalid scenario:\n" + "\n".join(lines)) from None
-
-
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
