@@ -1,0 +1,5 @@
+import sys
+
+from services.positioner.service import PositionerService
+
+sys.exit(PositionerService.main())

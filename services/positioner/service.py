@@ -1,0 +1,105 @@
+"""The positioner process: subscribes to ``gnss/epoch`` (and ``pose`` for its prior), publishes ``fix``.
+
+The map comes from ``map_file`` (a PLY/OBJ/GLB mesh in the local ENU frame), or is fetched once by
+id from ``setloc/map/<map_id>`` (the feeder serves it), or is built from a simulator ``scenario``.
+Epochs are solved one at a time in arrival order; an epoch that arrives while one is being solved
+waits (the queue holds the last few; older ones are dropped and counted, so that the output keeps
+up with real time).
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+from shared import keys
+from shared.bus import BusError
+from shared.drivable import DrivableMap, MapError
+from shared.messages import Fix, GnssEpoch, MapData, PoseDomain
+from shared.positioner import Positioner, PositionerConfig
+from shared.service import Service, ServiceConfig
+
+
+class PositionerServiceConfig(ServiceConfig):
+    map_file: str | None = None
+    map_id: str | None = None
+    scenario: str | None = None
+    map_timeout_s: float = 30.0
+    queue_depth: int = 4
+    positioner: PositionerConfig = PositionerConfig()
+
+
+class PositionerService(Service):
+    """Tightly coupled GPS – 3D map positioning, one fix per epoch."""
+
+    name = "positioner"
+    config_model = PositionerServiceConfig
+
+    def _load_map(self) -> DrivableMap:
+        cfg: PositionerServiceConfig = self.config  # type: ignore[assignment]
+        if cfg.map_file:
+            return DrivableMap.from_file(cfg.map_file)
+        if cfg.map_id:
+            key = keys.map_key(cfg.map_id)
+            deadline = time.monotonic() + cfg.map_timeout_s
+            while time.monotonic() < deadline:
+                try:
+                    replies = self.bus.get(key, MapData, timeout=min(5.0, cfg.map_timeout_s), wait=True)
+                except BusError as err:
+                    raise MapError(f"{key}: {err}") from None
+                if replies:
+                    return DrivableMap.from_map_data(replies[0][1])
+            raise MapError(f"nobody served the map on {key} within {cfg.map_timeout_s:g} s")
+        if cfg.scenario:
+            from sim_feeder.city import build_city
+            from sim_feeder.scenario import load_scenario
+
+            scn = load_scenario(cfg.scenario)
+            city = build_city(scn.city, scn.seed)
+            return DrivableMap.from_mesh(city.drivable, city.map_id)
+        raise MapError("no map: set map_file, map_id or scenario")
+
+    def setup(self) -> None:
+        cfg: PositionerServiceConfig = self.config  # type: ignore[assignment]
+        self.drivable = self._load_map()
+        self.core = Positioner(self.drivable, cfg.positioner)
+        self.log.info("map %s: %d facets; risk r = %.3g", self.drivable.map_id, len(self.drivable.faces),
+                      cfg.positioner.risk)
+        self.fix_pub = self.bus.publisher(keys.stream(cfg.vehicle, "fix"), Fix, block=True)
+        self.queue: queue.Queue[GnssEpoch] = queue.Queue(maxsize=cfg.queue_depth)
+        self.bus.subscribe(keys.stream(cfg.vehicle, "gnss/epoch"), GnssEpoch, self._on_epoch)
+        self.bus.subscribe(keys.stream(cfg.vehicle, "pose"), PoseDomain, lambda p, _k: self.core.on_pose(p))
+
+    def warm_up(self) -> None:
+        self.core.warm_up()
+
+    def start(self) -> None:
+        threading.Thread(target=self._work, name="positioner", daemon=True).start()
+
+    def _on_epoch(self, epoch: GnssEpoch, _key: str) -> None:
+        self.counters.inc("in")
+        try:
+            self.queue.put_nowait(epoch)
+        except queue.Full:
+            self.queue.get_nowait()  # drop the oldest: keep up with real time
+            self.counters.inc("epochs_dropped_late")
+            self.queue.put_nowait(epoch)
+
+    def _work(self) -> None:
+        while not self.stop.is_set():
+            try:
+                epoch = self.queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            t0 = time.perf_counter()
+            try:
+                fix = self.core.on_epoch(epoch)
+            except Exception:
+                self.log.exception("epoch at t=%.3f failed", epoch.t)
+                self.counters.inc("errors")
+                continue
+            self.fix_pub.put(fix)
+            self.counters.inc("out")
+            self.counters.inc(f"fix_{fix.status}")
+            self.counters.timing("epoch", time.perf_counter() - t0)
