@@ -128,7 +128,11 @@ class Positioner:
 
         def fix(status: str, hull: Array | None = None, boxes: Array | None = None) -> Fix:
             return Fix(
-                t=epoch.t, status=status, n_sats=m, prns=prns, risk=cfg.risk,
+                t=epoch.t,
+                status=status,
+                n_sats=m,
+                prns=prns,
+                risk=cfg.risk,
                 hull=None if hull is None else hull.reshape(-1),
                 boxes=np.empty((0, 4)) if boxes is None else boxes,
                 compute_ms=(time.perf_counter() - t0) * 1e3,

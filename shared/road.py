@@ -85,6 +85,76 @@ def road_contract_reference(boxes: Array, tri: Array, delta: Array) -> Array:
     return out
 
 
+def _clip_pairs(poly: Array, count: Array, axis: int, c: Array, above: bool) -> tuple[Array, Array]:
+    """Sutherland–Hodgman against one plane for P polygons at once (poly (P, N, d), count (P,))."""
+    n_p, n_v, _ = poly.shape
+    out = np.empty_like(poly)
+    w = np.zeros(n_p, dtype=np.int64)
+    rows = np.arange(n_p)
+    for i in range(n_v):
+        active = i < count
+        if not active.any():
+            break
+        j = np.where(i + 1 < count, i + 1, 0)
+        p, q = poly[:, i], poly[rows, j]
+        p_in = p[:, axis] >= c if above else p[:, axis] <= c
+        q_in = q[:, axis] >= c if above else q[:, axis] <= c
+        emit = active & p_in
+        out[rows[emit], w[emit]] = p[emit]
+        w += emit
+        cross = active & (p_in != q_in)
+        if cross.any():
+            pc, qc = p[cross], q[cross]
+            t = np.clip((c[cross] - pc[:, axis]) / (qc[:, axis] - pc[:, axis]), 0.0, 1.0)
+            x = pc + t[:, None] * (qc - pc)
+            x[:, axis] = c[cross]
+            out[rows[cross], w[cross]] = x
+            w += cross
+    return out, w
+
+
+def road_contract_numpy(boxes: Array, tri: Array, fbox: Array, delta: Array, chunk: int = 256) -> Array:
+    """Alg. 3 vectorized over (box, facet) pairs with numpy: the same computation as the kernel."""
+    k, d, _ = boxes.shape
+    out = boxes.copy()
+    with np.errstate(invalid="ignore"):
+        finite = np.where(np.isfinite(boxes), np.abs(boxes), 0.0)
+        scale = finite.reshape(k, -1).max(axis=1)
+        grow = delta[None, :] + MARGIN_REL * (scale[:, None] + 1.0)
+        lo, hi = iv.down(boxes[..., 0] - grow), iv.up(boxes[..., 1] + grow)
+    empty_in = iv.box_empty(boxes)
+    acc_lo = np.full((k, d), np.inf)
+    acc_hi = np.full((k, d), -np.inf)
+    for s0 in range(0, k, chunk):
+        sl = slice(s0, min(k, s0 + chunk))
+        meet = np.ones((sl.stop - sl.start, tri.shape[0]), dtype=bool)
+        for a in range(d):
+            meet &= (fbox[None, :, a, 1] >= lo[sl, None, a]) & (fbox[None, :, a, 0] <= hi[sl, None, a])
+        meet &= ~empty_in[sl, None]
+        bi, fi = np.nonzero(meet)
+        if bi.size == 0:
+            continue
+        bi += s0
+        poly = np.zeros((bi.size, 3 + 2 * d, d))
+        poly[:, :3] = tri[fi]
+        count = np.full(bi.size, 3)
+        for a in range(d):
+            poly, count = _clip_pairs(poly, count, a, lo[bi, a], True)
+            poly, count = _clip_pairs(poly, count, a, hi[bi, a], False)
+        valid = np.arange(poly.shape[1])[None, :] < count[:, None]
+        pmin = np.where(valid[..., None], poly, np.inf).min(axis=1)
+        pmax = np.where(valid[..., None], poly, -np.inf).max(axis=1)
+        np.minimum.at(acc_lo, bi, pmin)
+        np.maximum.at(acc_hi, bi, pmax)
+    with np.errstate(invalid="ignore"):
+        rlo = np.maximum(boxes[..., 0], iv.down(acc_lo - grow))
+        rhi = np.minimum(boxes[..., 1], iv.up(acc_hi + grow))
+    out[..., 0], out[..., 1] = rlo, rhi
+    empty = iv.box_empty(out) | empty_in
+    out[empty, :, 0], out[empty, :, 1] = np.inf, -np.inf
+    return out
+
+
 # --------------------------------------------------------------------------------------------------------
 # compiled kernel
 

@@ -56,7 +56,7 @@ def evaluated(request):
 
 
 def test_fixes_hold_the_truth_within_the_risk(evaluated):
-    name, run, pos, res = evaluated
+    name, _, pos, res = evaluated
     ok = [(f, t, clean) for f, t, clean in res if f.status == "ok"]
     clean = [(f, t) for f, t, c in ok if c]
     misses = sum(not in_fix(f, t) for f, t in clean)
@@ -65,12 +65,17 @@ def test_fixes_hold_the_truth_within_the_risk(evaluated):
     by_m = collections.defaultdict(collections.Counter)
     for f, _, _ in res:
         by_m[f.n_sats][f.status] += 1
-    print(f"\n{name}: {len(res)} epochs; ok {len(ok)}; with every satellite in line of sight: {len(clean)}, "
-          f"{misses} miss the truth (r = {pos.config.risk:.2e}); with an NLOS satellite in use: {len(dirty)}, "
-          f"{dirty_miss} miss")
+    print(
+        f"\n{name}: {len(res)} epochs; ok {len(ok)}; with every satellite in line of sight: {len(clean)}, "
+        f"{misses} miss the truth (r = {pos.config.risk:.2e}); with an NLOS satellite in use: {len(dirty)}, "
+        f"{dirty_miss} miss"
+    )
     for m in sorted(by_m):
         c = by_m[m]
-        print(f"  {m} satellites: {sum(c.values())} epochs, availability {c['ok'] / sum(c.values()):.2f}, {dict(c)}")
+        print(
+            f"  {m} satellites: {sum(c.values())} epochs, "
+            f"availability {c['ok'] / sum(c.values()):.2f}, {dict(c)}"
+        )
     assert len(clean) > 30
     assert misses <= binomial_upper(len(clean), pos.config.risk), "fixes miss the truth more than their risk"
     assert all(f.n_sats >= 3 for f, _, _ in ok)  # no prior: 3 satellites at least
@@ -105,7 +110,7 @@ def _clean_epoch(run, m_min: int = 3, m_max: int = 99):
 
 def test_a_faked_nlos_bias_is_flagged_or_counted_never_a_crash(short):
     run, dm = short
-    i, ep, truth = _clean_epoch(run, 3)
+    _, ep, truth = _clean_epoch(run, 3)
     sats = [s.model_copy() for s in ep.sats]
     strong = [s for s in sats if s.cn0 >= 35.0]
     strong[0].rho += 45.0  # a reflected signal: +45 m
@@ -120,7 +125,7 @@ def test_a_faked_nlos_bias_is_flagged_or_counted_never_a_crash(short):
 
 def test_two_satellites_suffice_on_a_known_road(short):
     run, dm = short
-    i, ep, truth = _clean_epoch(run, 2, 2)
+    _, ep, truth = _clean_epoch(run, 2, 2)
     pos = Positioner(dm)
     assert pos.on_epoch(ep).status == "insufficient"
     box = np.array([truth[0] - 15, truth[0] + 15, truth[1] - 15, truth[1] + 15, -3.1416, 3.1416])
@@ -131,7 +136,7 @@ def test_two_satellites_suffice_on_a_known_road(short):
 
 def test_budget_gives_a_coarser_valid_fix(short):
     run, dm = short
-    i, ep, truth = _clean_epoch(run, 3)
+    _, ep, truth = _clean_epoch(run, 3)
     pos = Positioner(dm, PositionerConfig(eps=(0.05, 0.05, 0.05, 0.1)))
     pos.warm_up()
     t0 = time.perf_counter()

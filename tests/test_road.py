@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from shared import interval as iv
 from shared.drivable import DrivableMap, MapError
-from shared.road import RoadContractor, facet_contract, road_contract_reference
+from shared.road import RoadContractor, facet_contract, road_contract_numpy, road_contract_reference
 
 seeds = st.integers(0, 2**32 - 1)
 
@@ -108,9 +108,11 @@ def test_road_contract_kernel_matches_reference_on_the_city(city_map):
     boxes = np.stack([cen - half, cen + half], axis=-1)
     ref = road_contract_reference(boxes, dmap.tri, dmap.delta)
     out = RoadContractor(dmap)(boxes)
+    vec = road_contract_numpy(boxes, dmap.tri, dmap.fbox, dmap.delta)
     e_ref, e_out = iv.box_empty(ref), iv.box_empty(out)
-    assert (e_ref == e_out).all()
+    assert (e_ref == e_out).all() and (iv.box_empty(vec) == e_out).all()
     assert np.allclose(ref[~e_ref], out[~e_out], atol=1e-8)
+    assert vec[~e_out].tobytes() == out[~e_out].tobytes()  # numpy and numba: the same operations
     assert 0.2 < e_out.mean() < 0.95  # both kinds of boxes were tried
 
 
@@ -159,3 +161,81 @@ def test_extract_facets_and_bad_maps(city_map, tmp_path):
         DrivableMap.from_file(bad)
     with pytest.raises(MapError, match="no facet"):
         DrivableMap("x", np.zeros((3, 3)), np.zeros((0, 3), dtype=int))
+
+
+CODAC_SCRIPT = r"""
+import json, sys
+from bench.codac_pave import pack, unpack
+cases = unpack(json.loads(sys.stdin.read()))
+import codac as cd  # rounds upward from here on: inputs were read already, outputs leave as raw bytes
+out = []
+for tri, box in cases:
+    tri_2d = cd.ConvexPolygon([[v[0], v[1]] for v in tri])
+    poly = tri_2d & cd.ConvexPolygon(cd.IntervalVector([box[0], box[1]]))
+    verts = poly.vertices()
+    if len(verts) == 0 or poly.box().is_empty():
+        out.append(None)
+        continue
+    b = poly.box()
+    # u on the facet's plane at the clipped polygon's vertices (in intervals)
+    (x0, y0, z0), (x1, y1, z1), (x2, y2, z2) = tri
+    det = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+    us = []
+    for v in verts:
+        e, n = v[0], v[1]
+        l1 = ((e - x0) * (y2 - y0) - (x2 - x0) * (n - y0)) / det
+        l2 = ((x1 - x0) * (n - y0) - (e - x0) * (y1 - y0)) / det
+        u = cd.Interval(z0) + l1 * (z1 - z0) + l2 * (z2 - z0)
+        us.append(u)
+    u_range = [min(u.lb() for u in us), max(u.ub() for u in us)]
+    out.append([[b[0].lb(), b[0].ub()], [b[1].lb(), b[1].ub()], u_range])
+sys.stdout.write(json.dumps(pack(out)))
+"""
+
+
+def test_facet_contract_against_codac_convex_polygons():
+    import json
+    import subprocess
+    import sys
+
+    from bench.codac_pave import pack, unpack
+    from tests.conftest import ROOT
+
+    probe = subprocess.run([sys.executable, "-c", "import codac"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.skip(
+            "codac 2 is not installed (pip install -e '.[test]' installs it): no oracle to compare with"
+        )
+    rng = np.random.default_rng(11)
+    cases, ours = [], []
+    while len(cases) < 150:
+        tri = random_facet(rng)
+        c = rng.uniform(-8, 8, 2)
+        half = rng.uniform(0.2, 6, 2)
+        box = np.array([[c[0] - half[0], c[0] + half[0]], [c[1] - half[1], c[1] + half[1]], [-100.0, 100.0]])
+        cases.append((tri.tolist(), box.tolist()))
+        ours.append(facet_contract(box, tri, np.zeros(3)))
+    res = subprocess.run(
+        [sys.executable, "-c", CODAC_SCRIPT],
+        input=json.dumps(pack(cases)),
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stderr
+    theirs = unpack(json.loads(res.stdout))
+    compared = 0
+    for mine, ref in zip(ours, theirs, strict=True):
+        if ref is None:
+            # codac finds no intersection: ours may still keep a sliver within the rounding margin
+            assert iv.box_empty(mine[None])[0] or (iv.box_width(mine[None])[0][:2] < 1e-6).any()
+            continue
+        ref = np.array(ref)
+        assert not iv.box_empty(mine[None])[0]
+        assert (mine[:, 0] <= ref[:, 0]).all() and (ref[:, 1] <= mine[:, 1]).all(), (
+            "codac's hull is not inside ours"
+        )
+        assert (ref[:, 0] - mine[:, 0] < 1e-6).all() and (mine[:, 1] - ref[:, 1] < 1e-6).all()
+        compared += 1
+    assert compared > 50

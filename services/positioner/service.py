@@ -64,8 +64,12 @@ class PositionerService(Service):
         cfg: PositionerServiceConfig = self.config  # type: ignore[assignment]
         self.drivable = self._load_map()
         self.core = Positioner(self.drivable, cfg.positioner)
-        self.log.info("map %s: %d facets; risk r = %.3g", self.drivable.map_id, len(self.drivable.faces),
-                      cfg.positioner.risk)
+        self.log.info(
+            "map %s: %d facets; risk r = %.3g",
+            self.drivable.map_id,
+            len(self.drivable.faces),
+            cfg.positioner.risk,
+        )
         self.fix_pub = self.bus.publisher(keys.stream(cfg.vehicle, "fix"), Fix, block=True)
         self.queue: queue.Queue[GnssEpoch] = queue.Queue(maxsize=cfg.queue_depth)
         self.bus.subscribe(keys.stream(cfg.vehicle, "gnss/epoch"), GnssEpoch, self._on_epoch)
