@@ -78,16 +78,19 @@ def test_fixes_hold_the_truth_within_the_risk(evaluated):
         )
     assert len(clean) > 30
     assert misses <= binomial_upper(len(clean), pos.config.risk), "fixes miss the truth more than their risk"
+    # all ok fixes, reflected signals included: the share missing the truth stays within r
+    total_miss = misses + dirty_miss
+    assert total_miss <= binomial_upper(len(ok), pos.config.risk), f"{total_miss} of {len(ok)} ok fixes miss"
     assert all(f.n_sats >= 3 for f, _, _ in ok)  # no prior: 3 satellites at least
     assert {f.status for f, _, _ in res} <= {"ok", "inconsistent", "insufficient", "timeout"}
 
 
-def test_compute_time_and_sizes(evaluated):
-    _, _, _, res = evaluated
-    ms = np.array([f.compute_ms for f, _, _ in res])
-    assert np.percentile(ms, 99) < 1000.0  # generous: the bench measures the real figure
+def test_fix_sizes_and_compute_time_reported(evaluated):
+    _, _, _, res = evaluated  # speed is bench/positioner.py's job; here: every fix reports its cost
+    assert all(f.compute_ms > 0.0 for f, _, _ in res)
     ok = [f for f, _, _ in res if f.status == "ok"]
     assert all(0 < f.boxes.shape[0] <= 20000 for f in ok)
+    assert all(f.hull is not None and f.hull.shape == (6,) for f in ok)
 
 
 @pytest.fixture(scope="module")
@@ -176,6 +179,12 @@ def test_service_over_zenoh(bus: Bus, router, procs, short, wait_for):
     with lock:
         assert [f.t for f in fixes[: len(epochs)]] == [e.t for e in epochs]
         assert {f.status for f in fixes} <= {"ok", "inconsistent", "insufficient", "timeout"}
-    [(_, st)] = bus.get(keys.status("car5", "positioner", "0"), ServiceStatus, timeout=5, wait=True)
-    assert st.counters["dropped"] >= 2 and st.counters["out"] >= len(epochs)
+
+    def status() -> ServiceStatus:
+        [(_, st)] = bus.get(keys.status("car5", "positioner", "0"), ServiceStatus, timeout=5, wait=True)
+        return st
+
+    assert wait_for(lambda: status().counters["dropped"] >= 2, timeout=20)
+    st = status()
+    assert st.counters["dropped"] == 2 and st.counters["out"] >= len(epochs) and st.counters["errors"] == 0
     assert proc.poll() is None
