@@ -38,7 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from shared import keys
 from shared.bus import Bus, BusConfig, stop_event
-from shared.config import load_config
+from shared.config import explain, load_config
 
 STACKS_DIR = Path(__file__).with_name("stacks")
 
@@ -89,8 +89,7 @@ def load_stack(path: Path) -> StackSpec:
     except tomllib.TOMLDecodeError as exc:
         raise StackError(f"{path}: not valid TOML: {exc}") from None
     except ValidationError as err:
-        lines = [f"  {'.'.join(map(str, e['loc']))}: {e['msg']}" for e in err.errors(include_url=False)]
-        raise StackError(f"{path}: invalid stack file:\n" + "\n".join(lines)) from None
+        raise StackError(f"{path}: invalid stack file:\n{explain(err)}") from None
     names = [p.name for p in spec.process]
     if len(set(names)) != len(names):
         raise StackError(f"{path}: process names must be unique")

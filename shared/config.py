@@ -100,10 +100,14 @@ def load_config(
     try:
         return model.model_validate(tree)
     except ValidationError as err:
-        lines = []
-        for e in err.errors(include_url=False):
-            where = ".".join(str(p) for p in e["loc"])
-            msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"]
-            lines.append(f"  {where}: {msg}")
         source = f" (file {file})" if file else ""
-        raise ConfigError(f"invalid {model.__name__} configuration{source}:\n" + "\n".join(lines)) from None
+        raise ConfigError(f"invalid {model.__name__} configuration{source}:\n{explain(err)}") from None
+
+
+def explain(err: ValidationError) -> str:
+    """One indented line per error, naming the key at fault (``section.key: what is wrong``)."""
+    lines = []
+    for e in err.errors(include_url=False):
+        where = ".".join(str(p) for p in e["loc"])
+        lines.append(f"  {where}: {'unknown key' if e['type'] == 'extra_forbidden' else e['msg']}")
+    return "\n".join(lines)

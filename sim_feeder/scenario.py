@@ -13,7 +13,7 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from shared.config import merge_tree
+from shared.config import explain, merge_tree
 
 SCENARIOS_DIR = Path(__file__).with_name("scenarios")
 
@@ -182,8 +182,4 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     try:
         return Scenario.model_validate(tree)
     except ValidationError as err:
-        lines = []
-        for e in err.errors(include_url=False):
-            where = ".".join(str(p) for p in e["loc"])
-            lines.append(f"  {where}: {'unknown key' if e['type'] == 'extra_forbidden' else e['msg']}")
-        raise ScenarioError(f"{path}: invalid scenario:\n" + "\n".join(lines)) from None
+        raise ScenarioError(f"{path}: invalid scenario:\n{explain(err)}") from None
