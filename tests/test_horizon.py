@@ -1,4 +1,4 @@
-"""The horizon contractor (Alg. 5–6): the true pose survives, the heading converges, q = 1 absorbs a wrong fix."""
+"""The horizon contractor (Alg. 5–6): the true pose survives, heading converges, q = 1 absorbs a bad fix."""
 
 from __future__ import annotations
 
