@@ -280,3 +280,17 @@ class HorizonContractor:
         )
         self.last_failed = failed
         return out
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the horizon kernel on a tiny round: the first compile takes
+    seconds, which must not be charged to a round's time budget."""
+    odo = np.column_stack([np.arange(3) * 0.05, np.ones(3), np.zeros(3)])
+    hc = HorizonContractor(
+        odo,
+        {"dv_rel": 0.01, "dv_abs": 0.03, "dw": 0.004},
+        np.array([0.0, 0.1]),
+        np.array([[[-1.0, 1.0], [-1.0, 1.0]], [[-1.0, 1.0], [-1.0, 1.0]]]),
+        q=1,
+    )
+    hc(np.array([[[-2.0, 2.0], [-2.0, 2.0], [-3.2, 3.2]]]))

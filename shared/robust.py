@@ -62,6 +62,14 @@ class RobustEstimator:
         self.risk_mismatches = 0
         self.last: PoseDomain | None = None
 
+    def warm_up(self) -> None:
+        """Compile the kernels before the first round (so that no round pays for a compilation)."""
+        from shared.horizon import warm_up
+
+        warm_up()
+        if self.road is not None:
+            self.road.warm_up()
+
     def on_fix(self, fix: Fix) -> str:
         """Offer a fix to the position buffer; only ``ok`` fixes with a hull are used."""
         if fix.status != "ok" or fix.hull is None:

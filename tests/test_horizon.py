@@ -105,6 +105,7 @@ def test_robust_estimator_core_end_to_end_on_clean_fixes(run):
     dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
     cfg = RobustConfig(q=1)
     est = RobustEstimator(run.scenario.odometry.bounds(), dmap, cfg)
+    est.warm_up()
     tr = run.track
     rng = np.random.default_rng(4)
     assert est.estimate() is None  # no history yet
