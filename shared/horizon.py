@@ -26,26 +26,13 @@ import math
 import numba
 import numpy as np
 
+from shared.kernels import dn, up
+
 Array = np.ndarray
 
-_EPS = 2.0**-52
-_TINY = 2.0**-1074
 _TR = 16.0 * 2.0**-52
 _TR_ABS = 2.0**-70
-_MAX = 1.7976931348623157e308
 _TWO_PI = 2.0 * math.pi
-
-
-@numba.njit(cache=True, inline="always")
-def _dn(x: float) -> float:
-    r = x - (abs(x) * _EPS + _TINY)
-    return r if r == r else _MAX
-
-
-@numba.njit(cache=True, inline="always")
-def _up(x: float) -> float:
-    r = x + (abs(x) * _EPS + _TINY)
-    return r if r == r else -_MAX
 
 
 @numba.njit(cache=True, inline="always")
@@ -56,33 +43,18 @@ def _grid_in(lo: float, hi: float, offset: float) -> bool:
 
 
 @numba.njit(cache=True)
-def _cos(lo: float, hi: float) -> tuple[float, float]:  # pragma: no cover (compiled)
+def _trig(lo: float, hi: float, sine: bool) -> tuple[float, float]:  # pragma: no cover (compiled)
+    """Enclosure of cos or sin over [lo, hi], as ``shared.interval.cos`` / ``sin`` compute it."""
     if not (hi - lo < _TWO_PI):
         return -1.0, 1.0
-    a, b = math.cos(lo), math.cos(hi)
+    a, b = (math.sin(lo), math.sin(hi)) if sine else (math.cos(lo), math.cos(hi))
     rlo = min(a, b)
     rhi = max(a, b)
     rlo = rlo - (abs(rlo) * _TR + _TR_ABS)
     rhi = rhi + (abs(rhi) * _TR + _TR_ABS)
-    if _grid_in(lo, hi, 0.0):
+    if _grid_in(lo, hi, 0.5 * math.pi if sine else 0.0):
         rhi = 1.0
-    if _grid_in(lo, hi, math.pi):
-        rlo = -1.0
-    return max(rlo, -1.0), min(rhi, 1.0)
-
-
-@numba.njit(cache=True)
-def _sin(lo: float, hi: float) -> tuple[float, float]:  # pragma: no cover (compiled)
-    if not (hi - lo < _TWO_PI):
-        return -1.0, 1.0
-    a, b = math.sin(lo), math.sin(hi)
-    rlo = min(a, b)
-    rhi = max(a, b)
-    rlo = rlo - (abs(rlo) * _TR + _TR_ABS)
-    rhi = rhi + (abs(rhi) * _TR + _TR_ABS)
-    if _grid_in(lo, hi, 0.5 * math.pi):
-        rhi = 1.0
-    if _grid_in(lo, hi, -0.5 * math.pi):
+    if _grid_in(lo, hi, -0.5 * math.pi if sine else math.pi):
         rlo = -1.0
     return max(rlo, -1.0), min(rhi, 1.0)
 
@@ -90,30 +62,30 @@ def _sin(lo: float, hi: float) -> tuple[float, float]:  # pragma: no cover (comp
 @numba.njit(cache=True, inline="always")
 def _mul(alo: float, ahi: float, blo: float, bhi: float) -> tuple[float, float]:
     p1, p2, p3, p4 = alo * blo, alo * bhi, ahi * blo, ahi * bhi
-    return _dn(min(min(p1, p2), min(p3, p4))), _up(max(max(p1, p2), max(p3, p4)))
+    return dn(min(min(p1, p2), min(p3, p4))), up(max(max(p1, p2), max(p3, p4)))
 
 
 @numba.njit(cache=True)
 def _step(x: Array, dt: float, vlo: float, vhi: float, wlo: float, whi: float, inverse: bool) -> None:
     """One step of f (Eq. 1) or of f_inv (§V-C), in place on x (3, 2); dt ≥ 0."""
-    dlo, dhi = _dn(dt * vlo), _up(dt * vhi)
-    glo, ghi = _dn(dt * wlo), _up(dt * whi)
+    dlo, dhi = dn(dt * vlo), up(dt * vhi)
+    glo, ghi = dn(dt * wlo), up(dt * whi)
     if inverse:
-        x[2, 0], x[2, 1] = _dn(x[2, 0] - ghi), _up(x[2, 1] - glo)
-        clo, chi = _cos(x[2, 0], x[2, 1])
-        slo, shi = _sin(x[2, 0], x[2, 1])
+        x[2, 0], x[2, 1] = dn(x[2, 0] - ghi), up(x[2, 1] - glo)
+        clo, chi = _trig(x[2, 0], x[2, 1], False)
+        slo, shi = _trig(x[2, 0], x[2, 1], True)
         elo, ehi = _mul(dlo, dhi, clo, chi)
         nlo, nhi = _mul(dlo, dhi, slo, shi)
-        x[0, 0], x[0, 1] = _dn(x[0, 0] - ehi), _up(x[0, 1] - elo)
-        x[1, 0], x[1, 1] = _dn(x[1, 0] - nhi), _up(x[1, 1] - nlo)
+        x[0, 0], x[0, 1] = dn(x[0, 0] - ehi), up(x[0, 1] - elo)
+        x[1, 0], x[1, 1] = dn(x[1, 0] - nhi), up(x[1, 1] - nlo)
     else:
-        clo, chi = _cos(x[2, 0], x[2, 1])
-        slo, shi = _sin(x[2, 0], x[2, 1])
+        clo, chi = _trig(x[2, 0], x[2, 1], False)
+        slo, shi = _trig(x[2, 0], x[2, 1], True)
         elo, ehi = _mul(dlo, dhi, clo, chi)
         nlo, nhi = _mul(dlo, dhi, slo, shi)
-        x[0, 0], x[0, 1] = _dn(x[0, 0] + elo), _up(x[0, 1] + ehi)
-        x[1, 0], x[1, 1] = _dn(x[1, 0] + nlo), _up(x[1, 1] + nhi)
-        x[2, 0], x[2, 1] = _dn(x[2, 0] + glo), _up(x[2, 1] + ghi)
+        x[0, 0], x[0, 1] = dn(x[0, 0] + elo), up(x[0, 1] + ehi)
+        x[1, 0], x[1, 1] = dn(x[1, 0] + nlo), up(x[1, 1] + nhi)
+        x[2, 0], x[2, 1] = dn(x[2, 0] + glo), up(x[2, 1] + ghi)
 
 
 @numba.njit(cache=True, inline="always")

@@ -24,13 +24,15 @@ _MAX = float(np.finfo(np.float64).max)
 
 
 @numba.njit(cache=True, inline="always")
-def _dn(x: float) -> float:
+def dn(x: float) -> float:
+    """Outward rounding of a lower bound in compiled code (see ``shared.interval.down``)."""
     r = x - (abs(x) * _EPS + _TINY)
     return r if r == r else _MAX  # +inf (overflow) or NaN: see shared.interval.down
 
 
 @numba.njit(cache=True, inline="always")
-def _up(x: float) -> float:
+def up(x: float) -> float:
+    """Outward rounding of an upper bound in compiled code (see ``shared.interval.up``)."""
     r = x + (abs(x) * _EPS + _TINY)
     return r if r == r else -_MAX
 
@@ -39,8 +41,8 @@ def _up(x: float) -> float:
 def _sqr(lo: float, hi: float) -> tuple[float, float]:
     a = lo * lo
     b = hi * hi
-    rlo = 0.0 if lo <= 0.0 <= hi else max(_dn(min(a, b)), 0.0)
-    return rlo, _up(max(a, b))
+    rlo = 0.0 if lo <= 0.0 <= hi else max(dn(min(a, b)), 0.0)
+    return rlo, up(max(a, b))
 
 
 @numba.njit(cache=True, inline="always")
@@ -48,8 +50,8 @@ def _bwd_sqr(xlo: float, xhi: float, ylo: float, yhi: float) -> tuple[float, flo
     """``[x] ∩ (−√[y] ∪ √[y])`` as a hull; empty as (inf, -inf)."""
     if yhi < 0.0 or not (ylo <= yhi):
         return np.inf, -np.inf
-    rlo = max(_dn(np.sqrt(max(ylo, 0.0))), 0.0)
-    rhi = _up(np.sqrt(yhi))
+    rlo = max(dn(np.sqrt(max(ylo, 0.0))), 0.0)
+    rhi = up(np.sqrt(yhi))
     plo, phi = max(xlo, rlo), min(xhi, rhi)
     nlo, nhi = max(xlo, -rhi), min(xhi, -rlo)
     p_ok = plo <= phi
@@ -91,44 +93,44 @@ def pseudorange_linear_kernel(
             if not ok:
                 break
             se, sn, su = sats[i, 0], sats[i, 1], sats[i, 2]
-            a1l, a1h = _dn(x[de, 0] - se), _up(x[de, 1] - se)
-            a2l, a2h = _dn(x[dn_, 0] - sn), _up(x[dn_, 1] - sn)
-            a3l, a3h = _dn(x[du, 0] - su), _up(x[du, 1] - su)
+            a1l, a1h = dn(x[de, 0] - se), up(x[de, 1] - se)
+            a2l, a2h = dn(x[dn_, 0] - sn), up(x[dn_, 1] - sn)
+            a3l, a3h = dn(x[du, 0] - su), up(x[du, 1] - su)
             s1l, s1h = _sqr(a1l, a1h)
             s2l, s2h = _sqr(a2l, a2h)
             s3l, s3h = _sqr(a3l, a3h)
-            s12l, s12h = _dn(s1l + s2l), _up(s1h + s2h)
-            sl, sh = _dn(s12l + s3l), _up(s12h + s3h)
-            rl = max(_dn(np.sqrt(max(sl, 0.0))), 0.0)
-            rh = _up(np.sqrt(sh))
+            s12l, s12h = dn(s1l + s2l), up(s1h + s2h)
+            sl, sh = dn(s12l + s3l), up(s12h + s3h)
+            rl = max(dn(np.sqrt(max(sl, 0.0))), 0.0)
+            rh = up(np.sqrt(sh))
             bl, bh = x[db, 0], x[db, 1]
-            pl = max(_dn(rl + bl), rho_lo[i])
-            ph = min(_up(rh + bh), rho_hi[i])
+            pl = max(dn(rl + bl), rho_lo[i])
+            ph = min(up(rh + bh), rho_hi[i])
             if not (pl <= ph):
                 ok = False
                 break
             # backward
-            rl, rh = max(rl, _dn(pl - bh)), min(rh, _up(ph - bl))
-            bl, bh = max(bl, _dn(pl - rh)), min(bh, _up(ph - rl))
+            rl, rh = max(rl, dn(pl - bh)), min(rh, up(ph - bl))
+            bl, bh = max(bl, dn(pl - rh)), min(bh, up(ph - rl))
             rl = max(rl, 0.0)
             if not (rl <= rh and bl <= bh):
                 ok = False
                 break
             ql, qh = _sqr(rl, rh)
             sl, sh = max(sl, ql), min(sh, qh)
-            s12l, s12h = max(s12l, _dn(sl - s3h)), min(s12h, _up(sh - s3l))
-            s3l, s3h = max(s3l, _dn(sl - s12h)), min(s3h, _up(sh - s12l))
-            s1l, s1h = max(s1l, _dn(s12l - s2h)), min(s1h, _up(s12h - s2l))
-            s2l, s2h = max(s2l, _dn(s12l - s1h)), min(s2h, _up(s12h - s1l))
+            s12l, s12h = max(s12l, dn(sl - s3h)), min(s12h, up(sh - s3l))
+            s3l, s3h = max(s3l, dn(sl - s12h)), min(s3h, up(sh - s12l))
+            s1l, s1h = max(s1l, dn(s12l - s2h)), min(s1h, up(s12h - s2l))
+            s2l, s2h = max(s2l, dn(s12l - s1h)), min(s2h, up(s12h - s1l))
             if not (sl <= sh and s12l <= s12h and s1l <= s1h and s2l <= s2h and s3l <= s3h):
                 ok = False
                 break
             a1l, a1h = _bwd_sqr(a1l, a1h, s1l, s1h)
             a2l, a2h = _bwd_sqr(a2l, a2h, s2l, s2h)
             a3l, a3h = _bwd_sqr(a3l, a3h, s3l, s3h)
-            x[de, 0], x[de, 1] = max(x[de, 0], _dn(a1l + se)), min(x[de, 1], _up(a1h + se))
-            x[dn_, 0], x[dn_, 1] = max(x[dn_, 0], _dn(a2l + sn)), min(x[dn_, 1], _up(a2h + sn))
-            x[du, 0], x[du, 1] = max(x[du, 0], _dn(a3l + su)), min(x[du, 1], _up(a3h + su))
+            x[de, 0], x[de, 1] = max(x[de, 0], dn(a1l + se)), min(x[de, 1], up(a1h + se))
+            x[dn_, 0], x[dn_, 1] = max(x[dn_, 0], dn(a2l + sn)), min(x[dn_, 1], up(a2h + sn))
+            x[du, 0], x[du, 1] = max(x[du, 0], dn(a3l + su)), min(x[du, 1], up(a3h + su))
             x[db, 0], x[db, 1] = bl, bh
             for c in (de, dn_, du):
                 if not (x[c, 0] <= x[c, 1]):
@@ -146,8 +148,8 @@ def pseudorange_linear_kernel(
                     tl[i], th[i] = 0.0, 0.0
                     continue
                 p, q = ai * x[i, 0], ai * x[i, 1]
-                tl[i], th[i] = _dn(min(p, q)), _up(max(p, q))
-                totl, toth = _dn(totl + tl[i]), _up(toth + th[i])
+                tl[i], th[i] = dn(min(p, q)), up(max(p, q))
+                totl, toth = dn(totl + tl[i]), up(toth + th[i])
             totl, toth = max(totl, lin_lo[c]), min(toth, lin_hi[c])
             if not (totl <= toth):
                 ok = False
@@ -159,15 +161,15 @@ def pseudorange_linear_kernel(
                 ol, oh = 0.0, 0.0
                 for r in range(d):
                     if r != i and lin_a[c, r] != 0.0:
-                        ol, oh = _dn(ol + tl[r]), _up(oh + th[r])
-                tl[i], th[i] = max(tl[i], _dn(totl - oh)), min(th[i], _up(toth - ol))
+                        ol, oh = dn(ol + tl[r]), up(oh + th[r])
+                tl[i], th[i] = max(tl[i], dn(totl - oh)), min(th[i], up(toth - ol))
                 if not (tl[i] <= th[i]):
                     ok = False
                     break
                 inv = 1.0 / ai
                 p, q = tl[i] * inv, th[i] * inv
                 xl, xh = min(p, q), max(p, q)
-                xl, xh = _dn(xl - abs(xl) * _EPS), _up(xh + abs(xh) * _EPS)
+                xl, xh = dn(xl - abs(xl) * _EPS), up(xh + abs(xh) * _EPS)
                 x[i, 0], x[i, 1] = max(x[i, 0], xl), min(x[i, 1], xh)
                 if not (x[i, 0] <= x[i, 1]):
                     ok = False

@@ -20,6 +20,7 @@ import numpy as np
 
 from shared import interval as iv
 from shared.drivable import DrivableMap
+from shared.kernels import dn, up
 
 Array = np.ndarray
 MARGIN_REL = 2.0**-40
@@ -158,21 +159,6 @@ def road_contract_numpy(boxes: Array, tri: Array, fbox: Array, delta: Array, chu
 # --------------------------------------------------------------------------------------------------------
 # compiled kernel
 
-_EPS = 2.0**-52
-_TINY = 2.0**-1074
-
-
-@numba.njit(cache=True, inline="always")
-def _dn(x: float) -> float:
-    r = x - (abs(x) * _EPS + _TINY)
-    return r if r == r else 1.7976931348623157e308
-
-
-@numba.njit(cache=True, inline="always")
-def _up(x: float) -> float:
-    r = x + (abs(x) * _EPS + _TINY)
-    return r if r == r else -1.7976931348623157e308
-
 
 @numba.njit(cache=True)
 def _clip_k(src: Array, n: int, dst: Array, axis: int, c: float, above: bool) -> int:  # pragma: no cover
@@ -231,8 +217,8 @@ def road_kernel(
         grow = np.empty(d)
         for a in range(d):
             grow[a] = delta[a] + 2.0**-40 * (scale + 1.0)
-            lo[a] = _dn(box[a, 0] - grow[a])
-            hi[a] = _up(box[a, 1] + grow[a])
+            lo[a] = dn(box[a, 0] - grow[a])
+            hi[a] = up(box[a, 1] + grow[a])
         acc_lo = np.full(d, np.inf)
         acc_hi = np.full(d, -np.inf)
         bufa = np.empty((3 + 2 * d, d))
@@ -291,8 +277,8 @@ def road_kernel(
                         acc_hi[a] = x
         empty = False
         for a in range(d):
-            rl = max(box[a, 0], _dn(acc_lo[a] - grow[a]))
-            rh = min(box[a, 1], _up(acc_hi[a] + grow[a]))
+            rl = max(box[a, 0], dn(acc_lo[a] - grow[a]))
+            rh = min(box[a, 1], up(acc_hi[a] + grow[a]))
             if not (rl <= rh):
                 empty = True
             out[b, a, 0], out[b, a, 1] = rl, rh
