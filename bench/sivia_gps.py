@@ -1,6 +1,6 @@
 """SIVIA on a GPS problem: setloc's batched SIVIA against codac 2's ``pave``, side by side in one run.
 
-Problem (bench/gps_problem.py): 4 satellites at 2.2e7 m, az/el (0°,60°) (120°,30°) (240°,45°)
+Problem (bench/lib/gps_problem.py): 4 satellites at 2.2e7 m, az/el (0°,60°) (120°,30°) (240°,45°)
 (300°,15°); initial box e, n ∈ [−100, 100], u ∈ [−10, 10], b ∈ [−1e4, 1e4]; pseudoranges = truth
 ± 4 m; a plane u = 0.01e − 0.02n + c ± 0.05 through the truth (12.3, −40.1, 1.5), b = 300 m.
 
@@ -35,8 +35,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench import gps_problem as gp  # noqa: E402
-from bench.codac_pave import pack, unpack  # noqa: E402
+from bench.lib import gps_problem as gp  # noqa: E402
+from bench.lib.codac_pave import pack, unpack  # noqa: E402
 from shared.contractors import Chain, Linear, Pseudorange  # noqa: E402
 from shared.kernels import PseudorangeKernel, warm_up  # noqa: E402
 from shared.sivia import sivia  # noqa: E402
@@ -60,7 +60,7 @@ def run_codac(runs: list[dict]) -> list[dict]:
         "runs": runs,
     }
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "codac_pave.py")],
+        [sys.executable, str(ROOT / "bench" / "lib" / "codac_pave.py")],
         input=json.dumps(pack(problem)),
         capture_output=True,
         text=True,

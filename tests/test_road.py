@@ -165,7 +165,7 @@ def test_extract_facets_and_bad_maps(city_map, tmp_path):
 
 CODAC_SCRIPT = r"""
 import json, sys
-from bench.codac_pave import pack, unpack
+from bench.lib.codac_pave import pack, unpack
 cases = unpack(json.loads(sys.stdin.read()))
 import codac as cd  # rounds upward from here on: inputs were read already, outputs leave as raw bytes
 out = []
@@ -198,7 +198,7 @@ def test_facet_contract_against_codac_convex_polygons():
     import subprocess
     import sys
 
-    from bench.codac_pave import pack, unpack
+    from bench.lib.codac_pave import pack, unpack
     from tests.conftest import ROOT
 
     probe = subprocess.run([sys.executable, "-c", "import codac"], capture_output=True, text=True)

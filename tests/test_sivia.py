@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench import gps_problem as gp
+from bench.lib import gps_problem as gp
 from shared import interval as iv
 from shared.contractors import Chain, Linear, Pseudorange
 from shared.kernels import PseudorangeKernel
