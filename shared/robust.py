@@ -59,6 +59,7 @@ class RobustEstimator:
         self.positions = PositionBuffer(self.config.o, self.config.density)
         self.odometry = OdometryBuffer()
         self.road = RoadContractor(drivable, dims=(0, 1), planar=True) if drivable is not None else None
+        self.r = self.config.r  # position risk of the fixes, from R, o and q (Eq. 12 inverted)
         self.risk_mismatches = 0
         self.last: PoseDomain | None = None
 
@@ -74,7 +75,7 @@ class RobustEstimator:
         """Offer a fix to the position buffer; only ``ok`` fixes with a hull are used."""
         if fix.status != "ok" or fix.hull is None:
             return "ignored"
-        if abs(fix.risk - self.config.r) > 1e-6 * self.config.r:
+        if abs(fix.risk - self.r) > 1e-6 * self.r:
             self.risk_mismatches += 1  # the positioner works at another risk: an alarm, not a silent error
         return self.positions.add(fix.t, fix.hull.reshape(3, 2)[:2])
 
@@ -123,7 +124,7 @@ class RobustEstimator:
             time_budget_s=cfg.budget_s if budget_s is None else budget_s,
             max_boxes=cfg.max_boxes,
         )
-        r = cfg.r
+        r = self.r
         risk = pose_risk(len(recs), cfg.q, r)
         boxes = sp.boxes.reshape(-1, 6)
         hull = sp.hull

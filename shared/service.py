@@ -23,7 +23,7 @@ from collections import deque
 from typing import Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from shared import keys
 from shared.bus import Bus, BusConfig, BusError, Request, stop_event
@@ -248,7 +248,9 @@ class Service:
                 service = cls(config, bus, log)
                 service.run(stop)
         except (BusError, keys.InvalidKey, ValueError) as err:
-            log.error("%s", err)
+            # bad configuration, map or scenario: one clear line; a message the code itself built
+            # wrong (a pydantic error) is a bug: show where
+            log.error("%s", err, exc_info=isinstance(err, ValidationError))
             return 2
         log.info(
             "stopped" if service.exit_code == 0 else f"stopped after a failure (exit {service.exit_code})"

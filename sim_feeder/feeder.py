@@ -12,6 +12,8 @@ import sys
 import threading
 import time
 
+from pydantic import Field
+
 from shared import keys
 from shared.bus import Publisher, Request
 from shared.messages import MapData, Message
@@ -23,7 +25,7 @@ from sim_feeder.scenario import load_scenario
 
 class FeederConfig(ServiceConfig):
     scenario: str = "paris-loop"
-    speed: float = 1.0
+    speed: float = Field(1.0, gt=0.0)
     record: str | None = None
     replay: str | None = None
     wait_subscribers_s: float = 0.0
@@ -67,8 +69,6 @@ class SimFeeder(Service):
 
     def setup(self) -> None:
         cfg: FeederConfig = self.config  # type: ignore[assignment]
-        if cfg.speed <= 0:
-            raise ValueError("speed must be > 0")
         self.pubs: dict[str, Publisher] = {}
         self.map: MapData | None = None
         if cfg.replay:
