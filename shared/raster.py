@@ -1,0 +1,198 @@
+"""A raster road contractor: the drivable footprint on a grid, contracted through an integral image.
+
+The exact planar road contractor (:mod:`shared.road`, Alg. 3) clips every candidate facet against the
+box; inside the horizon contractor (Alg. 6, lines 4 and 11) it would run after every propagation
+step, for every box, which is most of a round's cost. This one answers in a few integral-image
+look-ups instead, and it is still guaranteed:
+
+- a cell is *occupied* when its closed square, grown by the map's horizontal vertex uncertainty δ,
+  meets the footprint of some facet (a separating-axis test with a small slack, so that rounding
+  can only add cells); the occupancy is then dilated by one cell (the outer margin);
+- a box is contracted to the bounding box of the occupied cells it meets, searched over one more
+  cell on every side than its bounds select (so an index rounded the wrong way loses nothing), the
+  result rounded outward and intersected with the box.
+
+It is coarser than the exact contractor by about two cells (the margin and the cell snapping): the
+bench reports what that costs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from shared import interval as iv
+from shared.drivable import DrivableMap
+from shared.kernels import dn, up
+
+Array = np.ndarray
+
+
+@numba.njit(cache=True)
+def _rasterize(
+    tri: Array, x0: float, y0: float, cell: float, nx: int, ny: int, grow: float
+) -> Array:  # pragma: no cover
+    """Occupancy (nx, ny): cells whose square grown by ``grow`` meets a triangle (F, 3, 2)."""
+    occ = np.zeros((nx, ny), dtype=np.bool_)
+    slack = 1e-9 * (abs(x0) + abs(y0) + cell * (nx + ny) + 1.0)
+    for f in range(tri.shape[0]):
+        ax, ay = tri[f, 0, 0], tri[f, 0, 1]
+        bx, by = tri[f, 1, 0], tri[f, 1, 1]
+        cx, cy = tri[f, 2, 0], tri[f, 2, 1]
+        i0 = max(int(np.floor((min(ax, min(bx, cx)) - grow - x0) / cell)) - 1, 0)
+        i1 = min(int(np.floor((max(ax, max(bx, cx)) + grow - x0) / cell)) + 1, nx - 1)
+        j0 = max(int(np.floor((min(ay, min(by, cy)) - grow - y0) / cell)) - 1, 0)
+        j1 = min(int(np.floor((max(ay, max(by, cy)) + grow - y0) / cell)) + 1, ny - 1)
+        for i in range(i0, i1 + 1):
+            lx, hx = x0 + i * cell - grow, x0 + (i + 1) * cell + grow
+            for j in range(j0, j1 + 1):
+                if occ[i, j]:
+                    continue
+                ly, hy = y0 + j * cell - grow, y0 + (j + 1) * cell + grow
+                # separating axes: x, y (the triangle's bounding box), then the three edge normals
+                if max(ax, max(bx, cx)) < lx - slack or min(ax, min(bx, cx)) > hx + slack:
+                    continue
+                if max(ay, max(by, cy)) < ly - slack or min(ay, min(by, cy)) > hy + slack:
+                    continue
+                sep = False
+                for e in range(3):
+                    px, py = tri[f, e, 0], tri[f, e, 1]
+                    qx, qy = tri[f, (e + 1) % 3, 0], tri[f, (e + 1) % 3, 1]
+                    rx, ry = tri[f, (e + 2) % 3, 0], tri[f, (e + 2) % 3, 1]
+                    nxv, nyv = py - qy, qx - px  # a normal of edge p→q
+                    side = nxv * (rx - px) + nyv * (ry - py)  # the third vertex's side
+                    if side == 0.0:
+                        continue  # a degenerate footprint: no separation claimed along this edge
+                    if side < 0.0:
+                        nxv, nyv = -nxv, -nyv
+                    # even the square's corner farthest along the inward normal is outside → separated
+                    best = max(nxv * (lx - px), nxv * (hx - px)) + max(nyv * (ly - py), nyv * (hy - py))
+                    if best < -slack * (abs(nxv) + abs(nyv) + 1.0):
+                        sep = True
+                        break
+                if not sep:
+                    occ[i, j] = True
+    return occ
+
+
+@numba.njit(cache=True, inline="always")
+def _rect(s: Array, i0: int, i1: int, j0: int, j1: int) -> int:
+    """Occupied cells in columns i0..i1 and rows j0..j1 (inclusive) from the integral image ``s``."""
+    return s[i1 + 1, j1 + 1] - s[i0, j1 + 1] - s[i1 + 1, j0] + s[i0, j0]
+
+
+@numba.njit(cache=True)
+def raster_contract(s: Array, x0: float, y0: float, cell: float, b: Array) -> bool:  # pragma: no cover
+    """Contract the (e, n) rows of one box ``b`` (≥ 2, 2) in place; False when it leaves the road."""
+    nx, ny = s.shape[0] - 1, s.shape[1] - 1
+    if not (b[0, 0] <= b[0, 1] and b[1, 0] <= b[1, 1]):
+        return False
+    fi0 = math.floor((b[0, 0] - x0) / cell) - 1.0
+    fi1 = math.floor((b[0, 1] - x0) / cell) + 1.0
+    fj0 = math.floor((b[1, 0] - y0) / cell) - 1.0
+    fj1 = math.floor((b[1, 1] - y0) / cell) + 1.0
+    if fi1 < 0.0 or fj1 < 0.0 or fi0 > nx - 1.0 or fj0 > ny - 1.0:
+        return False  # off the raster, which covers the whole map with a margin
+    i0, i1 = int(max(fi0, 0.0)), int(min(fi1, nx - 1.0))
+    j0, j1 = int(max(fj0, 0.0)), int(min(fj1, ny - 1.0))
+    if _rect(s, i0, i1, j0, j1) == 0:
+        return False
+    # first and last occupied column, then row within them: binary searches on the integral image
+    lo, hi = i0, i1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if _rect(s, i0, mid, j0, j1) > 0:
+            hi = mid
+        else:
+            lo = mid + 1
+    a0 = lo
+    lo, hi = a0, i1
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if _rect(s, mid, i1, j0, j1) > 0:
+            lo = mid
+        else:
+            hi = mid - 1
+    a1 = lo
+    lo, hi = j0, j1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if _rect(s, a0, a1, j0, mid) > 0:
+            hi = mid
+        else:
+            lo = mid + 1
+    c0 = lo
+    lo, hi = c0, j1
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if _rect(s, a0, a1, mid, j1) > 0:
+            lo = mid
+        else:
+            hi = mid - 1
+    c1 = lo
+    elo, ehi = dn(x0 + a0 * cell), up(x0 + (a1 + 1) * cell)
+    nlo, nhi = dn(y0 + c0 * cell), up(y0 + (c1 + 1) * cell)
+    b[0, 0], b[0, 1] = max(b[0, 0], elo), min(b[0, 1], ehi)
+    b[1, 0], b[1, 1] = max(b[1, 0], nlo), min(b[1, 1], nhi)
+    return b[0, 0] <= b[0, 1] and b[1, 0] <= b[1, 1]
+
+
+@numba.njit(cache=True, parallel=True)
+def _contract_all(s: Array, x0: float, y0: float, cell: float, boxes: Array) -> Array:  # pragma: no cover
+    out = boxes.copy()
+    for k in numba.prange(out.shape[0]):
+        if not raster_contract(s, x0, y0, cell, out[k]):
+            for a in range(out.shape[1]):
+                out[k, a, 0], out[k, a, 1] = np.inf, -np.inf
+    return out
+
+
+class RoadRaster:
+    """The planar drivable footprint of a map as an integral image; a contractor on (e, n, …) boxes.
+
+    ``s`` is the integral image (nx + 1, ny + 1) of the occupancy, cell (i, j) covering
+    [x0 + i·cell, x0 + (i + 1)·cell] × [y0 + j·cell, y0 + (j + 1)·cell].
+    """
+
+    def __init__(self, s: Array, x0: float, y0: float, cell: float) -> None:
+        self.s = np.ascontiguousarray(s, dtype=np.int64)
+        self.x0, self.y0, self.cell = float(x0), float(y0), float(cell)
+
+    @classmethod
+    def from_map(cls, drivable: DrivableMap, cell: float = 0.25) -> RoadRaster:
+        if not (cell > 0.0 and math.isfinite(cell)):
+            raise ValueError("the raster cell must be a positive length")
+        b = drivable.bounds[:2]
+        x0, y0 = float(b[0, 0]) - 3 * cell, float(b[1, 0]) - 3 * cell
+        nx = math.ceil((b[0, 1] - x0) / cell) + 3
+        ny = math.ceil((b[1, 1] - y0) / cell) + 3
+        if nx * ny > 400_000_000:
+            raise ValueError(f"a {cell} m raster of this map needs {nx}×{ny} cells: use a larger cell")
+        tri = np.ascontiguousarray(drivable.tri[:, :, :2])
+        occ = _rasterize(tri, x0, y0, cell, nx, ny, float(drivable.sigma_h))
+        # the one-cell outer margin
+        pad = np.pad(occ, 1)
+        dil = np.zeros_like(occ)
+        for di in range(3):
+            for dj in range(3):
+                dil |= pad[di : di + nx, dj : dj + ny]
+        s = np.zeros((nx + 1, ny + 1), dtype=np.int64)
+        s[1:, 1:] = dil.cumsum(axis=0).cumsum(axis=1)
+        return cls(s, x0, y0, cell)
+
+    @property
+    def occupancy(self) -> Array:
+        s = self.s
+        return (s[1:, 1:] - s[:-1, 1:] - s[1:, :-1] + s[:-1, :-1]) > 0
+
+    def __call__(self, boxes: Array) -> Array:
+        """Contract the (e, n) components of boxes (k, d ≥ 2, 2); empty rows where they leave the road."""
+        out = _contract_all(self.s, self.x0, self.y0, self.cell, np.ascontiguousarray(boxes, dtype=float))
+        empty = iv.box_empty(out)
+        out[empty, :, 0], out[empty, :, 1] = np.inf, -np.inf
+        return out
+
+    def warm_up(self) -> None:
+        self(np.array([[[self.x0, self.x0 + 1.0], [self.y0, self.y0 + 1.0], [0.0, 1.0]]]))
