@@ -314,7 +314,7 @@ class HorizonContractor:
             raise ValueError("every fix time must lie within the odometry span")
         if not 0 <= q < self.fix_t.size:
             raise ValueError("need 0 <= q < o")
-        self.q, self.macro, self.road = q, macro, road
+        self.q, self.macro, self.road, self.bounds = q, macro, road, dict(bounds)
         self.node_t, self.fix_node = node_times(self.t, self.fix_t, macro)
         self.gam, self.disp = macro_segments(
             self.t, *(np.ascontiguousarray(a) for a in (vlo, vhi, wlo, whi)), self.node_t
@@ -361,3 +361,25 @@ def warm_up() -> None:
         q=1,
     )
     hc(np.array([[[-2.0, 2.0], [-2.0, 2.0], [-3.2, 3.2]]]))
+    propagate(
+        np.array([[-1.0, 1.0], [-1.0, 1.0], [-0.1, 0.1]]),
+        odo,
+        {"dv_rel": 0.01, "dv_abs": 0.03, "dw": 0.004},
+        0.0,
+    )
+
+
+@numba.njit(cache=True)
+def _propagate(box: Array, gam: Array, disp: Array) -> Array:  # pragma: no cover (compiled)
+    x = box.copy()
+    for i in range(gam.shape[0]):
+        _segment(x, gam[i], disp[i], False)
+    return x
+
+
+def propagate(box: Array, odometry: Array, bounds: dict[str, float], t_from: float, macro: int = 10) -> Array:
+    """Enclosure at the last odometry time of every pose reachable from ``box`` (3, 2) at ``t_from``
+    (Eq. 1 forward over rotated macro-steps); ``t_from`` must lie within the odometry span."""
+    hc = HorizonContractor(odometry, bounds, np.array([t_from]), np.zeros((1, 2, 2)), q=0, macro=macro)
+    j = int(hc.fix_node[0])
+    return _propagate(np.ascontiguousarray(box, dtype=float), hc.gam[j:], hc.disp[j:])

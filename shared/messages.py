@@ -300,6 +300,10 @@ class PoseDomain(Message):
     q: Annotated[int, Field(ge=0)] | None = None
     workers_used: Annotated[int, Field(ge=0)] = 0
     workers_lost: Annotated[int, Field(ge=0)] = 0
+    # robust rounds (pose/robust): data times of the buffered fixes found inconsistent with the domain
+    # (the outliers the q-relaxation rejected) and of fixes dropped because more than q were wrong
+    outlier_t: Annotated[list[float], Field(max_length=256)] = []
+    dropped_t: Annotated[list[float], Field(max_length=256)] = []
 
 
 class Integrity(Message):
@@ -335,6 +339,9 @@ class SiviaJob(Message):
     odom: Columns(3)
     bounds: dict[str, float] = {}
     map_id: Name | None = None
+    macro: Annotated[int, Field(ge=1, le=1000)] = 10
+    heading_first_below: Annotated[float, Field(gt=0.0)] = 0.0873
+    raster_cell: Annotated[float, Field(gt=0.0)] | None = None
 
     @model_validator(mode="after")
     def _fixes_have_times(self) -> SiviaJob:

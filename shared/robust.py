@@ -1,31 +1,47 @@
 """Robust pose estimation on the data horizon (PAPER §V, Alg. 5–6, §VI-B): the estimator core.
 
 A small state machine: ``on_fix`` feeds the position buffer (spatial policy, §V-A), ``on_odometry``
-the odometry buffer, and ``estimate(budget_s)`` runs SIVIA on (e, n, ψ) at the time of the last
-odometry sample with the q-relaxed horizon contractor (Alg. 5 over Alg. 6), then the planar road
-contractor, bisecting the heading first. The initial box is the newest fix box grown by the largest
-distance the odometry allows since its time, with ψ ∈ [−π, π] (the heading is not measured: the
-history makes it observable). The risk of the result is ``pose_risk(o, q, r)`` for the ``o`` fixes
-actually buffered (Eq. 12).
+the odometry buffer, and ``estimate(budget_s)`` runs one *round*: SIVIA on (e, n, ψ) at the time of
+the last odometry sample with the q-relaxed horizon contractor (Alg. 5 over Alg. 6), then the planar
+road contractor, bisecting the heading first.
+
+The initial domain is the newest fix box grown by the farthest the odometry allows since its time,
+with ψ ∈ [−π, π] (the heading is not measured: the history makes it observable). Once a domain
+exists, the previous domain propagated to now (Eq. 1) is the prior and the initial domain is its
+intersection with the former. When a round comes out empty the prior is dropped first; if it is
+still empty more than q buffered fixes are wrong (the q-relaxed set is empty, §V-B): the oldest fix
+is dropped and the round retried, and the pose says which fixes went. Fixes that every box of the
+domain rejects are the outliers the relaxation identified; they leave the buffer so that the next
+wrong fix finds the relaxation free.
+
+The risk of the result is ``pose_risk(o, q, r)`` for the ``o`` fixes actually used (Eq. 12); the
+configuration is by target ``R``, ``o`` and ``q``, from which the position risk ``r`` is derived and
+compared with the ``r`` each fix carries.
+
+A round is a :class:`HorizonProblem`: the data a SIVIA needs, so that a pool worker can rebuild it
+from a :class:`~shared.messages.SiviaJob` and solve a chunk of the initial domain.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared import interval as iv
-from shared.contractors import Chain
+from shared.contractors import Chain, Contractor
 from shared.drivable import DrivableMap
 from shared.history import OdometryBuffer, PositionBuffer
-from shared.horizon import HorizonContractor
-from shared.messages import Fix, Odometry, PoseDomain
+from shared.horizon import HorizonContractor, propagate
+from shared.messages import Fix, Odometry, PoseDomain, SiviaJob
+from shared.raster import RoadRaster
 from shared.risk import pose_risk, position_risk_for
 from shared.road import RoadContractor
-from shared.sivia import DimensionFirst, LargestFirst, sivia
+from shared.sivia import DimensionFirst, LargestFirst, Subpaving, sivia
 
 Array = np.ndarray
 
@@ -34,17 +50,153 @@ class RobustConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     R: float = Field(1e-3, gt=0.0, lt=1.0)  # target pose risk; r is derived from it (Eq. 12 inverted)
-    o: int = Field(10, ge=1)
+    o: int = Field(10, ge=1, le=64)
     q: int = Field(1, ge=0)
     density: float = Field(2.0, gt=0.0)
     eps: tuple[float, float, float] = (0.5, 0.5, math.radians(2.0))
-    heading_first_below: float = math.radians(5.0)  # bisect ψ first while it is wider than this
+    heading_first_below: float = Field(math.radians(5.0), gt=0.0)  # bisect ψ first while wider
     budget_s: float = Field(0.4, gt=0.0)
     max_boxes: int = Field(20000, ge=16, le=20000)
+    macro: int = Field(10, ge=1, le=1000)  # odometry samples per rotated macro-step (1: per sample)
+    raster_cell: float | None = Field(None, gt=0.0)  # road raster inside the passes (None: off)
+    min_fixes: int = Field(3, ge=1)  # no domain from fewer buffered fixes (nor from ≤ q)
+    prior: bool = True  # use the previous domain, propagated, as the prior
+    drop_outliers: bool = True
 
     @property
     def r(self) -> float:
         return position_risk_for(self.R, self.o, self.q)
+
+
+@dataclass
+class HorizonProblem:
+    """The data of one robust round: odometry ``odom`` (N + 1, 3) up to ``t``, the buffered fixes
+    (``fix_t``, ``fixes`` (o, 2, 2)), the odometry bounds and the SIVIA settings."""
+
+    t: float
+    odom: Array
+    bounds: dict[str, float]
+    fix_t: Array
+    fixes: Array
+    q: int
+    eps: Array
+    heading_first_below: float = math.radians(5.0)
+    macro: int = 10
+    raster_cell: float | None = None
+    map_id: str | None = None
+
+    @property
+    def o(self) -> int:
+        return int(self.fix_t.size)
+
+    def horizon(self, raster: RoadRaster | None = None) -> HorizonContractor:
+        return HorizonContractor(
+            self.odom, self.bounds, self.fix_t, self.fixes, self.q, macro=self.macro, road=raster
+        )
+
+    def contractor(self, road: RoadContractor | None, raster: RoadRaster | None = None) -> Contractor:
+        hc = self.horizon(raster if self.raster_cell is not None else None)
+        return Chain([hc, road]) if road is not None else hc
+
+    def solve(
+        self,
+        boxes: Array,
+        road: RoadContractor | None,
+        raster: RoadRaster | None = None,
+        budget_s: float | None = None,
+        max_boxes: int | None = None,
+    ) -> Subpaving:
+        """SIVIA (Alg. 2) of boxes (k, 3, 2) under C_relax and the road, heading first, largest first."""
+        eps = np.asarray(self.eps, dtype=float)
+        return sivia(
+            boxes,
+            self.contractor(road, raster),
+            eps,
+            bisector=DimensionFirst(2, self.heading_first_below, LargestFirst(eps)),
+            time_budget_s=budget_s,
+            max_boxes=max_boxes,
+        )
+
+    def job(self, job_id: str, vehicle: str, boxes: Array, budget_s: float, max_boxes: int) -> SiviaJob:
+        return SiviaJob(
+            t=self.t,
+            job_id=job_id,
+            vehicle=vehicle,
+            budget_s=budget_s,
+            eps=[float(x) for x in self.eps],
+            max_boxes=max_boxes,
+            q=self.q,
+            boxes=boxes.reshape(-1, 6),
+            fix_t=self.fix_t,
+            fixes=self.fixes.reshape(-1, 4),
+            odom=self.odom,
+            bounds=self.bounds,
+            map_id=self.map_id,
+            macro=self.macro,
+            heading_first_below=self.heading_first_below,
+            raster_cell=self.raster_cell,
+        )
+
+    @classmethod
+    def from_job(cls, job: SiviaJob) -> HorizonProblem:
+        for k in ("dv_rel", "dv_abs", "dw"):
+            if k not in job.bounds:
+                raise ValueError(f"the job's odometry bounds lack {k!r}")
+        if job.q >= job.fix_t.size:
+            raise ValueError(f"q = {job.q} needs more than {job.fix_t.size} fixes")
+        return cls(
+            t=job.t,
+            odom=np.asarray(job.odom, dtype=float),
+            bounds=dict(job.bounds),
+            fix_t=np.asarray(job.fix_t, dtype=float),
+            fixes=np.asarray(job.fixes, dtype=float).reshape(-1, 2, 2),
+            q=job.q,
+            eps=np.asarray(job.eps, dtype=float),
+            heading_first_below=job.heading_first_below,
+            macro=job.macro,
+            raster_cell=job.raster_cell,
+            map_id=job.map_id,
+        )
+
+
+@dataclass
+class RoundResult:
+    """What a solver returns for one round: the boxes (solutions and pending), and how it went."""
+
+    boxes: Array
+    timed_out: bool
+    n_processed: int = 0
+    workers_used: int = 0
+    workers_lost: int = 0
+    details: dict[str, float] = field(default_factory=dict)
+
+
+# solver(problem, x0 (3, 2), budget_s) -> RoundResult; the pool's solver has this signature too
+Solver = Callable[[HorizonProblem, Array, float], RoundResult]
+
+
+class LocalSolver:
+    """Solve a round in this process (also the pool's fallback when no worker is alive)."""
+
+    def __init__(
+        self, road: RoadContractor | None, raster: RoadRaster | None = None, max_boxes: int = 20000
+    ) -> None:
+        self.road, self.raster, self.max_boxes = road, raster, max_boxes
+
+    def __call__(self, problem: HorizonProblem, x0: Array, budget_s: float) -> RoundResult:
+        sp = problem.solve(x0, self.road, self.raster, budget_s=budget_s, max_boxes=self.max_boxes)
+        return RoundResult(sp.boxes, sp.timed_out, sp.n_processed)
+
+
+def _wrap_heading(box: Array) -> Array:
+    """Shift the heading interval by a multiple of 2π so that its midpoint lies in [−π, π)."""
+    out = box.copy()
+    mid = 0.5 * (out[2, 0] + out[2, 1])
+    k = math.floor((mid + math.pi) / (2 * math.pi))
+    if k:
+        out[2] -= k * 2 * math.pi  # exact for these magnitudes; widened below
+        out[2, 0], out[2, 1] = iv.down(out[2, 0]), iv.up(out[2, 1])
+    return out
 
 
 class RobustEstimator:
@@ -58,10 +210,14 @@ class RobustEstimator:
         self.bounds = bounds
         self.positions = PositionBuffer(self.config.o, self.config.density)
         self.odometry = OdometryBuffer()
+        self.map_id = drivable.map_id if drivable is not None else None
         self.road = RoadContractor(drivable, dims=(0, 1), planar=True) if drivable is not None else None
+        cell = self.config.raster_cell
+        self.raster = RoadRaster.from_map(drivable, cell) if drivable is not None and cell else None
         self.r = self.config.r  # position risk of the fixes, from R, o and q (Eq. 12 inverted)
         self.risk_mismatches = 0
-        self.last: PoseDomain | None = None
+        self.last: PoseDomain | None = None  # the last non-empty robust domain
+        self.counts = {"rounds": 0, "empty": 0, "prior_rejected": 0, "fixes_dropped": 0, "outliers": 0}
 
     def warm_up(self) -> None:
         """Compile the kernels before the first round (so that no round pays for a compilation)."""
@@ -70,6 +226,11 @@ class RobustEstimator:
         warm_up()
         if self.road is not None:
             self.road.warm_up()
+        if self.raster is not None:
+            self.raster.warm_up()
+
+    def local_solver(self) -> LocalSolver:
+        return LocalSolver(self.road, self.raster, self.config.max_boxes)
 
     def on_fix(self, fix: Fix) -> str:
         """Offer a fix to the position buffer; only ``ok`` fixes with a hull are used."""
@@ -82,69 +243,150 @@ class RobustEstimator:
     def on_odometry(self, odo: Odometry) -> bool:
         return self.odometry.add(odo.t, odo.speed, odo.yaw_rate)
 
-    def estimate(self, budget_s: float | None = None) -> PoseDomain | None:
-        """The robust pose domain at the last odometry time, or None while the history is too short."""
+    # ------------------------------------------------------------------------------------------------
+
+    def problem(self) -> HorizonProblem | None:
+        """This round's data, or None while the history is too short (≤ q fixes, < 2 samples)."""
         cfg = self.config
-        t0 = time.perf_counter()
-        recs = self.positions.records
         odo = self.odometry.array()
-        if len(recs) <= cfg.q or odo.shape[0] < 2:
+        if len(self.positions) <= cfg.q or odo.shape[0] < 2:
             return None
         t_now = float(odo[-1, 0])
-        recs = [r for r in recs if odo[0, 0] <= r.t <= t_now]
+        recs = [r for r in self.positions.records if odo[0, 0] <= r.t <= t_now]
         if len(recs) <= cfg.q:
             return None
-        self.odometry.prune(recs[0].t)
-        odo = self.odometry.array()
-        fix_t = np.array([r.t for r in recs])
-        fix_boxes = np.array([r.box for r in recs])
-        hc = HorizonContractor(odo, self.bounds, fix_t, fix_boxes, cfg.q)
-        ctc = Chain([hc, self.road]) if self.road is not None else hc
-        # initial box: the newest fix grown by the farthest the odometry allows since then
-        newest = recs[-1]
+        keep = (
+            min(recs[0].t, self.last.t) if self.last is not None and self.last.t >= odo[0, 0] else recs[0].t
+        )
+        self.odometry.prune(keep)
+        return HorizonProblem(
+            t=t_now,
+            odom=self.odometry.array(),
+            bounds=self.bounds,
+            fix_t=np.array([r.t for r in recs]),
+            fixes=np.array([r.box for r in recs]),
+            q=cfg.q,
+            eps=np.array(cfg.eps),
+            heading_first_below=cfg.heading_first_below,
+            macro=cfg.macro,
+            raster_cell=cfg.raster_cell,
+            map_id=self.map_id,
+        )
+
+    def _wide_x0(self, p: HorizonProblem) -> Array:
+        """The newest fix grown by the farthest the odometry allows since then, ψ ∈ [−π, π]."""
+        odo = p.odom
         t_seg = odo[:, 0]
-        start = np.maximum(t_seg[:-1], newest.t)
+        start = np.maximum(t_seg[:-1], p.fix_t[-1])
         dt = np.clip(t_seg[1:] - start, 0.0, None)  # time of each odometry interval after the newest fix
         speed = np.abs(odo[:-1, 1]) * (1.0 + self.bounds["dv_rel"]) + self.bounds["dv_abs"]
         reach = float(np.sum(dt * speed)) * (1.0 + 1e-12) + 0.1
+        box = p.fixes[-1]
         x0 = np.array(
             [
-                [newest.box[0, 0] - reach, newest.box[0, 1] + reach],
-                [newest.box[1, 0] - reach, newest.box[1, 1] + reach],
+                [box[0, 0] - reach, box[0, 1] + reach],
+                [box[1, 0] - reach, box[1, 1] + reach],
                 [-math.pi, math.pi],
             ]
         )
         x0[:2, 0], x0[:2, 1] = iv.down(x0[:2, 0]), iv.up(x0[:2, 1])
-        eps = np.array(cfg.eps)
-        sp = sivia(
-            x0,
-            ctc,
-            eps,
-            bisector=DimensionFirst(2, cfg.heading_first_below, LargestFirst(eps)),
-            time_budget_s=cfg.budget_s if budget_s is None else budget_s,
-            max_boxes=cfg.max_boxes,
-        )
-        r = self.r
-        risk = pose_risk(len(recs), cfg.q, r)
-        boxes = sp.boxes.reshape(-1, 6)
-        hull = sp.hull
+        return x0
+
+    def _prior(self, p: HorizonProblem) -> Array | None:
+        """The last domain's hull propagated to now (Eq. 1), or None."""
+        last = self.last
+        if not self.config.prior or last is None or last.hull is None:
+            return None
+        if not (p.odom[0, 0] <= last.t <= p.t):
+            return None
+        box = propagate(last.hull.reshape(3, 2), p.odom, self.bounds, last.t, p.macro)
+        if box[2, 1] - box[2, 0] >= 2 * math.pi:
+            return None
+        return _wrap_heading(box)
+
+    def estimate(self, budget_s: float | None = None, solver: Solver | None = None) -> PoseDomain | None:
+        """One round: the robust pose domain at the last odometry time, or None while the history is
+        too short. An empty domain (more than q wrong fixes) is returned with no boxes."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        budget = cfg.budget_s if budget_s is None else budget_s
+        solver = solver or self.local_solver()
+        p = self.problem()
+        if p is None:
+            return None
+        self.counts["rounds"] += 1
+        wide = self._wide_x0(p)
+        prior = self._prior(p)
+        x0 = wide
+        if prior is not None:
+            x0 = iv.box_inter(wide[None], prior[None])[0]
+            if iv.box_empty(x0[None])[0]:
+                x0, prior = wide, None
+                self.counts["prior_rejected"] += 1
+        dropped: list[float] = []
+        used = lost = 0
+        while True:
+            left = budget - (time.perf_counter() - t0)
+            res = solver(p, x0, max(left, 1e-3))
+            used, lost = max(used, res.workers_used), lost + res.workers_lost
+            if res.boxes.shape[0] or time.perf_counter() - t0 >= budget:
+                break
+            if prior is not None:  # the prior disagrees with the history: forget it
+                x0, prior = wide, None
+                self.counts["prior_rejected"] += 1
+                continue
+            if p.o <= max(cfg.q + 1, cfg.min_fixes):
+                break
+            # more than q wrong fixes: drop the oldest and try again
+            dropped.append(float(p.fix_t[0]))
+            self._remove_fix(float(p.fix_t[0]))
+            self.counts["fixes_dropped"] += 1
+            p = self.problem()
+            if p is None:
+                break
+            wide = x0 = self._wide_x0(p)
+        boxes = res.boxes.reshape(-1, 3, 2)
+        outliers: list[float] = []
+        if boxes.shape[0] and p is not None and p.q > 0:
+            hc = p.horizon()
+            hc(boxes)
+            rejected = hc.last_failed.all(axis=0)
+            outliers = [float(t) for t in p.fix_t[rejected]]
+            self.counts["outliers"] += len(outliers)
+            if cfg.drop_outliers:
+                for t in outliers:
+                    self._remove_fix(t)
+        if not boxes.shape[0]:
+            self.counts["empty"] += 1
+        o = p.o if p is not None else len(self.positions)
+        pose = self._pose(p.t if p is not None else float(self.odometry.array()[-1, 0]), boxes, o, res)
+        pose.compute_ms = (time.perf_counter() - t0) * 1e3
+        pose.workers_used, pose.workers_lost = used, lost
+        pose.outlier_t, pose.dropped_t = outliers, dropped
+        if boxes.shape[0]:
+            self.last = pose
+        return pose
+
+    def _remove_fix(self, t: float) -> None:
+        self.positions.records = [r for r in self.positions.records if r.t != t]
+
+    def _pose(self, t: float, boxes: Array, o: int, res: RoundResult) -> PoseDomain:
+        cfg = self.config
+        hull = iv.box_hull(boxes) if boxes.shape[0] else None
         point = None
         if hull is not None:
-            vol = np.maximum(iv.box_volume(sp.boxes), 1e-300)
-            centre = 0.5 * (sp.boxes[..., 0] + sp.boxes[..., 1])
+            vol = np.maximum(iv.box_volume(boxes), 1e-300)
+            centre = 0.5 * (boxes[..., 0] + boxes[..., 1])
             point = [float(x) for x in (vol[:, None] * centre).sum(axis=0) / vol.sum()]
-        pose = PoseDomain(
-            t=t_now,
+        return PoseDomain(
+            t=t,
             source="horizon",
             mode="robust",
-            boxes=boxes,
+            boxes=boxes.reshape(-1, 6),
             hull=None if hull is None else hull.reshape(-1),
             point=point,
-            R=risk,
-            compute_ms=(time.perf_counter() - t0) * 1e3,
-            timed_out=sp.timed_out,
-            o=len(recs),
+            R=pose_risk(max(o, cfg.q + 1), cfg.q, self.r),
+            timed_out=res.timed_out,
+            o=o,
             q=cfg.q,
         )
-        self.last = pose
-        return pose

@@ -14,18 +14,13 @@ import threading
 import time
 
 from shared import keys
-from shared.bus import BusError
-from shared.drivable import DrivableMap, MapError
-from shared.messages import Fix, GnssEpoch, MapData, PoseDomain
+from shared.map_source import MapSource, load_map
+from shared.messages import Fix, GnssEpoch, PoseDomain
 from shared.positioner import Positioner, PositionerConfig
 from shared.service import Service, ServiceConfig
 
 
-class PositionerServiceConfig(ServiceConfig):
-    map_file: str | None = None
-    map_id: str | None = None
-    scenario: str | None = None
-    map_timeout_s: float = 30.0
+class PositionerServiceConfig(ServiceConfig, MapSource):
     queue_depth: int = 4
     positioner: PositionerConfig = PositionerConfig()
 
@@ -36,33 +31,9 @@ class PositionerService(Service):
     name = "positioner"
     config_model = PositionerServiceConfig
 
-    def _load_map(self) -> DrivableMap:
-        cfg: PositionerServiceConfig = self.config  # type: ignore[assignment]
-        if cfg.map_file:
-            return DrivableMap.from_file(cfg.map_file)
-        if cfg.map_id:
-            key = keys.map_key(cfg.map_id)
-            deadline = time.monotonic() + cfg.map_timeout_s
-            while time.monotonic() < deadline:
-                try:
-                    replies = self.bus.get(key, MapData, timeout=min(5.0, cfg.map_timeout_s), wait=True)
-                except BusError as err:
-                    raise MapError(f"{key}: {err}") from None
-                if replies:
-                    return DrivableMap.from_map_data(replies[0][1])
-            raise MapError(f"nobody served the map on {key} within {cfg.map_timeout_s:g} s")
-        if cfg.scenario:
-            from sim_feeder.city import build_city
-            from sim_feeder.scenario import load_scenario
-
-            scn = load_scenario(cfg.scenario)
-            city = build_city(scn.city, scn.seed)
-            return DrivableMap.from_mesh(city.drivable, city.map_id)
-        raise MapError("no map: set map_file, map_id or scenario")
-
     def setup(self) -> None:
         cfg: PositionerServiceConfig = self.config  # type: ignore[assignment]
-        self.drivable = self._load_map()
+        self.drivable = load_map(self.bus, cfg)
         self.core = Positioner(self.drivable, cfg.positioner)
         self.log.info(
             "map %s: %d facets; risk r = %.3g",

@@ -1,0 +1,1 @@
+"""The horizon process: robust pose estimation on the data horizon (§V, §VI-B)."""

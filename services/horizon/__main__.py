@@ -1,0 +1,5 @@
+import sys
+
+from services.horizon.service import HorizonService
+
+sys.exit(HorizonService.main())

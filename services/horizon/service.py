@@ -1,0 +1,146 @@
+"""The horizon process: subscribes to ``fix`` and ``odom``, publishes ``pose/robust`` once per fix.
+
+Each incoming fix (one per GNSS epoch) is offered to the position buffer and starts a round at the
+time of the latest odometry sample, with a deadline of ``robust.budget_s`` (keep it below the GNSS
+period). Rounds run on the SIVIA worker pool when workers are alive (``use_pool``), in this process
+otherwise. Fixes that arrive while a round runs wait; only the newest round is worth running, so
+older pending fixes are buffered without a round of their own (counted). A fix whose position risk
+differs from the one the configuration implies (R, o, q) raises an alarm: it is counted, logged
+and shown in the status.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+
+from shared import keys
+from shared.map_source import MapSource, load_map
+from shared.messages import Fix, Odometry, PoseDomain
+from shared.pool import WorkerPool
+from shared.robust import RobustConfig, RobustEstimator
+from shared.service import Service, ServiceConfig
+
+
+class HorizonServiceConfig(ServiceConfig, MapSource):
+    robust: RobustConfig = RobustConfig()
+    use_pool: bool = True
+    chunks_per_worker: int = 4
+    #: odometry error bounds (|Δv| ≤ dv_rel·|v| + dv_abs, |Δω| ≤ dw); default: the scenario's
+    bounds: dict[str, float] | None = None
+
+
+class HorizonService(Service):
+    """Robust pose estimation on the data horizon with the q-relaxed horizon contractor."""
+
+    name = "horizon"
+    config_model = HorizonServiceConfig
+
+    def setup(self) -> None:
+        cfg: HorizonServiceConfig = self.config  # type: ignore[assignment]
+        bounds = cfg.bounds
+        if bounds is None:
+            if not cfg.scenario:
+                raise ValueError(
+                    "set the odometry bounds (bounds.dv_rel, bounds.dv_abs, bounds.dw) or a scenario"
+                )
+            from sim_feeder.scenario import load_scenario
+
+            bounds = load_scenario(cfg.scenario).odometry.bounds()
+        missing = {"dv_rel", "dv_abs", "dw"} - set(bounds)
+        if missing:
+            raise ValueError(f"the odometry bounds lack {', '.join(sorted(missing))}")
+        self.drivable = load_map(self.bus, cfg)
+        self.core = RobustEstimator(bounds, self.drivable, cfg.robust)
+        self.pool = (
+            WorkerPool(
+                self.bus, cfg.vehicle, self.core.local_solver(), chunks_per_worker=cfg.chunks_per_worker
+            )
+            if cfg.use_pool
+            else None
+        )
+        self.log.info(
+            "map %s; R = %.3g, o = %d, q = %d → position risk r = %.3g; round budget %.0f ms",
+            self.drivable.map_id,
+            cfg.robust.R,
+            cfg.robust.o,
+            cfg.robust.q,
+            self.core.r,
+            cfg.robust.budget_s * 1e3,
+        )
+        self.pub = self.bus.publisher(keys.stream(cfg.vehicle, "pose/robust"), PoseDomain, block=True)
+        self.odo_in: collections.deque[Odometry] = collections.deque()
+        self.fix_in: collections.deque[Fix] = collections.deque()
+        self.wake = threading.Event()
+        self.bus.subscribe(keys.stream(cfg.vehicle, "odom"), Odometry, self._on_odometry)
+        self.bus.subscribe(keys.stream(cfg.vehicle, "fix"), Fix, self._on_fix)
+
+    def warm_up(self) -> None:
+        self.core.warm_up()
+
+    def start(self) -> None:
+        threading.Thread(target=self._work, name="horizon", daemon=True).start()
+
+    def teardown(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+
+    def _on_odometry(self, odo: Odometry, _key: str) -> None:
+        self.odo_in.append(odo)  # deque appends are atomic; the round thread drains them
+
+    def _on_fix(self, fix: Fix, _key: str) -> None:
+        self.counters.inc("in")
+        self.fix_in.append(fix)
+        self.wake.set()
+
+    def _drain(self) -> list[Fix]:
+        while self.odo_in:
+            if not self.core.on_odometry(self.odo_in.popleft()):
+                self.counters.inc("odometry_out_of_order")
+        fixes = []
+        while self.fix_in:
+            fixes.append(self.fix_in.popleft())
+        return fixes
+
+    def _work(self) -> None:
+        while not self.stop.is_set():
+            if not self.wake.wait(0.2):
+                continue
+            self.wake.clear()
+            fixes = self._drain()
+            if not fixes:
+                continue
+            mismatches = self.core.risk_mismatches
+            for fix in fixes:
+                self.counters.inc(f"fix_{self.core.on_fix(fix)}")
+            if self.core.risk_mismatches > mismatches:
+                self.counters.inc("alarm_risk_mismatch", self.core.risk_mismatches - mismatches)
+                self.log.warning(
+                    "fix risk %.3g differs from the configured position risk r = %.3g (R, o, q)",
+                    fixes[-1].risk,
+                    self.core.r,
+                )
+            if len(fixes) > 1:
+                self.counters.inc("rounds_skipped", len(fixes) - 1)
+            try:
+                pose = self.core.estimate(solver=self.pool)
+            except Exception:
+                self.log.exception("round at t=%.3f failed", fixes[-1].t)
+                self.counters.inc("errors")
+                continue
+            if pose is None:
+                self.counters.inc("rounds_waiting_history")
+                continue
+            self.pub.put(pose)
+            self.counters.inc("out")
+            self.counters.timing("round", pose.compute_ms / 1e3)
+            if pose.timed_out:
+                self.counters.inc("rounds_timed_out")
+            if not pose.boxes.shape[0]:
+                self.counters.inc("rounds_empty")
+            if pose.workers_lost:
+                self.counters.inc("workers_lost", pose.workers_lost)
+            if pose.outlier_t:
+                self.counters.inc("outliers", len(pose.outlier_t))
+            if pose.dropped_t:
+                self.counters.inc("fixes_dropped", len(pose.dropped_t))

@@ -1,0 +1,192 @@
+"""The SIVIA worker pool as seen from the horizon: a :data:`~shared.robust.Solver` over Zenoh (§VII-B).
+
+One round: a short in-process SIVIA splits the initial domain into a frontier of chunks (the boxes
+left after a few contractions, so that the chunks hold the work evenly); the chunks are grouped
+into jobs, and one thread per live worker pulls the next job, sends it to its worker with what is
+left of the deadline and collects the partial subpaving. Whatever misses the deadline comes back
+whole: a job never sent, a worker that errs, answers garbage, or dies mid-round (Zenoh ends its
+query at once with no reply). A failed job goes back to the queue once if there is time left, so
+that a live worker can take it; the failed worker is not used again in this round and is counted
+lost. The union of every returned box is the round's subpaving: coarser where work was lost, never
+wrong. With no live worker the round is solved in this process.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import queue
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared import interval as iv
+from shared import keys
+from shared.bus import Bus, BusError
+from shared.messages import MAX_BOXES, SiviaResult
+from shared.robust import HorizonProblem, LocalSolver, RoundResult
+
+Array = np.ndarray
+log = logging.getLogger("setloc.pool")
+WORKER_TOKENS = keys.alive(keys.POOL, "sivia_worker", "x").rsplit("/", 1)[0] + "/*"
+
+
+@dataclass
+class _Job:
+    boxes: Array
+    tries: int = 0
+
+
+class WorkerPool:
+    """Solve horizon rounds on the live SIVIA workers, in this process when there is none.
+
+    ``chunks_per_worker`` jobs per live worker balance the load (a worker that finishes early takes
+    the next job); ``reply_margin_s`` of each job's time is kept for the reply to travel back.
+    """
+
+    def __init__(
+        self,
+        bus: Bus,
+        vehicle: str,
+        local: LocalSolver,
+        *,
+        chunks_per_worker: int = 4,
+        reply_margin_s: float = 0.03,
+        max_workers: int = 64,
+    ) -> None:
+        self.bus, self.vehicle, self.local = bus, keys.check_vehicle(vehicle), local
+        self.chunks_per_worker = chunks_per_worker
+        self.reply_margin_s = reply_margin_s
+        self.max_workers = max_workers
+        self._live: set[str] = set()
+        self._lock = threading.Lock()
+        self._seq = itertools.count()
+        self._executor = ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="pool")
+        self.counts = {"rounds": 0, "local_rounds": 0, "jobs": 0, "jobs_failed": 0, "workers_lost": 0}
+        bus.watch(WORKER_TOKENS, self._on_token)
+        for key in bus.alive(WORKER_TOKENS, timeout=0.5):  # the watch's history comes asynchronously
+            self._on_token(key, True)
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        worker = key.rsplit("/", 1)[-1]
+        with self._lock:
+            known = worker in self._live
+            if alive:
+                self._live.add(worker)
+            else:
+                self._live.discard(worker)
+        if known != alive:
+            log.info("worker %s %s", worker, "joined" if alive else "left")
+
+    @property
+    def workers(self) -> list[str]:
+        with self._lock:
+            return sorted(self._live)
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+    def __call__(self, problem: HorizonProblem, x0: Array, budget_s: float) -> RoundResult:
+        t0 = time.monotonic()
+        deadline = t0 + budget_s
+        workers = self.workers[: self.max_workers]
+        self.counts["rounds"] += 1
+        if not workers:
+            self.counts["local_rounds"] += 1
+            return self.local(problem, x0, budget_s)
+        # the frontier: a few levels in this process, stopped at about chunks_per_worker jobs per worker
+        n_chunks = self.chunks_per_worker * len(workers)
+        pre = problem.solve(
+            x0, self.local.road, self.local.raster, budget_s=0.25 * budget_s, max_boxes=4 * n_chunks
+        )
+        done = [pre.solution]
+        frontier = pre.pending
+        if frontier.shape[0] == 0:  # solved (or empty) already
+            return RoundResult(pre.boxes, pre.timed_out, pre.n_processed)
+        order = np.argsort(-iv.box_max_width(frontier / np.asarray(problem.eps)[:, None]))
+        frontier = frontier[order]
+        n_jobs = min(n_chunks, frontier.shape[0])
+        jobs: queue.SimpleQueue[_Job] = queue.SimpleQueue()
+        for j in range(n_jobs):  # interleaved: each job gets large and small boxes alike
+            jobs.put(_Job(frontier[j::n_jobs]))
+        share = max(16, (self.local.max_boxes - pre.n_solution) // n_jobs)
+        results: list[Array] = []
+        used: set[str] = set()
+        lost: set[str] = set()
+        stats = {"processed": pre.n_processed, "timed_out": 0}
+        lock = threading.Lock()
+
+        def run(worker: str) -> None:
+            key = keys.sivia_job(self.vehicle, worker)
+            while True:
+                left = deadline - time.monotonic()
+                try:
+                    job = jobs.get_nowait()
+                except queue.Empty:
+                    return
+                if left <= self.reply_margin_s:
+                    jobs.put(job)
+                    return
+                job_id = f"{int(problem.t * 1000)}-{next(self._seq)}"
+                msg = problem.job(job_id, self.vehicle, job.boxes, left - self.reply_margin_s, share)
+                reply: SiviaResult | None = None
+                try:
+                    replies = self.bus.get(key, SiviaResult, payload=msg, timeout=left)
+                    reply = next((r for _, r in replies if r.job_id == job_id), None)
+                except BusError as err:
+                    log.warning("worker %s failed job %s: %s", worker, job_id, err)
+                with lock:
+                    self.counts["jobs"] += 1
+                    if reply is None:
+                        self.counts["jobs_failed"] += 1
+                        lost.add(worker)
+                    else:
+                        used.add(worker)
+                        results.append(np.asarray(reply.boxes, dtype=float).reshape(-1, 3, 2))
+                        stats["processed"] += reply.n_processed
+                        stats["timed_out"] += int(reply.timed_out)
+                if reply is None:
+                    job.tries += 1
+                    jobs.put(job)  # another worker may take it; otherwise it comes back whole
+                    return
+
+        futures = [self._executor.submit(run, w) for w in workers]
+        for f in futures:
+            f.result()
+        left_whole = []
+        while True:
+            try:
+                left_whole.append(jobs.get_nowait().boxes)
+            except queue.Empty:
+                break
+        parts = [b for b in (*done, *results, *left_whole) if b.shape[0]]
+        boxes = np.concatenate(parts) if parts else np.empty((0, 3, 2))
+        boxes = boxes[~iv.box_empty(boxes)]
+        if boxes.shape[0] > MAX_BOXES:  # more boxes than a message may hold: merge the smallest in pairs
+            boxes = _merge_to(boxes, MAX_BOXES)
+        with lock:
+            self.counts["workers_lost"] += len(lost)
+        return RoundResult(
+            boxes,
+            timed_out=bool(left_whole) or stats["timed_out"] > 0,
+            n_processed=stats["processed"],
+            workers_used=len(used),
+            workers_lost=len(lost),
+            details={"jobs": n_jobs, "jobs_unsent_or_failed": len(left_whole)},
+        )
+
+
+def _merge_to(boxes: Array, n: int) -> Array:
+    """At most ``n`` boxes covering ``boxes``: consecutive pairs of the smallest are replaced by
+    their hulls (a coarser cover of the same set, never a smaller one)."""
+    while boxes.shape[0] > n:
+        order = np.argsort(iv.box_volume(boxes))
+        k = min(boxes.shape[0] - n, boxes.shape[0] // 2)
+        pair = order[: 2 * k]
+        a, b = boxes[pair[0::2]], boxes[pair[1::2]]
+        merged = np.stack([np.minimum(a[..., 0], b[..., 0]), np.maximum(a[..., 1], b[..., 1])], axis=-1)
+        boxes = np.concatenate([np.delete(boxes, pair, axis=0), merged])
+    return boxes

@@ -1,0 +1,153 @@
+"""The SIVIA worker pool over Zenoh (§VII-B): real worker processes, a real router, faults."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from shared import interval as iv
+from shared import keys
+from shared.bus import Bus
+from shared.drivable import DrivableMap
+from shared.messages import ServiceStatus, SiviaResult
+from shared.pool import WorkerPool
+from shared.road import RoadContractor
+from shared.robust import HorizonProblem, LocalSolver
+from sim_feeder.generate import simulate
+from sim_feeder.scenario import load_scenario
+from tests.test_horizon import setup_round, x0_around
+
+
+@pytest.fixture(scope="module")
+def run():
+    return simulate(load_scenario("paris-short"))
+
+
+def serve_map(bus: Bus, run) -> None:
+    msg = run.map_data()
+    bus.queryable(keys.map_key(msg.map_id), lambda _req: msg)
+
+
+EPS = (0.5, 0.5, np.radians(2.0))
+
+
+def problem_at(run, now: int, eps=EPS, macro: int = 10) -> tuple[HorizonProblem, np.ndarray]:
+    odo, fix_t, boxes, truth, _ = setup_round(run, now)
+    p = HorizonProblem(
+        t=float(odo[-1, 0]),
+        odom=odo,
+        bounds=run.scenario.odometry.bounds(),
+        fix_t=fix_t,
+        fixes=boxes,
+        q=1,
+        eps=np.asarray(eps, dtype=float),
+        macro=macro,
+        map_id=run.city.map_id,
+    )
+    return p, truth
+
+
+def covers(boxes: np.ndarray, truth: np.ndarray) -> bool:
+    return bool(iv.box_contains(boxes, np.broadcast_to(truth, (boxes.shape[0], 3))).any())
+
+
+def start_workers(procs, bus: Bus, names: list[str]):
+    ps = {w: procs.start("-m", "services.sivia_worker", "--instance", w) for w in names}
+    for w, p in ps.items():
+        assert bus.wait_alive(keys.alive(keys.POOL, "sivia_worker", w), timeout=90), procs.stop(p)
+    return ps
+
+
+def test_pool_matches_the_local_result_and_uses_every_worker(bus, router, procs, run):
+    serve_map(bus, run)
+    start_workers(procs, bus, ["a", "b"])
+    dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
+    road = RoadContractor(dmap, dims=(0, 1), planar=True)
+    pool = WorkerPool(bus, "car1", LocalSolver(road))
+    try:
+        assert pool.workers == ["a", "b"]
+        p, truth = problem_at(run, 1000)
+        local = LocalSolver(road)(p, x0_around(truth), 30.0)
+        res = pool(p, x0_around(truth), 30.0)
+        assert res.workers_used == 2 and res.workers_lost == 0 and not res.timed_out
+        assert covers(res.boxes, truth)
+        # the same set up to how the frontier was split: hulls agree within a couple of ε
+        h_pool, h_local = iv.box_hull(res.boxes), iv.box_hull(local.boxes)
+        assert np.abs(h_pool - h_local).max() < 2.0
+    finally:
+        pool.close()
+
+
+def test_a_worker_killed_mid_round_loses_its_chunk_not_the_truth(bus, router, procs, run):
+    serve_map(bus, run)
+    ps = start_workers(procs, bus, ["w1", "w2"])
+    dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
+    road = RoadContractor(dmap, dims=(0, 1), planar=True)
+    pool = WorkerPool(bus, "car1", LocalSolver(road))
+    try:
+        # a heavy round (fine ε, per-sample steps) so that the kill lands in the middle of it
+        p, truth = problem_at(run, 1000, eps=(0.05, 0.05, np.radians(0.2)), macro=1)
+        budget = 4.0
+        killer = threading.Timer(0.8, lambda: ps["w1"].send_signal(signal.SIGKILL))
+        killer.start()
+        t0 = time.monotonic()
+        res = pool(p, x0_around(truth), budget)
+        elapsed = time.monotonic() - t0
+        killer.join()
+        assert elapsed < budget + 0.5, f"the round overran its deadline: {elapsed:.2f} s"
+        assert res.workers_lost == 1 and res.workers_used >= 1
+        assert covers(res.boxes, truth), "the round lost the true pose"
+        assert pool.counts["workers_lost"] == 1
+        # the next round: only the remaining worker
+        deadline = time.monotonic() + 10
+        while pool.workers != ["w2"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert pool.workers == ["w2"]
+        p2, truth2 = problem_at(run, 1150)
+        res2 = pool(p2, x0_around(truth2), 5.0)
+        assert res2.workers_used == 1 and res2.workers_lost == 0 and covers(res2.boxes, truth2)
+    finally:
+        pool.close()
+
+
+def test_no_worker_means_in_process(bus, run):
+    dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
+    pool = WorkerPool(bus, "car1", LocalSolver(RoadContractor(dmap, dims=(0, 1), planar=True)))
+    try:
+        p, truth = problem_at(run, 600)
+        res = pool(p, x0_around(truth), 5.0)
+        assert res.workers_used == 0 and covers(res.boxes, truth) and pool.counts["local_rounds"] == 1
+    finally:
+        pool.close()
+
+
+def test_worker_rejects_bad_jobs_with_a_reason(bus, router, procs, run, wait_for):
+    serve_map(bus, run)
+    start_workers(procs, bus, ["x"])
+    p, truth = problem_at(run, 600)
+    job = p.job("j1", "car1", x0_around(truth)[None], 1.0, 1000)
+    key = keys.sivia_job("car1", "x")
+    [(_, ok)] = bus.get(key, SiviaResult, payload=job, timeout=20, wait=True)
+    assert ok.job_id == "j1" and covers(ok.boxes.reshape(-1, 3, 2), truth)
+    wrong_vehicle = job.model_copy(update={"vehicle": "car2"})
+    with pytest.raises(Exception, match="is for 'car2'"):
+        bus.get(key, SiviaResult, payload=wrong_vehicle, timeout=5)
+    bad_q = job.model_copy(update={"q": 50})
+    with pytest.raises(Exception, match="q = 50"):
+        bus.get(key, SiviaResult, payload=bad_q, timeout=5)
+    unknown_map = job.model_copy(update={"map_id": "nowhere"})
+    with pytest.raises(Exception, match="nowhere"):
+        bus.get(key, SiviaResult, payload=unknown_map, timeout=20)
+    with pytest.raises(Exception, match="invalid"):
+        bus.get(key, SiviaResult, payload=b"\x00garbage", timeout=5)
+
+    def status() -> ServiceStatus:
+        [(_, st)] = bus.get(keys.status(keys.POOL, "sivia_worker", "x"), ServiceStatus, timeout=5, wait=True)
+        return st
+
+    assert wait_for(lambda: status().counters.get("jobs_rejected", 0) >= 2, timeout=10)
+    assert status().counters["dropped"] >= 1
