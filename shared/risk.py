@@ -67,3 +67,16 @@ def position_risk_for(R: float, o: int, q: int) -> float:
         if hi - lo < 1e-15:
             break
     return math.exp(lo)
+
+
+def misses_allowed(n: int, risk: float, alpha: float = 0.01) -> int:
+    """The most misses out of ``n`` trials that a miss rate ≤ ``risk`` still explains at level ``alpha``:
+    the smallest ``m`` with ``Pr(Binomial(n, risk) > m) < alpha`` (a one-sided binomial test)."""
+    _check_risk(risk, "risk")
+    _check_risk(alpha, "alpha")
+    tail = 1.0  # Pr(X > m), starting with m = -1
+    for m in range(n + 1):
+        tail -= math.comb(n, m) * risk**m * (1.0 - risk) ** (n - m)
+        if tail < alpha:
+            return m
+    return n

@@ -10,9 +10,9 @@ with ψ ∈ [−π, π] (the heading is not measured: the history makes it obser
 exists, the previous domain propagated to now (Eq. 1) is the prior and the initial domain is its
 intersection with the former. When a round comes out empty the prior is dropped first; if it is
 still empty more than q buffered fixes are wrong (the q-relaxed set is empty, §V-B): the oldest fix
-is dropped and the round retried, and the pose says which fixes went. Fixes that every box of the
-domain rejects are the outliers the relaxation identified; they leave the buffer so that the next
-wrong fix finds the relaxation free.
+is dropped and the round retried, and the pose says which fixes went. Fixes that reject the whole
+domain (tested on its hull) are the outliers the relaxation identified; they leave the buffer so
+that the next wrong fix finds the relaxation free.
 
 The risk of the result is ``pose_risk(o, q, r)`` for the ``o`` fixes actually used (Eq. 12); the
 configuration is by target ``R``, ``o`` and ``q``, from which the position risk ``r`` is derived and
@@ -246,18 +246,20 @@ class RobustEstimator:
     # ------------------------------------------------------------------------------------------------
 
     def problem(self) -> HorizonProblem | None:
-        """This round's data, or None while the history is too short (≤ q fixes, < 2 samples)."""
+        """This round's data, or None while the history is too short (fewer than ``min_fixes`` or
+        ≤ q fixes within the odometry, fewer than 2 samples)."""
         cfg = self.config
         odo = self.odometry.array()
-        if len(self.positions) <= cfg.q or odo.shape[0] < 2:
+        need = max(cfg.q + 1, cfg.min_fixes)
+        if len(self.positions) < need or odo.shape[0] < 2:
             return None
         t_now = float(odo[-1, 0])
         recs = [r for r in self.positions.records if odo[0, 0] <= r.t <= t_now]
-        if len(recs) <= cfg.q:
+        if len(recs) < need:
             return None
-        keep = (
-            min(recs[0].t, self.last.t) if self.last is not None and self.last.t >= odo[0, 0] else recs[0].t
-        )
+        keep = recs[0].t
+        if self.last is not None and self.last.t >= odo[0, 0]:
+            keep = min(keep, self.last.t)  # the prior is propagated from the last domain's time
         self.odometry.prune(keep)
         return HorizonProblem(
             t=t_now,
@@ -319,7 +321,10 @@ class RobustEstimator:
         prior = self._prior(p)
         x0 = wide
         if prior is not None:
+            # (e, n) from both; the heading from the prior alone: the wide box's [−π, π] is the whole
+            # circle, and cutting the prior at ±π would lose the poses in its other branch
             x0 = iv.box_inter(wide[None], prior[None])[0]
+            x0[2] = prior[2]
             if iv.box_empty(x0[None])[0]:
                 x0, prior = wide, None
                 self.counts["prior_rejected"] += 1
@@ -348,9 +353,11 @@ class RobustEstimator:
         boxes = res.boxes.reshape(-1, 3, 2)
         outliers: list[float] = []
         if boxes.shape[0] and p is not None and p.q > 0:
+            # a fix rejecting the hull rejects every box in it (inclusion monotonicity): one call,
+            # conservative (a fix that only rejects each box separately is not named)
             hc = p.horizon()
-            hc(boxes)
-            rejected = hc.last_failed.all(axis=0)
+            hc(iv.box_hull(boxes)[None])
+            rejected = hc.last_failed[0]
             outliers = [float(t) for t in p.fix_t[rejected]]
             self.counts["outliers"] += len(outliers)
             if cfg.drop_outliers:

@@ -102,3 +102,22 @@ def wait_for() -> Callable[..., bool]:
         return cond()
 
     return wait
+
+
+@pytest.fixture(scope="session")
+def offline_run() -> Callable[[str], tuple]:
+    """``offline_run(name)``: a simulated scenario and the positioner's fix for each epoch, cached for
+    the session (the positioner over paris-loop takes a while)."""
+    from sim_feeder.generate import simulate
+    from sim_feeder.offline import positioner_fixes
+    from sim_feeder.scenario import load_scenario
+
+    cache: dict[str, tuple] = {}
+
+    def get(name: str) -> tuple:
+        if name not in cache:
+            run = simulate(load_scenario(name))
+            cache[name] = (run, positioner_fixes(run))
+        return cache[name]
+
+    return get

@@ -75,3 +75,14 @@ def test_bad_input():
         pose_risk(10, 10, 0.1)
     with pytest.raises(ValueError):
         position_risk_for(1e-3, 3, -1)
+
+
+def test_misses_allowed_is_a_one_sided_binomial_test():
+    from shared.risk import misses_allowed
+
+    # 100 rounds at R = 1e-3: one miss is explained (Pr(X ≥ 1) ≈ 9.5 %), two are not (≈ 0.47 %)
+    assert misses_allowed(100, 1e-3) == 1
+    assert misses_allowed(0, 1e-3) == 0
+    assert misses_allowed(1000, 0.5) > 500
+    with pytest.raises(ValueError):
+        misses_allowed(10, 0.0)

@@ -52,7 +52,7 @@ class HorizonService(Service):
             raise ValueError(f"the odometry bounds lack {', '.join(sorted(missing))}")
         self.drivable = load_map(self.bus, cfg)
         self.core = RobustEstimator(bounds, self.drivable, cfg.robust)
-        self.pool = (
+        self.worker_pool = (
             WorkerPool(
                 self.bus, cfg.vehicle, self.core.local_solver(), chunks_per_worker=cfg.chunks_per_worker
             )
@@ -82,8 +82,8 @@ class HorizonService(Service):
         threading.Thread(target=self._work, name="horizon", daemon=True).start()
 
     def teardown(self) -> None:
-        if self.pool is not None:
-            self.pool.close()
+        if self.worker_pool is not None:
+            self.worker_pool.close()
 
     def _on_odometry(self, odo: Odometry, _key: str) -> None:
         self.odo_in.append(odo)  # deque appends are atomic; the round thread drains them
@@ -123,7 +123,7 @@ class HorizonService(Service):
             if len(fixes) > 1:
                 self.counters.inc("rounds_skipped", len(fixes) - 1)
             try:
-                pose = self.core.estimate(solver=self.pool)
+                pose = self.core.estimate(solver=self.worker_pool)
             except Exception:
                 self.log.exception("round at t=%.3f failed", fixes[-1].t)
                 self.counters.inc("errors")

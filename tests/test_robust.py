@@ -1,0 +1,109 @@
+"""Robust pose estimation on the data horizon (§V, §VI-B), offline on simulated runs with the
+positioner's real fixes: the truth stays inside at the promised rate, the heading converges, a
+wrong fix is absorbed by q = 1 and named, and q = 0 cannot absorb it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.messages import Fix
+from shared.risk import misses_allowed
+from shared.robust import RobustConfig, RobustEstimator, _wrap_heading
+from sim_feeder.offline import pose_contains, robust_rounds
+
+
+def summary(records) -> dict:
+    domains = [r for r in records if not r.empty]
+    widths = np.array([r.widths for r in domains])
+    return {
+        "rounds": len(records),
+        "domains": len(domains),
+        "misses": sum(not r.inside for r in domains),
+        "R": max(r.pose.R for r in records),
+        "heading_deg": np.degrees(widths[:, 2]) if len(domains) else np.array([]),
+    }
+
+
+@pytest.mark.parametrize(("name", "every", "budget"), [("paris-short", 2, 0.25), ("paris-loop", 8, 0.2)])
+def test_domains_hold_the_truth_at_the_promised_rate(offline_run, name, every, budget):
+    run, fixes = offline_run(name)
+    records = list(robust_rounds(run, fixes, RobustConfig(q=1), every=every, budget_s=budget))
+    s = summary(records)
+    print(
+        f"{name}: {s['rounds']} rounds, {s['domains']} domains, {s['misses']} miss the truth"
+        f" (R = {s['R']:.2g});"
+        f" heading width p50 {np.median(s['heading_deg']):.1f}°, min {s['heading_deg'].min():.1f}°"
+    )
+    assert s["domains"] >= 0.8 * s["rounds"]
+    assert s["misses"] <= misses_allowed(s["domains"], s["R"]), "more misses than the risk R explains"
+    # the heading converges from [−π, π] (the first rounds) to a few degrees at best, tens typically
+    assert np.median(s["heading_deg"]) < 45.0
+    assert s["heading_deg"].min() < 10.0 if name == "paris-loop" else s["heading_deg"].min() < 40.0
+
+
+def clean_fixes(run, r: float, every: int = 30, half: float = 3.0, seed: int = 4) -> list[Fix]:
+    """One fix per epoch: every ``every`` samples a ±half box around the truth (randomly placed),
+    the others insufficient — a controlled history for fault injection."""
+    tr = run.track
+    rng = np.random.default_rng(seed)
+    step = round(run.scenario.odometry.rate_hz / run.scenario.gnss.rate_hz)
+    out = []
+    for i, ep in enumerate(run.epochs):
+        k = i * step
+        if k % every == 0 and k >= 200:
+            c = np.array([tr.e[k], tr.n[k], tr.u[k]]) + rng.uniform(-0.8 * half, 0.8 * half, 3)
+            hull = np.stack([c - half, c + half], axis=-1).reshape(-1)
+            out.append(Fix(t=ep.t, status="ok", n_sats=4, risk=r, hull=hull, boxes=np.zeros((0, 4))))
+        else:
+            out.append(Fix(t=ep.t, status="insufficient", n_sats=1, risk=r, boxes=np.zeros((0, 4))))
+    return out
+
+
+def test_one_wrong_fix_q1_keeps_the_truth_and_names_it_q0_does_not(offline_run):
+    run, _ = offline_run("paris-short")
+    bad_t = run.epochs[96].t  # a fix in the middle of the buffer at the last round
+
+    def inject(i, fix):
+        if fix.t == bad_t:
+            h = fix.hull.copy()
+            h[:4] += 25.0  # 25 m off in e and n
+            return fix.model_copy(update={"hull": h})
+        return fix
+
+    first = {}
+    for q in (0, 1):
+        cfg = RobustConfig(q=q)
+        fixes = clean_fixes(run, cfg.r)
+        recs = robust_rounds(run, fixes, cfg, every=1, budget_s=2.0, fix_filter=inject, start_t=bad_t + 6.0)
+        first[q] = next(recs)
+    q1, q0 = first[1], first[0]
+    assert q1.inside and not q1.empty
+    assert q1.pose.outlier_t == [bad_t], "the wrong fix was not named"
+    # q = 0 cannot absorb it: the domain is empty (and the fixes dropped are named) or misses the truth
+    assert q0.empty or not q0.inside
+    if q0.empty:
+        assert q0.pose.dropped_t
+
+
+def test_a_fix_at_another_risk_raises_an_alarm(offline_run):
+    run, _ = offline_run("paris-short")
+    est = RobustEstimator(run.scenario.odometry.bounds(), None, RobustConfig())
+    fixes = clean_fixes(run, est.r * 3)
+    for f in fixes:
+        est.on_fix(f)
+    assert est.risk_mismatches == sum(f.status == "ok" for f in fixes)
+
+
+def test_heading_branches():
+    box = np.array([[0.0, 1.0], [0.0, 1.0], [3.0 + 2 * math.pi, 3.4 + 2 * math.pi]])
+    w = _wrap_heading(box)
+    # midpoint 3.2 + 2π → 3.2 − 2π: the same headings, shifted by 4π, rounded outward
+    assert -math.pi <= 0.5 * (w[2, 0] + w[2, 1]) < math.pi
+    assert w[2, 0] <= 3.0 - 2 * math.pi <= 3.4 - 2 * math.pi <= w[2, 1] and w[2, 1] - w[2, 0] < 0.4 + 1e-9
+    boxes = np.array([[[0.0, 1.0], [0.0, 1.0], [3.0, 3.4]]])
+    assert pose_contains(boxes, np.array([0.5, 0.5, 3.2 - 2 * math.pi]))  # the same heading, other branch
+    assert not pose_contains(boxes, np.array([0.5, 0.5, 0.0]))
+    assert not pose_contains(np.zeros((0, 3, 2)), np.zeros(3))
