@@ -53,7 +53,7 @@ class WorkerPool:
         vehicle: str,
         local: LocalSolver,
         *,
-        chunks_per_worker: int = 4,
+        chunks_per_worker: int = 8,
         reply_margin_s: float = 0.03,
         max_workers: int = 64,
     ) -> None:
@@ -134,7 +134,7 @@ class WorkerPool:
                 msg = problem.job(job_id, self.vehicle, job.boxes, left - self.reply_margin_s, share)
                 reply: SiviaResult | None = None
                 try:
-                    replies = self.bus.get(key, SiviaResult, payload=msg, timeout=left)
+                    replies = self.bus.get(key, SiviaResult, payload=msg, timeout=max(left - 0.01, 0.01))
                     reply = next((r for _, r in replies if r.job_id == job_id), None)
                 except BusError as err:
                     log.warning("worker %s failed job %s: %s", worker, job_id, err)

@@ -217,6 +217,7 @@ class RobustEstimator:
         self.r = self.config.r  # position risk of the fixes, from R, o and q (Eq. 12 inverted)
         self.risk_mismatches = 0
         self.last: PoseDomain | None = None  # the last non-empty robust domain
+        self.last_round: tuple[HorizonProblem, Array] | None = None
         self.counts = {"rounds": 0, "empty": 0, "prior_rejected": 0, "fixes_dropped": 0, "outliers": 0}
 
     def warm_up(self) -> None:
@@ -330,6 +331,7 @@ class RobustEstimator:
                 self.counts["prior_rejected"] += 1
         dropped: list[float] = []
         used = lost = 0
+        self.last_round = (p, x0)  # the round's data and initial domain, for benches and replays
         while True:
             left = budget - (time.perf_counter() - t0)
             res = solver(p, x0, max(left, 1e-3))

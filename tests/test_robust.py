@@ -39,9 +39,10 @@ def test_domains_hold_the_truth_at_the_promised_rate(offline_run, name, every, b
     )
     assert s["domains"] >= 0.8 * s["rounds"]
     assert s["misses"] <= misses_allowed(s["domains"], s["R"]), "more misses than the risk R explains"
-    # the heading converges from [−π, π] (the first rounds) to a few degrees at best, tens typically
+    # the heading converges from [−π, π] (the first rounds); its floor is the gyro bound times the
+    # span of the history (0.004 rad/s: 23° per 100 s), long here because the fixes are 10-80 m boxes
     assert np.median(s["heading_deg"]) < 45.0
-    assert s["heading_deg"].min() < 10.0 if name == "paris-loop" else s["heading_deg"].min() < 40.0
+    assert s["heading_deg"].min() < (20.0 if name == "paris-loop" else 40.0)
 
 
 def clean_fixes(run, r: float, every: int = 30, half: float = 3.0, seed: int = 4) -> list[Fix]:

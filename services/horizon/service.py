@@ -25,7 +25,7 @@ from shared.service import Service, ServiceConfig
 class HorizonServiceConfig(ServiceConfig, MapSource):
     robust: RobustConfig = RobustConfig()
     use_pool: bool = True
-    chunks_per_worker: int = 4
+    chunks_per_worker: int = 8
     #: odometry error bounds (|Δv| ≤ dv_rel·|v| + dv_abs, |Δω| ≤ dw); default: the scenario's
     bounds: dict[str, float] | None = None
 

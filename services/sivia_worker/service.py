@@ -43,7 +43,6 @@ class SiviaWorker(Service):
 
     def setup(self) -> None:
         cfg: SiviaWorkerConfig = self.config  # type: ignore[assignment]
-        numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))
         self.maps: OrderedDict[tuple[str, float | None], tuple[RoadContractor, RoadRaster | None]] = (
             OrderedDict()
         )
@@ -89,6 +88,8 @@ class SiviaWorker(Service):
 
     def _on_job(self, req: Request) -> SiviaResult:
         t0 = time.perf_counter()
+        # numba's thread count is per calling thread: set it on the one that runs the jobs
+        numba.set_num_threads(min(self.config.threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
         self.counters.inc("in")
         job = req.decode(SiviaJob)  # a MessageError is counted and answered by the bus
         scope, _ = keys.parse(req.key)
