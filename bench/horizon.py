@@ -210,25 +210,51 @@ def measure(console, Table, rounds, local, pool1, pool2, dmap) -> dict:
         )
     console.print(t)
 
-    # the pessimism curve: in process, hull area vs time budget, relative to unbudgeted
-    budgets = (0.05, 0.1, 0.2, 0.4, 0.8)
-    curve = {b: [] for b in budgets}
-    for r in rows:
-        p, x0, ref_area = r["p10"], None, area(r["ref"].boxes)
-        x0 = next(x for (pp, x, _) in rounds if pp.t == r["t"])
-        for b in budgets:
-            res = local(p, x0, b)
-            curve[b].append(area(res.boxes) / max(ref_area, 1e-9))
-    t2 = Table(title="pessimism curve (o = 10, in process): hull area / unbudgeted hull area")
-    for col in ("budget", "median", "max"):
-        t2.add_column(col, justify="right")
-    for b in budgets:
-        t2.add_row(f"{b * 1e3:.0f} ms", f"{np.median(curve[b]):.3f}", f"{np.max(curve[b]):.3f}")
-    console.print(t2)
-
-    # the price of the shortcuts, on the first three rounds: macro-steps and the raster vs per sample
+    # the pessimism curve: in process, hull area and volume vs time budget, relative to unbudgeted;
+    # also with the road raster inside the passes (relative to the same unbudgeted reference)
     raster = RoadRaster.from_map(dmap, 0.25)
     raster.warm_up()
+    budgets = (0.05, 0.1, 0.2, 0.4, 0.8)
+    curve = {(b, ras): [] for b in budgets for ras in (False, True)}
+    for r in rows:
+        ref = r["ref"].boxes
+        ref_area, ref_vol = area(ref), float(iv.box_volume(ref).sum())
+        x0 = next(x for (pp, x, _) in rounds if pp.t == r["t"])
+        for ras in (False, True):
+            p = replace(r["p10"], raster_cell=0.25 if ras else None)
+            solver = LocalSolver(local.road, raster if ras else None)
+            for b in budgets:
+                res = solver(p, x0, b)
+                vol = float(iv.box_volume(res.boxes).sum())
+                curve[(b, ras)].append((area(res.boxes) / max(ref_area, 1e-9), vol / max(ref_vol, 1e-12)))
+    t2 = Table(title="pessimism curve (o = 10, in process): result / unbudgeted result (exact passes)")
+    for col in (
+        "budget",
+        "hull area p50",
+        "hull area max",
+        "volume p50",
+        "volume max",
+        "+raster: volume p50",
+    ):
+        t2.add_column(col, justify="right")
+    for b in budgets:
+        a = np.array(curve[(b, False)])
+        ar = np.array(curve[(b, True)])
+        t2.add_row(
+            f"{b * 1e3:.0f} ms",
+            f"{np.median(a[:, 0]):.3f}",
+            f"{a[:, 0].max():.3f}",
+            f"{np.median(a[:, 1]):.3f}",
+            f"{a[:, 1].max():.3f}",
+            f"{np.median(ar[:, 1]):.3f}",
+        )
+    console.print(t2)
+    x0_share = [
+        area(r["ref"].boxes) / area(next(x for (pp, x, _) in rounds if pp.t == r["t"])[None]) for r in rows
+    ]
+    console.print(f"unbudgeted hull area / initial-domain area: median {np.median(x0_share):.3f}")
+
+    # the price of the shortcuts, on the first three rounds: macro-steps and the raster vs per sample
     t3 = Table(title="pessimism of the shortcuts (o = 10, unbudgeted): vs the per-sample path (macro = 1)")
     for col in ("variant", "time (sum)", "hull area (sum) ratio", "volume (sum) ratio"):
         t3.add_column(col, justify="right")
@@ -273,6 +299,8 @@ def measure(console, Table, rounds, local, pool1, pool2, dmap) -> dict:
         "deadline_area_ratio_max": round(max(ratios), 4),
         "macro10_area_ratio": round(sums["rotated macro-steps m = 10"][1] / base[1], 4),
         "raster_area_ratio": round(sums["m = 10 + raster road in the passes"][1] / base[1], 4),
+        "volume_ratio_at_400ms": round(float(np.median(np.array(curve[(0.4, False)])[:, 1])), 4),
+        "volume_ratio_at_400ms_raster": round(float(np.median(np.array(curve[(0.4, True)])[:, 1])), 4),
         "targets": {
             "deadline_ms": DEADLINE_S * 1e3,
             "deadline_area_ratio_max": TARGET_AREA,
