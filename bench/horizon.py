@@ -5,8 +5,9 @@ road raster cost in pessimism against the per-sample path.
 
 Rounds are those the robust estimator (o = 15, q = 1) meets offline with the positioner's fixes,
 sampled along the run after initialization; o = 5 and 10 keep the newest fixes of the same rounds.
-"Unbudgeted" means SIVIA until ε or its box cap (20,000). Workers run their kernels on one thread
-each (a pool scales by processes); "in process" uses both cores.
+"Unbudgeted" means SIVIA until ε or its box cap (20,000). Rounds use the service's configuration
+(rotated macro-steps of 10 samples, the road raster in the passes). Workers run their kernels on
+one thread each (a pool scales by processes); "in process" uses both cores.
 
 Targets (o = 10, q = 1): with 2 workers every round meets a 500 ms deadline with a hull area
 ≤ 1.25× the unbudgeted one; 2 workers ≥ 1.7× faster than 1 on unbudgeted rounds (the median ratio).
@@ -110,7 +111,10 @@ def main() -> int:
     dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
     road = RoadContractor(dmap, dims=(0, 1), planar=True)
     road.warm_up()
-    local = LocalSolver(road)
+    raster = RoadRaster.from_map(dmap, cfg.raster_cell) if cfg.raster_cell else None
+    if raster is not None:
+        raster.warm_up()
+    local = LocalSolver(road, raster)  # the service's configuration: the road raster in the passes
     from shared.horizon import warm_up
 
     warm_up()
@@ -143,7 +147,7 @@ def main() -> int:
             for pool in (pool1, pool2):  # first jobs fetch the map: not timed
                 p, x0, _ = rounds[0]
                 pool(newest(p, 10), x0, 2.0)
-            results = measure(console, Table, rounds, local, pool1, pool2, dmap)
+            results = measure(console, Table, rounds, local, pool1, pool2)
             pool1.close()
             pool2.close()
     finally:
@@ -158,7 +162,7 @@ def main() -> int:
     return 0
 
 
-def measure(console, Table, rounds, local, pool1, pool2, dmap) -> dict:
+def measure(console, Table, rounds, local, pool1, pool2) -> dict:
     rows = []
     for p15, x0, _truth in rounds:
         row = {"t": p15.t}
@@ -211,42 +215,39 @@ def measure(console, Table, rounds, local, pool1, pool2, dmap) -> dict:
     console.print(t)
 
     # the pessimism curve: in process, hull area and volume vs time budget, relative to unbudgeted;
-    # also with the road raster inside the passes (relative to the same unbudgeted reference)
-    raster = RoadRaster.from_map(dmap, 0.25)
-    raster.warm_up()
+    # also with exact passes (no raster), relative to the same reference
     budgets = (0.05, 0.1, 0.2, 0.4, 0.8)
-    curve = {(b, ras): [] for b in budgets for ras in (False, True)}
+    curve = {(b, ras): [] for b in budgets for ras in (True, False)}
     for r in rows:
         ref = r["ref"].boxes
         ref_area, ref_vol = area(ref), float(iv.box_volume(ref).sum())
         x0 = next(x for (pp, x, _) in rounds if pp.t == r["t"])
-        for ras in (False, True):
-            p = replace(r["p10"], raster_cell=0.25 if ras else None)
-            solver = LocalSolver(local.road, raster if ras else None)
+        for ras in (True, False):
+            p = replace(r["p10"], raster_cell=r["p10"].raster_cell if ras else None)
             for b in budgets:
-                res = solver(p, x0, b)
+                res = local(p, x0, b)
                 vol = float(iv.box_volume(res.boxes).sum())
                 curve[(b, ras)].append((area(res.boxes) / max(ref_area, 1e-9), vol / max(ref_vol, 1e-12)))
-    t2 = Table(title="pessimism curve (o = 10, in process): result / unbudgeted result (exact passes)")
+    t2 = Table(title="pessimism curve (o = 10, in process): result / unbudgeted result")
     for col in (
         "budget",
         "hull area p50",
         "hull area max",
         "volume p50",
         "volume max",
-        "+raster: volume p50",
+        "exact passes: volume p50",
     ):
         t2.add_column(col, justify="right")
     for b in budgets:
-        a = np.array(curve[(b, False)])
-        ar = np.array(curve[(b, True)])
+        a = np.array(curve[(b, True)])
+        ae = np.array(curve[(b, False)])
         t2.add_row(
             f"{b * 1e3:.0f} ms",
             f"{np.median(a[:, 0]):.3f}",
             f"{a[:, 0].max():.3f}",
             f"{np.median(a[:, 1]):.3f}",
             f"{a[:, 1].max():.3f}",
-            f"{np.median(ar[:, 1]):.3f}",
+            f"{np.median(ae[:, 1]):.3f}",
         )
     console.print(t2)
     x0_share = [
@@ -259,18 +260,19 @@ def measure(console, Table, rounds, local, pool1, pool2, dmap) -> dict:
     for col in ("variant", "time (sum)", "hull area (sum) ratio", "volume (sum) ratio"):
         t3.add_column(col, justify="right")
     variants = {
-        "per sample (macro = 1)": (1, None),
-        "rotated macro-steps m = 10": (10, None),
-        "m = 10 + raster road in the passes": (10, raster),
-        "rotated macro-steps m = 20": (20, None),
+        "per sample (macro = 1)": (1, False),
+        "rotated macro-steps m = 10": (10, False),
+        "m = 10 + raster road in the passes": (10, True),
+        "rotated macro-steps m = 20": (20, False),
     }
     sums = {}
+    raster = local.raster  # the service default has one (raster_cell = 0.25 m)
     for name, (m, ras) in variants.items():
         tot_t = tot_a = tot_v = 0.0
         for r in rows[:3]:
             x0 = next(x for (pp, x, _) in rounds if pp.t == r["t"])
-            p = replace(r["p10"], macro=m, raster_cell=0.25 if ras is not None else None)
-            solver = LocalSolver(local.road, ras)
+            p = replace(r["p10"], macro=m, raster_cell=raster.cell if ras else None)
+            solver = LocalSolver(local.road, raster)
             res, dt = timed(solver, p, x0, UNBUDGETED)
             tot_t += dt
             tot_a += area(res.boxes)
@@ -299,8 +301,8 @@ def measure(console, Table, rounds, local, pool1, pool2, dmap) -> dict:
         "deadline_area_ratio_max": round(max(ratios), 4),
         "macro10_area_ratio": round(sums["rotated macro-steps m = 10"][1] / base[1], 4),
         "raster_area_ratio": round(sums["m = 10 + raster road in the passes"][1] / base[1], 4),
-        "volume_ratio_at_400ms": round(float(np.median(np.array(curve[(0.4, False)])[:, 1])), 4),
-        "volume_ratio_at_400ms_raster": round(float(np.median(np.array(curve[(0.4, True)])[:, 1])), 4),
+        "volume_ratio_at_400ms": round(float(np.median(np.array(curve[(0.4, True)])[:, 1])), 4),
+        "volume_ratio_at_400ms_exact_passes": round(float(np.median(np.array(curve[(0.4, False)])[:, 1])), 4),
         "targets": {
             "deadline_ms": DEADLINE_S * 1e3,
             "deadline_area_ratio_max": TARGET_AREA,

@@ -83,6 +83,38 @@ def _rect(s: Array, i0: int, i1: int, j0: int, j1: int) -> int:
     return s[i1 + 1, j1 + 1] - s[i0, j1 + 1] - s[i1 + 1, j0] + s[i0, j0]
 
 
+@numba.njit(cache=True, inline="always")
+def _slab(s: Array, axis: int, a: int, b: int, c0: int, c1: int) -> int:
+    """Occupied cells with index a..b along ``axis`` and c0..c1 across it."""
+    return _rect(s, a, b, c0, c1) if axis == 0 else _rect(s, c0, c1, a, b)
+
+
+@numba.njit(cache=True)
+def _first(s: Array, axis: int, lo: int, hi: int, c0: int, c1: int) -> int:  # pragma: no cover
+    """The lowest index in lo..hi along ``axis`` whose slice is occupied (some is)."""
+    start = lo
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if _slab(s, axis, start, mid, c0, c1) > 0:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@numba.njit(cache=True)
+def _last(s: Array, axis: int, lo: int, hi: int, c0: int, c1: int) -> int:  # pragma: no cover
+    """The highest index in lo..hi along ``axis`` whose slice is occupied (some is)."""
+    end = hi
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if _slab(s, axis, mid, end, c0, c1) > 0:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
 @numba.njit(cache=True)
 def raster_contract(s: Array, x0: float, y0: float, cell: float, b: Array) -> bool:  # pragma: no cover
     """Contract the (e, n) rows of one box ``b`` (≥ 2, 2) in place; False when it leaves the road."""
@@ -100,38 +132,10 @@ def raster_contract(s: Array, x0: float, y0: float, cell: float, b: Array) -> bo
     if _rect(s, i0, i1, j0, j1) == 0:
         return False
     # first and last occupied column, then row within them: binary searches on the integral image
-    lo, hi = i0, i1
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if _rect(s, i0, mid, j0, j1) > 0:
-            hi = mid
-        else:
-            lo = mid + 1
-    a0 = lo
-    lo, hi = a0, i1
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if _rect(s, mid, i1, j0, j1) > 0:
-            lo = mid
-        else:
-            hi = mid - 1
-    a1 = lo
-    lo, hi = j0, j1
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if _rect(s, a0, a1, j0, mid) > 0:
-            hi = mid
-        else:
-            lo = mid + 1
-    c0 = lo
-    lo, hi = c0, j1
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if _rect(s, a0, a1, mid, j1) > 0:
-            lo = mid
-        else:
-            hi = mid - 1
-    c1 = lo
+    a0 = _first(s, 0, i0, i1, j0, j1)
+    a1 = _last(s, 0, a0, i1, j0, j1)
+    c0 = _first(s, 1, j0, j1, a0, a1)
+    c1 = _last(s, 1, c0, j1, a0, a1)
     elo, ehi = dn(x0 + a0 * cell), up(x0 + (a1 + 1) * cell)
     nlo, nhi = dn(y0 + c0 * cell), up(y0 + (c1 + 1) * cell)
     b[0, 0], b[0, 1] = max(b[0, 0], elo), min(b[0, 1], ehi)

@@ -58,7 +58,7 @@ class RobustConfig(BaseModel):
     budget_s: float = Field(0.4, gt=0.0)
     max_boxes: int = Field(20000, ge=16, le=20000)
     macro: int = Field(10, ge=1, le=1000)  # odometry samples per rotated macro-step (1: per sample)
-    raster_cell: float | None = Field(None, gt=0.0)  # road raster inside the passes (None: off)
+    raster_cell: float | None = Field(0.25, gt=0.0)  # road raster inside the passes (None: off)
     min_fixes: int = Field(3, ge=1)  # no domain from fewer buffered fixes (nor from ≤ q)
     prior: bool = True  # use the previous domain, propagated, as the prior
     drop_outliers: bool = True
