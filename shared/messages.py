@@ -342,6 +342,9 @@ class SiviaJob(Message):
     macro: Annotated[int, Field(ge=1, le=1000)] = 10
     heading_first_below: Annotated[float, Field(gt=0.0)] = 0.0873
     raster_cell: Annotated[float, Field(gt=0.0)] | None = None
+    # the sender's wall-clock deadline (Unix seconds): a job still queued past it is answered at
+    # once, unprocessed (on one host or NTP-synchronised hosts)
+    deadline: Annotated[float, Field(gt=0.0)] | None = None
 
     @model_validator(mode="after")
     def _fixes_have_times(self) -> SiviaJob:
@@ -360,6 +363,9 @@ class SiviaResult(Message):
     n_pending: Annotated[int, Field(ge=0)] = 0
     timed_out: bool = False
     compute_ms: NonNeg = 0.0
+    # "solved" (within the budget, maybe cut by it: timed_out), or returned whole: "stale" (the job
+    # waited past its deadline), "map_loading" (the worker is still fetching the job's map)
+    status: Literal["solved", "stale", "map_loading"] = "solved"
 
 
 class ServiceStatus(Message):

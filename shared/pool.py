@@ -5,9 +5,11 @@ left after a few contractions, so that the chunks hold the work evenly); the chu
 into jobs, and one thread per live worker pulls the next job, sends it to its worker with what is
 left of the deadline and collects the partial subpaving. Whatever misses the deadline comes back
 whole: a job never sent, a worker that errs, answers garbage, or dies mid-round (Zenoh ends its
-query at once with no reply). A failed job goes back to the queue once if there is time left, so
-that a live worker can take it; the failed worker is not used again in this round and is counted
-lost. The union of every returned box is the round's subpaving: coarser where work was lost, never
+query at once with no reply). A failed job goes back to the queue, so that a live worker can take
+it; the failed worker is not used again in this round and is counted lost. A worker that answers
+a job unprocessed (its map still loading, or the job stale behind another) is not lost, only left
+out of the round. Jobs nobody took are solved in this process with what is left of the deadline.
+The union of every returned box is the round's subpaving: coarser where work was lost, never
 wrong. With no live worker the round is solved in this process.
 """
 
@@ -132,6 +134,7 @@ class WorkerPool:
                     return
                 job_id = f"{int(problem.t * 1000)}-{next(self._seq)}"
                 msg = problem.job(job_id, self.vehicle, job.boxes, left - self.reply_margin_s, share)
+                msg.deadline = time.time() + left - self.reply_margin_s
                 reply: SiviaResult | None = None
                 try:
                     replies = self.bus.get(key, SiviaResult, payload=msg, timeout=max(left - 0.01, 0.01))
@@ -143,25 +146,40 @@ class WorkerPool:
                     if reply is None:
                         self.counts["jobs_failed"] += 1
                         lost.add(worker)
+                    elif reply.status != "solved":
+                        self.counts[f"jobs_{reply.status}"] = self.counts.get(f"jobs_{reply.status}", 0) + 1
                     else:
                         used.add(worker)
                         results.append(np.asarray(reply.boxes, dtype=float).reshape(-1, 3, 2))
                         stats["processed"] += reply.n_processed
                         stats["timed_out"] += int(reply.timed_out)
-                if reply is None:
+                if reply is None or reply.status != "solved":
+                    # failed (lost), or not ready (a map loading, a backlog): another worker may take
+                    # the job, or this process at the end; this worker sits the rest of the round out
                     job.tries += 1
-                    jobs.put(job)  # another worker may take it; otherwise it comes back whole
+                    jobs.put(job)
                     return
 
         futures = [self._executor.submit(run, w) for w in workers]
         for f in futures:
             f.result()
-        left_whole = []
+        rest = []
         while True:
             try:
-                left_whole.append(jobs.get_nowait().boxes)
+                rest.append(jobs.get_nowait().boxes)
             except queue.Empty:
                 break
+        left_whole = []
+        if rest:  # no worker took these: solve them here with what is left of the deadline
+            left = deadline - time.monotonic()
+            if left > 0.02:
+                self.counts["jobs_local"] = self.counts.get("jobs_local", 0) + len(rest)
+                res = self.local(problem, np.concatenate(rest), left)
+                results.append(res.boxes)
+                stats["processed"] += res.n_processed
+                stats["timed_out"] += int(res.timed_out)
+            else:
+                left_whole = rest
         parts = [b for b in (*done, *results, *left_whole) if b.shape[0]]
         boxes = np.concatenate(parts) if parts else np.empty((0, 3, 2))
         boxes = boxes[~iv.box_empty(boxes)]

@@ -20,7 +20,7 @@ from tests.test_robust import clean_fixes
 def test_horizon_service_with_a_worker(bus: Bus, router, procs, offline_run, wait_for):
     run, _ = offline_run("paris-short")
     serve_map(bus, run)
-    start_workers(procs, bus, ["hw"])
+    start_workers(procs, bus, ["hw"], run)
     proc = procs.start("-m", "services.horizon", "--vehicle", "car7", "--set", 'scenario="paris-short"')
     assert bus.wait_alive(keys.alive("car7", "horizon", "0"), timeout=90), procs.stop(proc)
     poses: list[PoseDomain] = []

@@ -55,16 +55,29 @@ def covers(boxes: np.ndarray, truth: np.ndarray) -> bool:
     return bool(iv.box_contains(boxes, np.broadcast_to(truth, (boxes.shape[0], 3))).any())
 
 
-def start_workers(procs, bus: Bus, names: list[str]):
+def start_workers(procs, bus: Bus, names: list[str], run=None):
+    """Start workers and wait for their tokens; with ``run``, also until each has loaded its map
+    (the first job for a map is answered ``map_loading`` while the worker fetches it)."""
     ps = {w: procs.start("-m", "services.sivia_worker", "--instance", w) for w in names}
     for w, p in ps.items():
         assert bus.wait_alive(keys.alive(keys.POOL, "sivia_worker", w), timeout=90), procs.stop(p)
+    if run is not None:
+        prob, truth = problem_at(run, 600)
+        for w, p in ps.items():
+            deadline = time.monotonic() + 60
+            while True:
+                job = prob.job("prime", "car1", x0_around(truth)[None], 1.0, 100)
+                replies = bus.get(keys.sivia_job("car1", w), SiviaResult, payload=job, timeout=10, wait=True)
+                if replies and replies[0][1].status == "solved":
+                    break
+                assert time.monotonic() < deadline, procs.stop(p)
+                time.sleep(0.1)
     return ps
 
 
 def test_pool_matches_the_local_result_and_uses_every_worker(bus, router, procs, run):
     serve_map(bus, run)
-    start_workers(procs, bus, ["a", "b"])
+    start_workers(procs, bus, ["a", "b"], run)
     dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
     road = RoadContractor(dmap, dims=(0, 1), planar=True)
     pool = WorkerPool(bus, "car1", LocalSolver(road))
@@ -84,7 +97,7 @@ def test_pool_matches_the_local_result_and_uses_every_worker(bus, router, procs,
 
 def test_a_worker_killed_mid_round_loses_its_chunk_not_the_truth(bus, router, procs, run):
     serve_map(bus, run)
-    ps = start_workers(procs, bus, ["w1", "w2"])
+    ps = start_workers(procs, bus, ["w1", "w2"], run)
     dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
     road = RoadContractor(dmap, dims=(0, 1), planar=True)
     pool = WorkerPool(bus, "car1", LocalSolver(road))
@@ -131,8 +144,14 @@ def test_worker_rejects_bad_jobs_with_a_reason(bus, router, procs, run, wait_for
     p, truth = problem_at(run, 600)
     job = p.job("j1", "car1", x0_around(truth)[None], 1.0, 1000)
     key = keys.sivia_job("car1", "x")
-    [(_, ok)] = bus.get(key, SiviaResult, payload=job, timeout=20, wait=True)
+    [(_, first)] = bus.get(key, SiviaResult, payload=job, timeout=20, wait=True)
+    assert first.status == "map_loading" and first.boxes.shape == job.boxes.shape  # the chunk, whole
+    assert wait_for(lambda: bus.get(key, SiviaResult, payload=job, timeout=5)[0][1].status == "solved", 30)
+    [(_, ok)] = bus.get(key, SiviaResult, payload=job, timeout=5)
     assert ok.job_id == "j1" and covers(ok.boxes.reshape(-1, 3, 2), truth)
+    stale = job.model_copy(update={"deadline": time.time() - 1.0})
+    [(_, st)] = bus.get(key, SiviaResult, payload=stale, timeout=5)
+    assert st.status == "stale" and st.boxes.shape == job.boxes.shape
     wrong_vehicle = job.model_copy(update={"vehicle": "car2"})
     with pytest.raises(Exception, match="is for 'car2'"):
         bus.get(key, SiviaResult, payload=wrong_vehicle, timeout=5)
@@ -140,8 +159,15 @@ def test_worker_rejects_bad_jobs_with_a_reason(bus, router, procs, run, wait_for
     with pytest.raises(Exception, match="q = 50"):
         bus.get(key, SiviaResult, payload=bad_q, timeout=5)
     unknown_map = job.model_copy(update={"map_id": "nowhere"})
-    with pytest.raises(Exception, match="nowhere"):
-        bus.get(key, SiviaResult, payload=unknown_map, timeout=20)
+
+    def rejected() -> bool:
+        try:
+            bus.get(key, SiviaResult, payload=unknown_map, timeout=5)
+        except Exception as err:
+            return "nowhere" in str(err)
+        return False
+
+    assert wait_for(rejected, timeout=30), "a map nobody serves was not reported"
     with pytest.raises(Exception, match="invalid"):
         bus.get(key, SiviaResult, payload=b"\x00garbage", timeout=5)
 

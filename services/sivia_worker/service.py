@@ -2,14 +2,18 @@
 ``setloc/pool/alive/sivia_worker/<worker>``.
 
 Each job is a chunk of a horizon round (:class:`~shared.messages.SiviaJob`): the worker rebuilds the
-round's horizon contractor (Alg. 5–6) from the job, fetches the job's map by id once and caches it
-(with its road contractor), runs SIVIA on the chunk within the job's budget and replies with every
-box, pending ones included (:class:`~shared.messages.SiviaResult`). Jobs are solved one at a time;
-the kernels run on ``threads`` threads (1 by default: a pool scales by processes).
+round's horizon contractor (Alg. 5–6) from the job, runs SIVIA on the chunk within the job's budget
+and replies with every box, pending ones included (:class:`~shared.messages.SiviaResult`). The map
+of a job is fetched by id (``setloc/map/<id>``) on a thread of its own the first time it is seen,
+with its road contractor and raster, and kept; until it is ready, and for a job that waited past
+its deadline, the chunk goes back whole at once (``status``), so a worker never falls behind its
+queue. Jobs are solved one at a time; the kernels run on ``threads`` threads (1 by default: a pool
+scales by processes).
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict
 
@@ -32,6 +36,7 @@ class SiviaWorkerConfig(ServiceConfig):
     threads: int = Field(1, ge=1, le=64)
     map_timeout_s: float = Field(5.0, gt=0.0)
     maps_cached: int = Field(4, ge=1)
+    map_retry_s: float = Field(30.0, gt=0.0)
 
 
 class SiviaWorker(Service):
@@ -46,6 +51,9 @@ class SiviaWorker(Service):
         self.maps: OrderedDict[tuple[str, float | None], tuple[RoadContractor, RoadRaster | None]] = (
             OrderedDict()
         )
+        self.maps_lock = threading.Lock()
+        self.loading: set[tuple[str, float | None]] = set()
+        self.map_errors: dict[tuple[str, float | None], tuple[float, str]] = {}
         self.bus.queryable(keys.sivia_job_queryable(cfg.instance), self._on_job)
 
     def warm_up(self) -> None:
@@ -61,30 +69,51 @@ class SiviaWorker(Service):
 
     def _road(
         self, map_id: str | None, cell: float | None
-    ) -> tuple[RoadContractor | None, RoadRaster | None]:
-        """The road contractor (and raster) of a map, fetched by id once and kept (LRU)."""
+    ) -> tuple[RoadContractor | None, RoadRaster | None] | None:
+        """The road contractor (and raster) of a map, kept by id (LRU); None while it is loading.
+
+        A map not seen before is fetched and prepared on a thread of its own, so that no job waits
+        for it; a map that could not be fetched is an error for ``map_retry_s``, then tried again.
+        """
         if map_id is None:
             return None, None
-        cfg: SiviaWorkerConfig = self.config  # type: ignore[assignment]
         key = (map_id, cell)
-        if key not in self.maps:
-            t0 = time.perf_counter()
-            try:
-                dmap = fetch_map(self.bus, map_id, cfg.map_timeout_s)
-            except MapError as err:
-                self.counters.inc("map_errors")
-                raise QueryRejected(str(err)) from None
+        with self.maps_lock:
+            if key in self.maps:
+                self.maps.move_to_end(key)
+                return self.maps[key]
+            failed = self.map_errors.get(key)
+            if failed is not None and time.monotonic() - failed[0] < self.config.map_retry_s:
+                raise QueryRejected(failed[1])
+            if key not in self.loading:
+                self.loading.add(key)
+                threading.Thread(target=self._load, args=(key,), name=f"map-{map_id}", daemon=True).start()
+        return None
+
+    def _load(self, key: tuple[str, float | None]) -> None:
+        cfg: SiviaWorkerConfig = self.config  # type: ignore[assignment]
+        map_id, cell = key
+        t0 = time.perf_counter()
+        try:
+            dmap = fetch_map(self.bus, map_id, cfg.map_timeout_s)
             road = RoadContractor(dmap, dims=(0, 1), planar=True)
             road.warm_up()
             raster = RoadRaster.from_map(dmap, cell) if cell else None
+        except (MapError, ValueError) as err:
+            self.counters.inc("map_errors")
+            self.log.error("map %s: %s", map_id, err)
+            with self.maps_lock:
+                self.map_errors[key] = (time.monotonic(), str(err))
+                self.loading.discard(key)
+            return
+        ready = time.perf_counter() - t0
+        self.log.info("map %s: %d facets, ready in %.2f s", map_id, len(dmap.faces), ready)
+        with self.maps_lock:
             self.maps[key] = (road, raster)
-            self.log.info(
-                "map %s: %d facets, ready in %.2f s", map_id, len(dmap.faces), time.perf_counter() - t0
-            )
+            self.map_errors.pop(key, None)
+            self.loading.discard(key)
             while len(self.maps) > cfg.maps_cached:
                 self.maps.popitem(last=False)
-        self.maps.move_to_end(key)
-        return self.maps[key]
 
     def _on_job(self, req: Request) -> SiviaResult:
         t0 = time.perf_counter()
@@ -96,16 +125,27 @@ class SiviaWorker(Service):
         if scope != job.vehicle:
             self.counters.inc("jobs_rejected")
             raise QueryRejected(f"job {job.job_id} is for {job.vehicle!r} but came on {req.key}")
+
+        def whole(status: str) -> SiviaResult:
+            self.counters.inc(f"jobs_{status}")
+            return SiviaResult(
+                t=job.t, job_id=job.job_id, worker=self.config.instance, boxes=job.boxes, status=status
+            )
+
+        if job.deadline is not None and time.time() >= job.deadline:
+            return whole("stale")  # it waited behind another job past its deadline
         try:
             problem = HorizonProblem.from_job(job)
-            road, raster = self._road(job.map_id, job.raster_cell)
+            maps = self._road(job.map_id, job.raster_cell)
+            if maps is None:
+                return whole("map_loading")
+            road, raster = maps
             left = job.budget_s - (time.perf_counter() - t0)
+            if job.deadline is not None:
+                left = min(left, job.deadline - time.time())
+            if left <= 0.0:
+                return whole("stale")
             boxes = np.asarray(job.boxes, dtype=float).reshape(-1, 3, 2)
-            if left <= 0.0:  # the map took the whole budget: the chunk goes back whole
-                self.counters.inc("jobs_unprocessed")
-                return SiviaResult(
-                    t=job.t, job_id=job.job_id, worker=self.config.instance, boxes=job.boxes, timed_out=True
-                )
             max_boxes = max(min(job.max_boxes, MAX_BOXES), boxes.shape[0])
             sp = problem.solve(boxes, road, raster, budget_s=left, max_boxes=max_boxes)
         except ValueError as err:  # an inconsistent job (fix times outside the odometry, q ≥ o, ...)
