@@ -32,7 +32,7 @@ import numba
 import numpy as np
 
 from shared import interval as iv
-from shared.kernels import dn, up
+from shared.kernels import dn, kernel_array, up
 from shared.raster import RoadRaster, raster_contract
 
 Array = np.ndarray
@@ -308,8 +308,8 @@ class HorizonContractor:
         # v ± dv is itself rounded: widen outward
         vlo, vhi = iv.down(v - dv), iv.up(v + dv)
         wlo, whi = iv.down(w - bounds["dw"]), iv.up(w + bounds["dw"])
-        self.fix_t = np.ascontiguousarray(fix_t, dtype=float)
-        self.fix_boxes = np.ascontiguousarray(fix_boxes, dtype=float).reshape(-1, 2, 2)
+        self.fix_t = kernel_array(fix_t)
+        self.fix_boxes = kernel_array(np.asarray(fix_boxes, dtype=float).reshape(-1, 2, 2))
         if self.fix_t.size == 0 or not (self.t[0] <= self.fix_t.min() and self.fix_t.max() <= self.t[-1]):
             raise ValueError("every fix time must lie within the odometry span")
         if not 0 <= q < self.fix_t.size:
@@ -330,7 +330,7 @@ class HorizonContractor:
         r = self.road
         s, x0, y0, cell = (r.s, r.x0, r.y0, r.cell) if r is not None else (_NO_RASTER, 0.0, 0.0, 1.0)
         out, failed = horizon_kernel(
-            np.ascontiguousarray(boxes, dtype=float),
+            kernel_array(boxes),
             self.gam,
             self.disp,
             self.fix_node,
@@ -382,4 +382,4 @@ def propagate(box: Array, odometry: Array, bounds: dict[str, float], t_from: flo
     (Eq. 1 forward over rotated macro-steps); ``t_from`` must lie within the odometry span."""
     hc = HorizonContractor(odometry, bounds, np.array([t_from]), np.zeros((1, 2, 2)), q=0, macro=macro)
     j = int(hc.fix_node[0])
-    return _propagate(np.ascontiguousarray(box, dtype=float), hc.gam[j:], hc.disp[j:])
+    return _propagate(kernel_array(box), hc.gam[j:], hc.disp[j:])

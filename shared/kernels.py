@@ -23,6 +23,12 @@ _TINY = 2.0**-1074
 _MAX = float(np.finfo(np.float64).max)
 
 
+def kernel_array(a: Array, dtype: type = float) -> Array:
+    """``a`` as a C-contiguous, writable array for a compiled kernel. Arrays decoded from a message
+    are read-only views, and numba compiles (seconds, cold) a separate version for those."""
+    return np.require(a, dtype=dtype, requirements=["C_CONTIGUOUS", "WRITEABLE"])
+
+
 @numba.njit(cache=True, inline="always")
 def dn(x: float) -> float:
     """Outward rounding of a lower bound in compiled code (see ``shared.interval.down``)."""
@@ -195,9 +201,9 @@ class PseudorangeKernel:
         dims: tuple[int, int, int, int] = (0, 1, 2, 3),
         d: int = 4,
     ) -> None:
-        self.sats = np.ascontiguousarray(np.asarray(sats, dtype=float).reshape(-1, 3))
-        self.rho_lo = np.ascontiguousarray(np.asarray(rho_lo, dtype=float).reshape(-1))
-        self.rho_hi = np.ascontiguousarray(np.asarray(rho_hi, dtype=float).reshape(-1))
+        self.sats = kernel_array(np.asarray(sats, dtype=float).reshape(-1, 3))
+        self.rho_lo = kernel_array(np.asarray(rho_lo, dtype=float).reshape(-1))
+        self.rho_hi = kernel_array(np.asarray(rho_hi, dtype=float).reshape(-1))
         if not (self.sats.shape[0] == self.rho_lo.size == self.rho_hi.size):
             raise ValueError("one satellite position and one pseudorange interval per satellite")
         self.lin_a = np.zeros((len(linear), d))
@@ -210,7 +216,7 @@ class PseudorangeKernel:
 
     def __call__(self, boxes: Array) -> Array:
         return pseudorange_linear_kernel(
-            np.ascontiguousarray(boxes, dtype=float),
+            kernel_array(boxes),
             self.sats,
             self.rho_lo,
             self.rho_hi,

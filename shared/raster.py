@@ -25,7 +25,7 @@ import numpy as np
 
 from shared import interval as iv
 from shared.drivable import DrivableMap
-from shared.kernels import dn, up
+from shared.kernels import dn, kernel_array, up
 
 Array = np.ndarray
 
@@ -193,7 +193,7 @@ class RoadRaster:
 
     def __call__(self, boxes: Array) -> Array:
         """Contract the (e, n) components of boxes (k, d ≥ 2, 2); empty rows where they leave the road."""
-        out = _contract_all(self.s, self.x0, self.y0, self.cell, np.ascontiguousarray(boxes, dtype=float))
+        out = _contract_all(self.s, self.x0, self.y0, self.cell, kernel_array(boxes))
         empty = iv.box_empty(out)
         out[empty, :, 0], out[empty, :, 1] = np.inf, -np.inf
         return out

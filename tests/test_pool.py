@@ -11,7 +11,7 @@ import pytest
 
 from shared import interval as iv
 from shared import keys
-from shared.bus import Bus
+from shared.bus import Bus, BusError
 from shared.drivable import DrivableMap
 from shared.messages import ServiceStatus, SiviaResult
 from shared.pool import WorkerPool
@@ -67,7 +67,12 @@ def start_workers(procs, bus: Bus, names: list[str], run=None):
             deadline = time.monotonic() + 60
             while True:
                 job = prob.job("prime", "car1", x0_around(truth)[None], 1.0, 100)
-                replies = bus.get(keys.sivia_job("car1", w), SiviaResult, payload=job, timeout=10, wait=True)
+                try:
+                    replies = bus.get(
+                        keys.sivia_job("car1", w), SiviaResult, payload=job, timeout=10, wait=True
+                    )
+                except BusError:
+                    replies = []  # busy (a first compile, say): ask again
                 if replies and replies[0][1].status == "solved":
                     break
                 assert time.monotonic() < deadline, procs.stop(p)

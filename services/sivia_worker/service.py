@@ -25,7 +25,7 @@ from shared import keys
 from shared.bus import QueryRejected, Request
 from shared.drivable import DrivableMap, MapError
 from shared.map_source import fetch_map
-from shared.messages import MAX_BOXES, SiviaJob, SiviaResult
+from shared.messages import MAX_BOXES, SiviaJob, SiviaResult, decode, encode
 from shared.raster import RoadRaster
 from shared.road import RoadContractor
 from shared.robust import HorizonProblem
@@ -57,15 +57,31 @@ class SiviaWorker(Service):
         self.bus.queryable(keys.sivia_job_queryable(cfg.instance), self._on_job)
 
     def warm_up(self) -> None:
-        """Compile every kernel a job runs (the road ones on a one-facet map) before going alive."""
+        """Run one whole job (through the codec, on a one-facet map) before going alive, so that no
+        real job pays for a compilation."""
         from shared.horizon import warm_up
 
         warm_up()
         tiny = DrivableMap(
             "warm-up", np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 0.0]]), np.array([[0, 1, 2]])
         )
-        RoadContractor(tiny, dims=(0, 1), planar=True).warm_up()
-        RoadRaster.from_map(tiny, 1.0).warm_up()
+        road = RoadContractor(tiny, dims=(0, 1), planar=True)
+        raster = RoadRaster.from_map(tiny, 1.0)
+        odo = np.column_stack([np.arange(21) * 0.05, np.ones(21), np.zeros(21)])
+        fixes = np.array([[[0.0, 3.0], [0.0, 3.0]], [[0.5, 3.5], [0.0, 3.0]]])
+        problem = HorizonProblem(
+            1.0,
+            odo,
+            {"dv_rel": 0.01, "dv_abs": 0.03, "dw": 0.004},
+            np.array([0.0, 1.0]),
+            fixes,
+            1,
+            np.array([0.5, 0.5, 0.1]),
+            raster_cell=1.0,
+        )
+        x0 = np.array([[[0.0, 5.0], [0.0, 5.0], [-3.2, 3.2]]])
+        job = decode(encode(problem.job("warm-up", "warm-up", x0, 1.0, 100)), SiviaJob)
+        HorizonProblem.from_job(job).solve(np.asarray(job.boxes).reshape(-1, 3, 2), road, raster, 1.0, 100)
 
     def _road(
         self, map_id: str | None, cell: float | None
