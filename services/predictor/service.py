@@ -1,0 +1,124 @@
+"""The predictor process: subscribes to ``odom`` and ``pose/robust``, publishes ``pose`` at every
+odometry sample and answers the ``pose`` queryable.
+
+The queryable answers the latest pose, or with ``?t=<data time>`` the nearest earlier pose from a
+ring buffer of the last ``ring_s`` seconds (a clear error reply when ``t`` is not in it); with
+``format=json`` in the selector the reply is JSON, for generic Zenoh tools. Odometry and robust
+estimates are handled on one thread, in arrival order.
+"""
+
+from __future__ import annotations
+
+import bisect
+import collections
+import queue
+import threading
+import time
+
+from pydantic import Field
+
+from shared import keys
+from shared.bus import QueryRejected, Request
+from shared.map_source import MapSource, load_map
+from shared.messages import Odometry, PoseDomain
+from shared.predictor import Predictor, PredictorConfig
+from shared.raster import RoadRaster
+from shared.road import RoadContractor
+from shared.service import Service, ServiceConfig
+
+
+class PredictorServiceConfig(ServiceConfig, MapSource):
+    predictor: PredictorConfig = PredictorConfig()
+    ring_s: float = Field(300.0, gt=0.0)
+    raster_cell: float | None = Field(0.25, gt=0.0)
+    bounds: dict[str, float] | None = None  # odometry error bounds; default: the scenario's
+
+
+class PredictorService(Service):
+    """Map-constrained box-particle predictor: a pose domain at every odometry sample."""
+
+    name = "predictor"
+    config_model = PredictorServiceConfig
+
+    def setup(self) -> None:
+        cfg: PredictorServiceConfig = self.config  # type: ignore[assignment]
+        bounds = cfg.bounds
+        if bounds is None:
+            if not cfg.scenario:
+                raise ValueError("set the odometry bounds (bounds.dv_rel, .dv_abs, .dw) or a scenario")
+            from sim_feeder.scenario import load_scenario
+
+            bounds = load_scenario(cfg.scenario).odometry.bounds()
+        missing = {"dv_rel", "dv_abs", "dw"} - set(bounds)
+        if missing:
+            raise ValueError(f"the odometry bounds lack {', '.join(sorted(missing))}")
+        dmap = load_map(self.bus, cfg)
+        road = RoadContractor(dmap, dims=(0, 1), planar=True)
+        raster = RoadRaster.from_map(dmap, cfg.raster_cell) if cfg.raster_cell else None
+        self.core = Predictor(bounds, road, raster, cfg.predictor)
+        self.ring: collections.deque[PoseDomain] = collections.deque()
+        self.ring_t: collections.deque[float] = collections.deque()
+        self.ring_lock = threading.Lock()
+        self.inbox: queue.SimpleQueue[Odometry | PoseDomain] = queue.SimpleQueue()
+        self.pub = self.bus.publisher(keys.stream(cfg.vehicle, "pose"), PoseDomain)
+        self.bus.subscribe(keys.stream(cfg.vehicle, "odom"), Odometry, lambda m, _k: self.inbox.put(m))
+        self.bus.subscribe(
+            keys.stream(cfg.vehicle, "pose/robust"), PoseDomain, lambda m, _k: self.inbox.put(m)
+        )
+        self.bus.queryable(keys.stream(cfg.vehicle, "pose"), self._answer)
+
+    def warm_up(self) -> None:
+        self.core.warm_up()
+
+    def start(self) -> None:
+        threading.Thread(target=self._work, name="predictor", daemon=True).start()
+
+    def _work(self) -> None:
+        cfg: PredictorServiceConfig = self.config  # type: ignore[assignment]
+        while not self.stop.is_set():
+            try:
+                msg = self.inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                if isinstance(msg, Odometry):
+                    self.counters.inc("in")
+                    t0 = time.perf_counter()
+                    pose = self.core.on_odometry(msg)
+                    if pose is None:
+                        self.counters.inc("odometry_out_of_order")
+                        continue
+                    self.pub.put(pose)
+                    self.counters.inc("out")
+                    self.counters.inc(f"mode_{pose.mode}")
+                    self.counters.timing("predict", time.perf_counter() - t0)
+                    with self.ring_lock:
+                        self.ring.append(pose)
+                        self.ring_t.append(pose.t)
+                        while self.ring_t and self.ring_t[0] < pose.t - cfg.ring_s:
+                            self.ring.popleft()
+                            self.ring_t.popleft()
+                else:
+                    t0 = time.perf_counter()
+                    used = self.core.on_robust(msg)
+                    self.counters.inc("robust_used" if used else "robust_unused")
+                    self.counters.timing("catch_up", time.perf_counter() - t0)
+            except Exception:
+                self.log.exception("failed on %s at t=%.3f", type(msg).__name__, msg.t)
+                self.counters.inc("errors")
+
+    def _answer(self, req: Request) -> PoseDomain:
+        with self.ring_lock:
+            if not self.ring:
+                raise QueryRejected("no pose yet")
+            if "t" not in req.params:
+                return self.ring[-1]
+            try:
+                t = float(req.params["t"])
+            except ValueError:
+                raise QueryRejected(f"t={req.params['t']!r} is not a time") from None
+            i = bisect.bisect_right(self.ring_t, t) - 1
+            if i < 0 or t > self.ring_t[-1] + 1.0:
+                held = f"{self.ring_t[0]:g} to {self.ring_t[-1]:g} s"
+                raise QueryRejected(f"t={t:g} is not in the pose buffer (it holds {held})")
+            return self.ring[i]

@@ -1,0 +1,233 @@
+"""The low-latency pose predictor (PAPER §VII-B, Fig. 15): a box-particle predictor constrained by
+the map, between two (late) robust estimates.
+
+At every odometry sample the boxes are propagated with the inclusion function of Eq. (1) over the
+elapsed time (the previous sample drives it), contracted by the planar road contractor (the raster,
+then the exact facet contractor) and emptied ones dropped; their number is kept at most
+``max_boxes`` by replacing neighbours by their hull (a cover of the same set, never a smaller one).
+A robust estimate for a past time is re-propagated ("caught up") through the buffered odometry from
+its data time to now and becomes the state. Each prediction is a :class:`PoseDomain` with its
+protection levels (§VII-C): horizontal, the largest distance from the point estimate to the domain;
+along- and cross-track, the same projected on the heading of the point estimate and across it;
+heading, the largest heading distance.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared import interval as iv
+from shared.horizon import _segment, macro_segments
+from shared.kernels import kernel_array
+from shared.messages import Odometry, PoseDomain, PoseMode, ProtectionLevels
+from shared.raster import RoadRaster
+from shared.road import RoadContractor
+
+Array = np.ndarray
+
+
+class PredictorConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    max_boxes: int = Field(64, ge=1, le=4096)
+    degraded_after_s: float = Field(3.0, gt=0.0)  # robust estimate older than this: degraded mode
+    robust_mode_s: float = Field(0.5, ge=0.0)  # "robust" for this long after a robust estimate
+    odometry_buffer_s: float = Field(30.0, gt=0.0)  # how far back a robust estimate can be caught up
+    road: bool = True
+
+
+@numba.njit(cache=True, parallel=True)
+def propagate_boxes(boxes: Array, gam: Array, disp: Array) -> Array:  # pragma: no cover (compiled)
+    """Every box (k, 3, 2) forward through the rotated macro-steps ``gam``/``disp`` (Eq. 1)."""
+    out = boxes.copy()
+    for b in numba.prange(out.shape[0]):
+        for i in range(gam.shape[0]):
+            _segment(out[b], gam[i], disp[i], False)
+    return out
+
+
+def merge_boxes(boxes: Array, n: int) -> Array:
+    """At most ``n`` boxes covering ``boxes``: sorted along the domain's longest (e, n) axis, and
+    consecutive runs replaced by their hulls."""
+    k = boxes.shape[0]
+    if k <= n:
+        return boxes
+    c = 0.5 * (boxes[:, :2, 0] + boxes[:, :2, 1])
+    axis = int(np.argmax(c.max(axis=0) - c.min(axis=0)))
+    order = np.argsort(c[:, axis], kind="stable")
+    groups = np.array_split(order, n)
+    return np.stack([iv.box_hull(boxes[g]) for g in groups if g.size])
+
+
+def protection_levels(boxes: Array, point: Array) -> ProtectionLevels:
+    """Protection levels of a domain about a point estimate (e, n, ψ): the farthest corner of any box
+    from the point, overall, along the point's heading and across it; the largest heading gap."""
+    lo, hi = boxes[:, :2, 0] - point[:2], boxes[:, :2, 1] - point[:2]
+    corners = np.stack(
+        [
+            np.stack([lo[:, 0], lo[:, 1]], -1),
+            np.stack([lo[:, 0], hi[:, 1]], -1),
+            np.stack([hi[:, 0], lo[:, 1]], -1),
+            np.stack([hi[:, 0], hi[:, 1]], -1),
+        ],
+        axis=1,
+    ).reshape(-1, 2)
+    u = np.array([math.cos(point[2]), math.sin(point[2])])
+    along = corners @ u
+    cross = corners @ np.array([-u[1], u[0]])
+    dpsi = np.maximum(np.abs(boxes[:, 2, 0] - point[2]), np.abs(boxes[:, 2, 1] - point[2]))
+    return ProtectionLevels(
+        horizontal=float(np.sqrt((corners**2).sum(axis=1)).max()),
+        along=float(np.abs(along).max()),
+        cross=float(np.abs(cross).max()),
+        heading=float(dpsi.max()),
+    )
+
+
+@dataclass
+class _Odo:
+    t: list[float] = field(default_factory=list)
+    rows: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+class Predictor:
+    """The predictor's state machine: ``on_odometry`` → a pose per sample; ``on_robust`` → catch-up."""
+
+    def __init__(
+        self,
+        bounds: dict[str, float],
+        road: RoadContractor | None = None,
+        raster: RoadRaster | None = None,
+        config: PredictorConfig | None = None,
+    ) -> None:
+        self.config = config or PredictorConfig()
+        self.bounds = dict(bounds)
+        self.road = road if self.config.road else None
+        self.raster = raster if self.config.road else None
+        self.odo = _Odo()
+        self.boxes: Array | None = None  # the state, at self.t
+        self.t: float | None = None
+        self.robust: PoseDomain | None = None  # the robust estimate the state derives from
+        self.counts = {"odometry": 0, "out_of_order": 0, "catch_ups": 0, "stale_robust": 0, "emptied": 0}
+
+    def warm_up(self) -> None:
+        b = np.array([[[0.0, 1.0], [0.0, 1.0], [0.0, 0.1]]])
+        gam, disp = self._segments(np.array([[0.0, 1.0, 0.0], [0.05, 1.0, 0.0]]))
+        propagate_boxes(b, gam, disp)
+        if self.raster is not None:
+            self.raster.warm_up()
+        if self.road is not None:
+            self.road.warm_up()
+
+    def _segments(self, odo: Array) -> tuple[Array, Array]:
+        """One macro-step per odometry interval of ``odo`` (n, 3), with the stated bounds."""
+        v, w = odo[:-1, 1], odo[:-1, 2]
+        dv = self.bounds["dv_rel"] * np.abs(v) + self.bounds["dv_abs"]
+        vlo, vhi = iv.down(v - dv), iv.up(v + dv)
+        wlo, whi = iv.down(w - self.bounds["dw"]), iv.up(w + self.bounds["dw"])
+        t = kernel_array(odo[:, 0])
+        return macro_segments(
+            t, kernel_array(vlo), kernel_array(vhi), kernel_array(wlo), kernel_array(whi), t
+        )
+
+    def _step(self, boxes: Array, odo: Array) -> Array:
+        """Propagate through the odometry rows ``odo`` (first row at the boxes' time), contract, drop."""
+        gam, disp = self._segments(odo)
+        out = propagate_boxes(kernel_array(boxes), gam, disp)
+        if self.raster is not None:
+            out = self.raster(out)
+        if self.road is not None:
+            out = self.road(out)
+        out = out[~iv.box_empty(out)]
+        return merge_boxes(out, self.config.max_boxes)
+
+    def _odometry_since(self, t: float) -> Array | None:
+        """Buffered odometry rows from the last sample at or before ``t`` to now; None if ``t`` is
+        older than the buffer."""
+        ts = self.odo.t
+        i = bisect.bisect_right(ts, t) - 1
+        if i < 0:
+            return None
+        rows = np.array(self.odo.rows[i:], dtype=float)
+        rows[0, 0] = t  # the robust time may fall between two samples: the sample before drives it
+        return rows
+
+    def on_robust(self, pose: PoseDomain) -> bool:
+        """Take a robust estimate (for a past time) as the state, caught up to now. False when it
+        cannot be used: empty, older than the state's own robust estimate, or than the odometry buffer."""
+        boxes = pose.boxes.reshape(-1, 3, 2)
+        if not boxes.shape[0] or (self.robust is not None and pose.t <= self.robust.t):
+            self.counts["stale_robust"] += 1
+            return False
+        boxes = merge_boxes(np.array(boxes, dtype=float), self.config.max_boxes)
+        if self.t is None or pose.t >= self.t:
+            self.boxes, self.t, self.robust = boxes, pose.t, pose
+            return True
+        rows = self._odometry_since(pose.t)
+        if rows is None:
+            self.counts["stale_robust"] += 1
+            return False
+        caught = self._step(boxes, rows) if rows.shape[0] >= 2 else boxes
+        if not caught.shape[0]:
+            self.counts["emptied"] += 1
+            return False
+        self.boxes, self.t, self.robust = caught, float(rows[-1, 0]), pose
+        self.counts["catch_ups"] += 1
+        return True
+
+    def on_odometry(self, odo: Odometry) -> PoseDomain | None:
+        """Buffer the sample and predict to its time; None until a robust estimate exists."""
+        if self.odo.t and odo.t <= self.odo.t[-1]:
+            self.counts["out_of_order"] += 1
+            return None
+        self.counts["odometry"] += 1
+        self.odo.t.append(odo.t)
+        self.odo.rows.append((odo.t, odo.speed, odo.yaw_rate))
+        cut = bisect.bisect_left(self.odo.t, odo.t - self.config.odometry_buffer_s)
+        if cut > 1:
+            del self.odo.t[: cut - 1], self.odo.rows[: cut - 1]
+        if self.boxes is None or self.t is None:
+            return self.initializing(odo.t)
+        if odo.t > self.t:
+            rows = self._odometry_since(self.t)
+            if rows is not None and rows.shape[0] >= 2:
+                nxt = self._step(self.boxes, rows)
+                if not nxt.shape[0]:  # the road and odometry leave nothing: cannot happen with a valid state
+                    self.counts["emptied"] += 1
+                    self.boxes, self.t, self.robust = None, None, None
+                    return self.initializing(odo.t)
+                self.boxes, self.t = nxt, odo.t
+        return self.pose()
+
+    def initializing(self, t: float) -> PoseDomain:
+        return PoseDomain(t=t, source="predictor", mode="initializing", boxes=np.zeros((0, 6)), R=1.0)
+
+    def pose(self) -> PoseDomain:
+        assert self.boxes is not None and self.t is not None and self.robust is not None
+        boxes = self.boxes
+        vol = np.maximum(iv.box_volume(boxes), 1e-300)
+        centre = 0.5 * (boxes[..., 0] + boxes[..., 1])
+        point = (vol[:, None] * centre).sum(axis=0) / vol.sum()
+        age = max(self.t - self.robust.t, 0.0)
+        mode: PoseMode = "robust" if age <= self.config.robust_mode_s else "predicting"
+        if age > self.config.degraded_after_s:
+            mode = "degraded"
+        return PoseDomain(
+            t=self.t,
+            source="predictor",
+            mode=mode,
+            boxes=boxes.reshape(-1, 6),
+            hull=iv.box_hull(boxes).reshape(-1),
+            point=[float(x) for x in point],
+            pl=protection_levels(boxes, point),
+            R=self.robust.R,
+            age_s=age,
+            o=self.robust.o,
+            q=self.robust.q,
+        )

@@ -1,0 +1,170 @@
+"""The predictor (§VII-B): a valid pose domain at every odometry sample after initialization, late
+robust estimates caught up, modes and protection levels; the service over Zenoh with its ring
+buffer, JSON answers and ``setloc pose --at``."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from shared import interval as iv
+from shared import keys
+from shared.drivable import DrivableMap
+from shared.messages import Odometry, PoseDomain
+from shared.predictor import Predictor, PredictorConfig, merge_boxes, protection_levels
+from shared.robust import RobustConfig, RobustEstimator
+from sim_feeder.offline import pose_contains
+from tests.conftest import ROOT
+from tests.test_robust import clean_fixes
+
+
+@pytest.fixture(scope="module")
+def robust_stream(offline_run):
+    """paris-short with clean fixes: the odometry, and the robust estimates each tagged with the
+    odometry index at which it arrives (0.4 s after its data time, as a late estimator would)."""
+    run, _ = offline_run("paris-short")
+    dm = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
+    est = RobustEstimator(run.scenario.odometry.bounds(), dm, RobustConfig())
+    est.warm_up()
+    fixes = clean_fixes(run, est.r)
+    arrivals = []
+    for k, odo in enumerate(run.odometry):
+        est.on_odometry(odo)
+        if k % 10 == 0:
+            est.on_fix(fixes[k // 10])
+            pose = est.estimate(budget_s=0.3)
+            if pose is not None and pose.boxes.shape[0]:
+                arrivals.append((k + 8, pose))
+    return run, dm, est, arrivals
+
+
+def truth_at(run, k):
+    tr = run.track
+    return np.array([tr.e[k], tr.n[k], tr.psi[k]])
+
+
+def test_every_sample_gets_a_valid_domain_and_the_modes_follow(robust_stream):
+    run, _dm, est, arrivals = robust_stream
+    pred = Predictor(
+        run.scenario.odometry.bounds(), est.road, est.raster, PredictorConfig(degraded_after_s=2.0)
+    )
+    pred.warm_up()
+    by_k = dict(arrivals)
+    last_k = arrivals[len(arrivals) // 2][0]  # the robust estimates stop halfway
+    modes = []
+    for k, odo in enumerate(run.odometry):
+        pose = pred.on_odometry(odo)
+        assert pose is not None and pose.t == odo.t
+        modes.append(pose.mode)
+        if pose.mode != "initializing":
+            assert pose_contains(pose.boxes, truth_at(run, k)), (
+                f"truth outside the predicted domain at {odo.t}"
+            )
+            assert pose.boxes.shape[0] <= 64 and pose.pl is not None and pose.pl.horizontal > 0
+            assert pose.age_s == pytest.approx(pose.t - pred.robust.t)
+        if k in by_k and k <= last_k:
+            assert pred.on_robust(by_k[k])  # a late estimate, caught up from its data time
+    assert modes[0] == "initializing"
+    assert {"robust", "predicting", "degraded"} <= set(modes)
+    assert modes[-1] == "degraded"
+    assert pred.counts["catch_ups"] > 0
+
+
+def test_older_robust_estimates_are_not_taken(robust_stream):
+    run, _dm, est, arrivals = robust_stream
+    pred = Predictor(run.scenario.odometry.bounds(), est.road, est.raster)
+    k0, first = arrivals[3]
+    for odo in run.odometry[: k0 + 1]:
+        pred.on_odometry(odo)
+    assert pred.on_robust(first)
+    assert not pred.on_robust(arrivals[2][1])  # older than the one already used
+    assert not pred.on_robust(first.model_copy(update={"boxes": np.zeros((0, 6)), "t": first.t + 1}))
+
+
+def test_merge_keeps_every_box_covered():
+    rng = np.random.default_rng(0)
+    c = rng.uniform(0, 100, (500, 3))
+    boxes = np.stack([c - 0.5, c + 0.5], axis=-1)
+    merged = merge_boxes(boxes, 16)
+    assert merged.shape[0] == 16
+    corners = np.concatenate([boxes[..., 0], boxes[..., 1]])
+    inside = np.stack([iv.box_contains(merged, np.broadcast_to(p, (16, 3))).any() for p in corners])
+    assert inside.all()
+
+
+def test_protection_levels_of_a_box():
+    box = np.array([[[-2.0, 2.0], [-1.0, 1.0], [-0.1, 0.2]]])
+    pl = protection_levels(box, np.array([0.0, 0.0, 0.0]))
+    assert pl.horizontal == pytest.approx(np.hypot(2, 1)) and pl.along == 2.0 and pl.cross == 1.0
+    assert pl.heading == pytest.approx(0.2)
+    pl90 = protection_levels(box, np.array([0.0, 0.0, np.pi / 2]))
+    assert pl90.along == pytest.approx(1.0) and pl90.cross == pytest.approx(2.0)
+
+
+def test_predictor_service_ring_buffer_json_and_cli(bus, router, procs, robust_stream, wait_for, endpoint):
+    run, _dm, _est, arrivals = robust_stream
+    proc = procs.start("-m", "services.predictor", "--vehicle", "car8", "--set", 'scenario="paris-short"')
+    assert bus.wait_alive(keys.alive("car8", "predictor", "0"), timeout=90), procs.stop(proc)
+    poses: list[PoseDomain] = []
+    lock = threading.Lock()
+
+    def on_pose(p, _k):
+        with lock:
+            poses.append(p)
+
+    bus.subscribe(keys.stream("car8", "pose"), PoseDomain, on_pose)
+    odo_pub = bus.publisher(keys.stream("car8", "odom"), Odometry, block=True)
+    rob_pub = bus.publisher(keys.stream("car8", "pose/robust"), PoseDomain, block=True)
+    assert odo_pub.wait_matching(10) and rob_pub.wait_matching(10)
+    by_k = dict(arrivals)
+    n = 500
+    for k, odo in enumerate(run.odometry[:n]):
+        odo_pub.put(odo)
+        if k in by_k:
+            rob_pub.put(by_k[k])
+        time.sleep(0.004)
+    assert wait_for(lambda: len(poses) >= n, timeout=30), f"{len(poses)} poses for {n} samples"
+    with lock:
+        assert [p.t for p in poses[:n]] == [o.t for o in run.odometry[:n]]
+        for p in poses[:n]:
+            if p.mode != "initializing":
+                k = round(p.t * 20)
+                assert pose_contains(p.boxes, truth_at(run, k)), f"truth outside at {p.t}"
+        assert any(p.mode != "initializing" for p in poses)
+    [(_, latest)] = bus.get(keys.stream("car8", "pose"), PoseDomain, timeout=5)
+    assert latest.t == run.odometry[n - 1].t
+    t_mid = run.odometry[300].t + 0.01
+    [(_, at)] = bus.get(f"{keys.stream('car8', 'pose')}?t={t_mid}", PoseDomain, timeout=5)
+    assert at.t == run.odometry[300].t
+    with pytest.raises(Exception, match="not in the pose buffer"):
+        bus.get(f"{keys.stream('car8', 'pose')}?t=-50", PoseDomain, timeout=5)
+    [(_, js)] = bus.get(f"{keys.stream('car8', 'pose')}?format=json", PoseDomain, timeout=5)
+    raw = [
+        r.ok.payload.to_bytes()
+        for r in bus.session.get(f"{keys.stream('car8', 'pose')}?format=json", timeout=5)
+    ]
+    assert json.loads(raw[0])["t"] == latest.t and js.t == latest.t
+    cli = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "pose", "--vehicle", "car8", "--at", str(t_mid), "--json"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert cli.returncode == 0, cli.stderr
+    assert json.loads(cli.stdout.splitlines()[0])["t"] == run.odometry[300].t
+    missing = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "pose", "--vehicle", "car8", "--at", "-50"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert missing.returncode == 1 and "not in the pose buffer" in missing.stderr
+    assert proc.poll() is None
