@@ -15,6 +15,8 @@ canonical empty interval is ``[+inf, -inf]``. Operations on empty intervals give
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 Array = np.ndarray
@@ -406,3 +408,18 @@ def as_boxes(x: Array) -> Array:
     if a.ndim != 3 or a.shape[-1] != 2:
         raise ValueError(f"boxes must have shape (k, d, 2) or (d, 2), got {a.shape}")
     return a
+
+
+def pose_contains(boxes: Array, pose: Array) -> bool:
+    """Whether one of the (e, n, ψ) boxes (k, 3, 2) holds the pose, its heading taken modulo 2π."""
+    boxes = np.asarray(boxes, dtype=float).reshape(-1, 3, 2)
+    if not boxes.shape[0]:
+        return False
+    lo, hi = boxes[:, 2, 0].min(), boxes[:, 2, 1].max()
+    k0 = math.floor((lo - pose[2]) / (2 * math.pi))
+    k1 = math.ceil((hi - pose[2]) / (2 * math.pi))
+    for k in range(k0, k1 + 1):
+        p = np.array([pose[0], pose[1], pose[2] + 2 * math.pi * k])
+        if box_contains(boxes, np.broadcast_to(p, (boxes.shape[0], 3))).any():
+            return True
+    return False

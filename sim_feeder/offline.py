@@ -13,29 +13,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared import interval as iv
 from shared.drivable import DrivableMap
+from shared.interval import pose_contains
 from shared.messages import Fix, PoseDomain
 from shared.positioner import Positioner, PositionerConfig
 from shared.robust import RobustConfig, RobustEstimator, Solver
 from sim_feeder.generate import SimRun
 
 Array = np.ndarray
-
-
-def pose_contains(boxes: Array, pose: Array) -> bool:
-    """Whether one of the (e, n, ψ) boxes (k, 3, 2) holds the pose, its heading taken modulo 2π."""
-    boxes = np.asarray(boxes, dtype=float).reshape(-1, 3, 2)
-    if not boxes.shape[0]:
-        return False
-    lo, hi = boxes[:, 2, 0].min(), boxes[:, 2, 1].max()
-    k0 = math.floor((lo - pose[2]) / (2 * math.pi))
-    k1 = math.ceil((hi - pose[2]) / (2 * math.pi))
-    for k in range(k0, k1 + 1):
-        p = np.array([pose[0], pose[1], pose[2] + 2 * math.pi * k])
-        if iv.box_contains(boxes, np.broadcast_to(p, (boxes.shape[0], 3))).any():
-            return True
-    return False
 
 
 def positioner_fixes(run: SimRun, config: PositionerConfig | None = None, budget_s: float = 5.0) -> list[Fix]:

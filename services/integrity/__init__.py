@@ -1,0 +1,1 @@
+"""The integrity monitor: risk, protection levels, availability, alarms (§VI, §VII-C)."""

@@ -1,0 +1,5 @@
+import sys
+
+from services.integrity.service import IntegrityService
+
+sys.exit(IntegrityService.main())
