@@ -6,10 +6,12 @@ elapsed time (the previous sample drives it), contracted by the planar road cont
 then the exact facet contractor) and emptied ones dropped; their number is kept at most
 ``max_boxes`` by replacing neighbours by their hull (a cover of the same set, never a smaller one).
 A robust estimate for a past time is re-propagated ("caught up") through the buffered odometry from
-its data time to now and becomes the state. Each prediction is a :class:`PoseDomain` with its
-protection levels (§VII-C): horizontal, the largest distance from the point estimate to the domain;
-along- and cross-track, the same projected on the heading of the point estimate and across it;
-heading, the largest heading distance.
+its data time to now and becomes the state. Modes: ``initializing`` until the first robust estimate,
+``robust`` for the first pose after one and while it is younger than ``robust_mode_s``,
+``predicting`` after that, ``degraded`` once it is older than ``degraded_after_s``. Each prediction
+is a :class:`PoseDomain` with its protection levels (§VII-C): horizontal, the largest distance
+from the point estimate to the domain; along- and cross-track, the same projected on the heading
+of the point estimate and across it; heading, the largest heading distance.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ class PredictorConfig(BaseModel):
 
     max_boxes: int = Field(64, ge=1, le=4096)
     degraded_after_s: float = Field(3.0, gt=0.0)  # robust estimate older than this: degraded mode
-    robust_mode_s: float = Field(0.5, ge=0.0)  # "robust" for this long after a robust estimate
+    robust_mode_s: float = Field(1.0, ge=0.0)  # "robust" while the robust estimate is this young
     odometry_buffer_s: float = Field(30.0, gt=0.0)  # how far back a robust estimate can be caught up
     road: bool = True
 
@@ -114,6 +116,7 @@ class Predictor:
         self.boxes: Array | None = None  # the state, at self.t
         self.t: float | None = None
         self.robust: PoseDomain | None = None  # the robust estimate the state derives from
+        self.fresh = False  # a robust estimate was taken since the last pose
         self.counts = {"odometry": 0, "out_of_order": 0, "catch_ups": 0, "stale_robust": 0, "emptied": 0}
 
     def warm_up(self) -> None:
@@ -167,7 +170,7 @@ class Predictor:
             return False
         boxes = merge_boxes(np.array(boxes, dtype=float), self.config.max_boxes)
         if self.t is None or pose.t >= self.t:
-            self.boxes, self.t, self.robust = boxes, pose.t, pose
+            self.boxes, self.t, self.robust, self.fresh = boxes, pose.t, pose, True
             return True
         rows = self._odometry_since(pose.t)
         if rows is None:
@@ -177,7 +180,7 @@ class Predictor:
         if not caught.shape[0]:
             self.counts["emptied"] += 1
             return False
-        self.boxes, self.t, self.robust = caught, float(rows[-1, 0]), pose
+        self.boxes, self.t, self.robust, self.fresh = caught, float(rows[-1, 0]), pose, True
         self.counts["catch_ups"] += 1
         return True
 
@@ -215,9 +218,10 @@ class Predictor:
         centre = 0.5 * (boxes[..., 0] + boxes[..., 1])
         point = (vol[:, None] * centre).sum(axis=0) / vol.sum()
         age = max(self.t - self.robust.t, 0.0)
-        mode: PoseMode = "robust" if age <= self.config.robust_mode_s else "predicting"
-        if age > self.config.degraded_after_s:
+        mode: PoseMode = "robust" if self.fresh or age <= self.config.robust_mode_s else "predicting"
+        if age > self.config.degraded_after_s and not self.fresh:
             mode = "degraded"
+        self.fresh = False
         return PoseDomain(
             t=self.t,
             source="predictor",

@@ -113,3 +113,51 @@ def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_fo
     )
     [(_, q)] = bus.get(keys.stream(V, "integrity"), Integrity, timeout=5)
     assert q.counters["poses"] >= len(by_t)
+
+
+def hull_area(p: PoseDomain) -> float:
+    h = p.hull.reshape(3, 2)
+    return float((h[0, 1] - h[0, 0]) * (h[1, 1] - h[1, 0]))
+
+
+def test_horizon_stopped_then_restarted(bus, router, procs, wait_for):
+    lis = Listener(bus)
+    started = start_stack(procs, bus, "paris-loop", speed=2.0, duration=200.0)
+
+    def seen(pred, since: float = 0.0) -> bool:
+        with lis.lock:
+            return any(at >= since and pred(p) for at, p in lis.poses)
+
+    assert wait_for(lambda: seen(lambda p: p.mode == "robust"), timeout=120), "no robust pose at all"
+    time.sleep(2.0)
+    procs.stop(started["horizon"])
+    t_kill = time.monotonic()
+    time.sleep(4.0)  # 8 s of data at 2x: past the predictor's degraded_after_s (3 s)
+    assert wait_for(lambda: seen(lambda p: p.mode == "degraded", t_kill), timeout=30), "never degraded"
+
+    def alarmed() -> bool:
+        with lis.lock:
+            return any("robust_stale" in i.alarms and "gone:horizon/0" in i.alarms for i in lis.integrity)
+
+    assert wait_for(alarmed, timeout=10), "the integrity monitor raised no staleness alarm"
+    started["horizon"] = procs.start(
+        "-m", "services.horizon", "--vehicle", V, "--set", 'scenario="paris-loop"'
+    )
+    assert bus.wait_alive(keys.alive(V, "horizon", "0"), timeout=60)
+    t_back = time.monotonic()
+    assert wait_for(lambda: seen(lambda p: p.mode == "robust", t_back + 0.5), timeout=90), (
+        "never robust again"
+    )
+    with lis.lock:
+        poses = list(lis.poses)
+        truth = dict(lis.truth)
+    outage = [p for at, p in poses if t_kill + 1.0 <= at <= t_back]
+    assert outage, f"no pose while the horizon was down ({t_back - t_kill:.1f} s; {len(poses)} poses in all)"
+    assert {p.mode for p in outage} <= {"predicting", "degraded"}
+    areas = [hull_area(p) for p in outage]
+    assert areas[-1] > areas[0], "the domain did not grow while predicting"
+    for _, p in poses:
+        if p.mode != "initializing" and p.t in truth:
+            tr = truth[p.t]
+            assert pose_contains(p.boxes, np.array([tr.e, tr.n, tr.heading])), f"truth outside at {p.t}"
+    print(f"\noutage: {len(outage)} poses, hull area {areas[0]:.0f} → {areas[-1]:.0f} m²")
