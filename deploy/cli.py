@@ -87,6 +87,15 @@ def cmd_pose(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_watch(args: argparse.Namespace) -> int:
+    from deploy.watch import watch
+
+    base = _base_config(args)
+    logging.basicConfig(level=logging.WARNING)
+    with Bus(base.bus) as bus:
+        return watch(bus, base.vehicle, args.duration, args.once)
+
+
 def cmd_status(args: argparse.Namespace) -> int:
     base = _base_config(args)
     scope = args.scope or base.vehicle
@@ -238,6 +247,13 @@ def parser() -> argparse.ArgumentParser:
     build.add_argument("--scenario", default="paris-loop")
     build.add_argument("--out", default="runs/map")
     build.set_defaults(fn=cmd_map_build)
+
+    wt = sub.add_parser("watch", help="a live view of a vehicle: mode, protection levels, alarms, rates")
+    wt.add_argument("--vehicle")
+    wt.add_argument("--duration", type=float, help="stop after this many seconds")
+    wt.add_argument("--once", action="store_true", help="print one view after --duration (default 3 s)")
+    wt.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    wt.set_defaults(fn=cmd_watch)
 
     status = sub.add_parser("status", help="counters of every process of a vehicle (or of the pool)")
     status.add_argument("--vehicle")

@@ -82,7 +82,12 @@ def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_fo
     lis = Listener(bus)
     started = start_stack(procs, bus, "paris-short", speed=1.0)
     feeder = started["feeder"]
+    view = procs.start("-m", "deploy.cli", "watch", "--vehicle", V, "--once", "--duration", "50")
     assert wait_for(lambda: feeder.poll() is not None, timeout=150), "the feeder did not finish"
+    assert view.wait(timeout=30) == 0
+    shown = view.stdout.read().decode()
+    for what in ("mode", "protection levels", "alarms", "odom → pose p50", "last robust round"):
+        assert what in shown, f"setloc watch shows no {what!r}:\n{shown}"
     time.sleep(1.0)
     n_odo = len(run.odometry)
     with lis.lock:

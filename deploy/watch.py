@@ -1,0 +1,127 @@
+"""``setloc watch``: a live terminal view of one vehicle — mode, protection levels, age, risk,
+alarms, message rates and the odometry → pose latency measured here (arrival of a pose minus
+arrival of the odometry sample of the same data time)."""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+
+import numpy as np
+from rich.console import Console, Group
+from rich.live import Live
+from rich.table import Table
+
+from shared import keys
+from shared.bus import Bus
+from shared.messages import Fix, Integrity, Odometry, PoseDomain
+
+STREAMS = {
+    "odom": Odometry,
+    "fix": Fix,
+    "pose/robust": PoseDomain,
+    "pose": PoseDomain,
+    "integrity": Integrity,
+}
+WINDOW_S = 5.0
+
+
+class Watch:
+    def __init__(self, bus: Bus, vehicle: str) -> None:
+        self.vehicle = vehicle
+        self.lock = threading.Lock()
+        self.arrivals: dict[str, collections.deque[float]] = {s: collections.deque() for s in STREAMS}
+        self.odom_at: collections.OrderedDict[float, float] = collections.OrderedDict()
+        self.latency: collections.deque[float] = collections.deque(maxlen=2000)
+        self.last: dict[str, object] = {}
+        for stream, model in STREAMS.items():
+            bus.subscribe(keys.stream(vehicle, stream), model, self._on(stream))
+
+    def _on(self, stream: str):
+        def handle(msg, _key: str) -> None:
+            now = time.monotonic()
+            with self.lock:
+                q = self.arrivals[stream]
+                q.append(now)
+                while q and q[0] < now - WINDOW_S:
+                    q.popleft()
+                self.last[stream] = msg
+                if stream == "odom":
+                    self.odom_at[msg.t] = now
+                    while len(self.odom_at) > 400:
+                        self.odom_at.popitem(last=False)
+                elif stream == "pose" and msg.t in self.odom_at:
+                    self.latency.append(now - self.odom_at[msg.t])
+
+        return handle
+
+    def render(self) -> Group:
+        with self.lock:
+            pose: PoseDomain | None = self.last.get("pose")  # type: ignore[assignment]
+            integ: Integrity | None = self.last.get("integrity")  # type: ignore[assignment]
+            robust: PoseDomain | None = self.last.get("pose/robust")  # type: ignore[assignment]
+            rates = {s: len(q) / WINDOW_S for s, q in self.arrivals.items()}
+            lat = np.array(self.latency) * 1e3
+        head = Table(title=f"setloc watch — {self.vehicle}", show_header=False)
+        head.add_column("what")
+        head.add_column("value")
+        if pose is None:
+            head.add_row("pose", "none yet (is the predictor running?)")
+        else:
+            head.add_row("mode", pose.mode)
+            head.add_row("data time", f"{pose.t:.2f} s   age of the robust estimate {pose.age_s:.2f} s")
+            head.add_row("risk R", f"{pose.R:.3g}   boxes {pose.boxes.shape[0]}")
+            if pose.point is not None:
+                e, n, psi = pose.point
+                head.add_row("point", f"e {e:.2f} m  n {n:.2f} m  ψ {np.degrees(psi):.1f}°")
+            if pose.pl is not None:
+                pl = pose.pl
+                head.add_row(
+                    "protection levels",
+                    f"horizontal {pl.horizontal:.2f} m  along {pl.along:.2f} m  cross {pl.cross:.2f} m"
+                    f"  heading {np.degrees(pl.heading):.1f}°",
+                )
+        if integ is not None:
+            avail = "available" if integ.available else "NOT available"
+            head.add_row(
+                "integrity",
+                f"{avail} (alert limit {integ.alert_limit:g} m){'  STALE' if integ.stale else ''}",
+            )
+            head.add_row("alarms", ", ".join(integ.alarms) or "none")
+            if integ.true_error is not None:
+                head.add_row("true error (sim)", f"{integ.true_error:.2f} m  inside: {integ.truth_inside}")
+        if robust is not None:
+            head.add_row(
+                "last robust round",
+                f"t {robust.t:.2f} s  {robust.compute_ms:.0f} ms  timed out {robust.timed_out}"
+                f"  workers {robust.workers_used} (lost {robust.workers_lost})",
+            )
+        rt = Table(title="messages (last 5 s)")
+        for col in ("stream", "rate /s"):
+            rt.add_column(col, justify="right")
+        for s, r in rates.items():
+            rt.add_row(s, f"{r:.1f}")
+        if lat.size:
+            rt.add_row("odom → pose p50", f"{np.percentile(lat, 50):.2f} ms")
+            rt.add_row("odom → pose p99", f"{np.percentile(lat, 99):.2f} ms")
+        return Group(head, rt)
+
+
+def watch(bus: Bus, vehicle: str, duration: float | None, once: bool) -> int:
+    """Show the live view until Ctrl-C (or ``duration``); ``once`` prints one view at the end instead."""
+    w = Watch(bus, vehicle)
+    console = Console()
+    t_end = time.monotonic() + duration if duration is not None else None
+    try:
+        if once:
+            time.sleep(duration or 3.0)
+            console.print(w.render())
+            return 0
+        with Live(w.render(), console=console, refresh_per_second=4) as live:
+            while t_end is None or time.monotonic() < t_end:
+                time.sleep(0.25)
+                live.update(w.render())
+    except KeyboardInterrupt:
+        pass
+    return 0
