@@ -440,6 +440,12 @@ class Bus:
         return out
 
     # -- liveliness -------------------------------------------------------------------------------------
+    def echo(self, src_key: str, dst_key: str) -> None:
+        """Republish every sample of ``src_key`` unchanged on ``dst_key``: a raw probe, so that a
+        bench can measure the bus's own latency between the same processes as a service's."""
+        pub = self._keep(self.session.declare_publisher(dst_key))
+        self._keep(self.session.declare_subscriber(src_key, lambda s: pub.put(s.payload.to_bytes())))
+
     def token(self, key: str) -> zenoh.LivelinessToken:
         """Declare a liveliness token, kept until :meth:`close` (a dropped token would be undeclared)."""
         return self._keep(self.session.liveliness().declare_token(key))

@@ -44,11 +44,11 @@ class PredictorConfig(BaseModel):
     road: bool = True
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def propagate_boxes(boxes: Array, gam: Array, disp: Array) -> Array:  # pragma: no cover (compiled)
     """Every box (k, 3, 2) forward through the rotated macro-steps ``gam``/``disp`` (Eq. 1)."""
     out = boxes.copy()
-    for b in numba.prange(out.shape[0]):
+    for b in range(out.shape[0]):  # serial: tens of boxes, one step; a parallel launch costs more
         for i in range(gam.shape[0]):
             _segment(out[b], gam[i], disp[i], False)
     return out
@@ -222,7 +222,9 @@ class Predictor:
         if age > self.config.degraded_after_s and not self.fresh:
             mode = "degraded"
         self.fresh = False
-        return PoseDomain(
+        # built from values this code just made (finite, ordered): validated on receipt, not here, where
+        # it would cost a tenth of a millisecond per sample
+        return PoseDomain.model_construct(
             t=self.t,
             source="predictor",
             mode=mode,

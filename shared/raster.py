@@ -153,6 +153,17 @@ def _contract_all(s: Array, x0: float, y0: float, cell: float, boxes: Array) -> 
     return out
 
 
+@numba.njit(cache=True)
+def _contract_few(s: Array, x0: float, y0: float, cell: float, boxes: Array) -> Array:  # pragma: no cover
+    """:func:`_contract_all` without the parallel launch, which costs more than a few boxes do."""
+    out = boxes.copy()
+    for k in range(out.shape[0]):
+        if not raster_contract(s, x0, y0, cell, out[k]):
+            for a in range(out.shape[1]):
+                out[k, a, 0], out[k, a, 1] = np.inf, -np.inf
+    return out
+
+
 class RoadRaster:
     """The planar drivable footprint of a map as an integral image; a contractor on (e, n, …) boxes.
 
@@ -193,10 +204,14 @@ class RoadRaster:
 
     def __call__(self, boxes: Array) -> Array:
         """Contract the (e, n) components of boxes (k, d ≥ 2, 2); empty rows where they leave the road."""
-        out = _contract_all(self.s, self.x0, self.y0, self.cell, kernel_array(boxes))
+        fn = _contract_few if boxes.shape[0] < 512 else _contract_all
+        out = fn(self.s, self.x0, self.y0, self.cell, kernel_array(boxes))
         empty = iv.box_empty(out)
         out[empty, :, 0], out[empty, :, 1] = np.inf, -np.inf
         return out
 
     def warm_up(self) -> None:
-        self(np.array([[[self.x0, self.x0 + 1.0], [self.y0, self.y0 + 1.0], [0.0, 1.0]]]))
+        """Compile both paths (few boxes: serial; many: parallel)."""
+        box = np.array([[[self.x0, self.x0 + 1.0], [self.y0, self.y0 + 1.0], [0.0, 1.0]]])
+        self(box)
+        self(np.repeat(box, 512, axis=0))

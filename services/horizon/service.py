@@ -79,9 +79,12 @@ class HorizonService(Service):
         self.core.warm_up()
 
     def start(self) -> None:
-        threading.Thread(target=self._work, name="horizon", daemon=True).start()
+        self.thread = threading.Thread(target=self._work, name="horizon", daemon=True)
+        self.thread.start()
 
     def teardown(self) -> None:
+        if hasattr(self, "thread"):
+            self.thread.join(timeout=2.0)  # a round ends by its deadline; then the bus may close
         if self.worker_pool is not None:
             self.worker_pool.close()
 

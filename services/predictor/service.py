@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import bisect
 import collections
-import queue
 import threading
 import time
 
@@ -32,6 +31,9 @@ class PredictorServiceConfig(ServiceConfig, MapSource):
     ring_s: float = Field(300.0, gt=0.0)
     raster_cell: float | None = Field(0.25, gt=0.0)
     bounds: dict[str, float] | None = None  # odometry error bounds; default: the scenario's
+    #: answer raw pings on setloc/<veh>/probe/ping with the same bytes on setloc/<veh>/probe/pong, so
+    #: that a bench can compare the bus's own latency between the same processes
+    probe: bool = False
 
 
 class PredictorService(Service):
@@ -59,53 +61,51 @@ class PredictorService(Service):
         self.ring: collections.deque[PoseDomain] = collections.deque()
         self.ring_t: collections.deque[float] = collections.deque()
         self.ring_lock = threading.Lock()
-        self.inbox: queue.SimpleQueue[Odometry | PoseDomain] = queue.SimpleQueue()
+        self.core_lock = threading.Lock()  # odometry and robust estimates come on two callback threads
         self.pub = self.bus.publisher(keys.stream(cfg.vehicle, "pose"), PoseDomain)
-        self.bus.subscribe(keys.stream(cfg.vehicle, "odom"), Odometry, lambda m, _k: self.inbox.put(m))
-        self.bus.subscribe(
-            keys.stream(cfg.vehicle, "pose/robust"), PoseDomain, lambda m, _k: self.inbox.put(m)
-        )
+        # handled right in the subscribers' callbacks: a hop to another thread costs a wake-up per sample
+        self.bus.subscribe(keys.stream(cfg.vehicle, "odom"), Odometry, self._on_message)
+        self.bus.subscribe(keys.stream(cfg.vehicle, "pose/robust"), PoseDomain, self._on_message)
         self.bus.queryable(keys.stream(cfg.vehicle, "pose"), self._answer)
+        if cfg.probe:
+            root = f"{keys.ROOT}/{cfg.vehicle}/probe"
+            self.bus.echo(f"{root}/ping", f"{root}/pong")
 
     def warm_up(self) -> None:
         self.core.warm_up()
 
-    def start(self) -> None:
-        threading.Thread(target=self._work, name="predictor", daemon=True).start()
-
-    def _work(self) -> None:
+    def _on_message(self, msg: Odometry | PoseDomain, _key: str) -> None:
         cfg: PredictorServiceConfig = self.config  # type: ignore[assignment]
-        while not self.stop.is_set():
-            try:
-                msg = self.inbox.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            try:
-                if isinstance(msg, Odometry):
-                    self.counters.inc("in")
-                    t0 = time.perf_counter()
+        if self.stop.is_set():
+            return
+        try:
+            if isinstance(msg, Odometry):
+                self.counters.inc("in")
+                t0 = time.perf_counter()
+                with self.core_lock:
                     pose = self.core.on_odometry(msg)
-                    if pose is None:
-                        self.counters.inc("odometry_out_of_order")
-                        continue
-                    self.pub.put(pose)
-                    self.counters.inc("out")
-                    self.counters.inc(f"mode_{pose.mode}")
-                    self.counters.timing("predict", time.perf_counter() - t0)
-                    with self.ring_lock:
-                        self.ring.append(pose)
-                        self.ring_t.append(pose.t)
-                        while self.ring_t and self.ring_t[0] < pose.t - cfg.ring_s:
-                            self.ring.popleft()
-                            self.ring_t.popleft()
-                else:
-                    t0 = time.perf_counter()
+                if pose is None:
+                    self.counters.inc("odometry_out_of_order")
+                    return
+                self.pub.put(pose)
+                self.counters.inc("out")
+                self.counters.inc(f"mode_{pose.mode}")
+                self.counters.timing("predict", time.perf_counter() - t0)
+                with self.ring_lock:
+                    self.ring.append(pose)
+                    self.ring_t.append(pose.t)
+                    while self.ring_t and self.ring_t[0] < pose.t - cfg.ring_s:
+                        self.ring.popleft()
+                        self.ring_t.popleft()
+            else:
+                t0 = time.perf_counter()
+                with self.core_lock:
                     used = self.core.on_robust(msg)
-                    self.counters.inc("robust_used" if used else "robust_unused")
-                    self.counters.timing("catch_up", time.perf_counter() - t0)
-            except Exception:
-                self.log.exception("failed on %s at t=%.3f", type(msg).__name__, msg.t)
-                self.counters.inc("errors")
+                self.counters.inc("robust_used" if used else "robust_unused")
+                self.counters.timing("catch_up", time.perf_counter() - t0)
+        except Exception:
+            self.log.exception("failed on %s at t=%.3f", type(msg).__name__, msg.t)
+            self.counters.inc("errors")
 
     def _answer(self, req: Request) -> PoseDomain:
         with self.ring_lock:
