@@ -1,4 +1,5 @@
-"""Where a process gets its drivable map: a mesh file, the bus (``setloc/map/<id>``), or a scenario."""
+"""Where a process gets its drivable map (a mesh file, the bus ``setloc/map/<id>``, or a scenario)
+and its odometry error bounds (stated, or the scenario's)."""
 
 from __future__ import annotations
 
@@ -20,6 +21,22 @@ class MapSource(BaseModel):
     map_id: str | None = None
     scenario: str | None = None
     map_timeout_s: float = Field(30.0, gt=0.0)
+    #: odometry error bounds |Δv| ≤ dv_rel·|v| + dv_abs, |Δω| ≤ dw; default: the scenario's
+    bounds: dict[str, float] | None = None
+
+    def odometry_bounds(self) -> dict[str, float]:
+        """The stated odometry bounds, or the scenario's; a clear error when neither is there."""
+        bounds = self.bounds
+        if bounds is None:
+            if not self.scenario:
+                raise ValueError("set the odometry bounds (bounds.dv_rel, .dv_abs, .dw) or a scenario")
+            from sim_feeder.scenario import load_scenario
+
+            bounds = load_scenario(self.scenario).odometry.bounds()
+        missing = {"dv_rel", "dv_abs", "dw"} - set(bounds)
+        if missing:
+            raise ValueError(f"the odometry bounds lack {', '.join(sorted(missing))}")
+        return dict(bounds)
 
 
 def fetch_map(bus: Bus, map_id: str, timeout_s: float) -> DrivableMap:

@@ -26,8 +26,6 @@ class HorizonServiceConfig(ServiceConfig, MapSource):
     robust: RobustConfig = RobustConfig()
     use_pool: bool = True
     chunks_per_worker: int = 8
-    #: odometry error bounds (|Δv| ≤ dv_rel·|v| + dv_abs, |Δω| ≤ dw); default: the scenario's
-    bounds: dict[str, float] | None = None
 
 
 class HorizonService(Service):
@@ -38,18 +36,7 @@ class HorizonService(Service):
 
     def setup(self) -> None:
         cfg: HorizonServiceConfig = self.config  # type: ignore[assignment]
-        bounds = cfg.bounds
-        if bounds is None:
-            if not cfg.scenario:
-                raise ValueError(
-                    "set the odometry bounds (bounds.dv_rel, bounds.dv_abs, bounds.dw) or a scenario"
-                )
-            from sim_feeder.scenario import load_scenario
-
-            bounds = load_scenario(cfg.scenario).odometry.bounds()
-        missing = {"dv_rel", "dv_abs", "dw"} - set(bounds)
-        if missing:
-            raise ValueError(f"the odometry bounds lack {', '.join(sorted(missing))}")
+        bounds = cfg.odometry_bounds()
         self.drivable = load_map(self.bus, cfg)
         self.core = RobustEstimator(bounds, self.drivable, cfg.robust)
         self.worker_pool = (

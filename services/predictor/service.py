@@ -30,7 +30,6 @@ class PredictorServiceConfig(ServiceConfig, MapSource):
     predictor: PredictorConfig = PredictorConfig()
     ring_s: float = Field(300.0, gt=0.0)
     raster_cell: float | None = Field(0.25, gt=0.0)
-    bounds: dict[str, float] | None = None  # odometry error bounds; default: the scenario's
     #: answer raw pings on setloc/<veh>/probe/ping with the same bytes on setloc/<veh>/probe/pong, so
     #: that a bench can compare the bus's own latency between the same processes
     probe: bool = False
@@ -44,16 +43,7 @@ class PredictorService(Service):
 
     def setup(self) -> None:
         cfg: PredictorServiceConfig = self.config  # type: ignore[assignment]
-        bounds = cfg.bounds
-        if bounds is None:
-            if not cfg.scenario:
-                raise ValueError("set the odometry bounds (bounds.dv_rel, .dv_abs, .dw) or a scenario")
-            from sim_feeder.scenario import load_scenario
-
-            bounds = load_scenario(cfg.scenario).odometry.bounds()
-        missing = {"dv_rel", "dv_abs", "dw"} - set(bounds)
-        if missing:
-            raise ValueError(f"the odometry bounds lack {', '.join(sorted(missing))}")
+        bounds = cfg.odometry_bounds()
         dmap = load_map(self.bus, cfg)
         road = RoadContractor(dmap, dims=(0, 1), planar=True)
         raster = RoadRaster.from_map(dmap, cfg.raster_cell) if cfg.raster_cell else None
