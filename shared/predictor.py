@@ -2,8 +2,8 @@
 the map, between two (late) robust estimates.
 
 At every odometry sample the boxes are propagated with the inclusion function of Eq. (1) over the
-elapsed time (the previous sample drives it), contracted by the planar road contractor (the raster,
-then the exact facet contractor) and emptied ones dropped; their number is kept at most
+elapsed time (the previous sample drives it), contracted by the planar road contractor (the raster;
+the exact facet contractor too with ``exact_road``) and emptied ones dropped; their number is kept at most
 ``max_boxes`` by replacing neighbours by their hull (a cover of the same set, never a smaller one).
 A robust estimate for a past time is re-propagated ("caught up") through the buffered odometry from
 its data time to now and becomes the state. Modes: ``initializing`` until the first robust estimate,
@@ -41,7 +41,8 @@ class PredictorConfig(BaseModel):
     degraded_after_s: float = Field(3.0, gt=0.0)  # robust estimate older than this: degraded mode
     robust_mode_s: float = Field(1.0, ge=0.0)  # "robust" while the robust estimate is this young
     odometry_buffer_s: float = Field(30.0, gt=0.0)  # how far back a robust estimate can be caught up
-    road: bool = True
+    road: bool = True  # contract with the road after every step
+    exact_road: bool = False  # also with the exact facet contractor after the raster (slower, tighter)
 
 
 @numba.njit(cache=True)
@@ -69,26 +70,27 @@ def merge_boxes(boxes: Array, n: int) -> Array:
 
 def protection_levels(boxes: Array, point: Array) -> ProtectionLevels:
     """Protection levels of a domain about a point estimate (e, n, ψ): the farthest corner of any box
-    from the point, overall, along the point's heading and across it; the largest heading gap."""
-    lo, hi = boxes[:, :2, 0] - point[:2], boxes[:, :2, 1] - point[:2]
-    corners = np.stack(
-        [
-            np.stack([lo[:, 0], lo[:, 1]], -1),
-            np.stack([lo[:, 0], hi[:, 1]], -1),
-            np.stack([hi[:, 0], lo[:, 1]], -1),
-            np.stack([hi[:, 0], hi[:, 1]], -1),
-        ],
-        axis=1,
-    ).reshape(-1, 2)
-    u = np.array([math.cos(point[2]), math.sin(point[2])])
-    along = corners @ u
-    cross = corners @ np.array([-u[1], u[0]])
-    dpsi = np.maximum(np.abs(boxes[:, 2, 0] - point[2]), np.abs(boxes[:, 2, 1] - point[2]))
+    from the point, overall, along the point's heading and across it; the largest heading gap.
+
+    Per box the extremes of a linear function are at corners: max |a·x + b·y| over the box is
+    max(f_max, −f_min) with f_max = max(a·x_lo, a·x_hi) + max(b·y_lo, b·y_hi) (and f_min alike)."""
+    x = boxes[:, 0] - point[0]  # (k, 2): lo, hi
+    y = boxes[:, 1] - point[1]
+    ax, ay = np.abs(x).max(axis=1), np.abs(y).max(axis=1)
+    c, s = math.cos(point[2]), math.sin(point[2])
+
+    def reach(a: float, b: float) -> float:
+        fx, fy = a * x, b * y
+        fmax = fx.max(axis=1) + fy.max(axis=1)
+        fmin = fx.min(axis=1) + fy.min(axis=1)
+        return float(np.maximum(fmax, -fmin).max())
+
+    dpsi = np.abs(boxes[:, 2] - point[2]).max()
     return ProtectionLevels(
-        horizontal=float(np.sqrt((corners**2).sum(axis=1)).max()),
-        along=float(np.abs(along).max()),
-        cross=float(np.abs(cross).max()),
-        heading=float(dpsi.max()),
+        horizontal=float(np.sqrt(ax * ax + ay * ay).max()),
+        along=reach(c, s),
+        cross=reach(-s, c),
+        heading=float(dpsi),
     )
 
 
@@ -110,8 +112,10 @@ class Predictor:
     ) -> None:
         self.config = config or PredictorConfig()
         self.bounds = dict(bounds)
-        self.road = road if self.config.road else None
-        self.raster = raster if self.config.road else None
+        on = self.config.road
+        self.raster = raster if on else None
+        # the exact contractor runs when asked, or when there is no raster to stand in for it
+        self.road = road if on and (self.config.exact_road or raster is None) else None
         self.odo = _Odo()
         self.boxes: Array | None = None  # the state, at self.t
         self.t: float | None = None
