@@ -129,7 +129,8 @@ def test_predictor_service_ring_buffer_json_and_cli(bus, router, procs, robust_s
         if k in by_k:
             rob_pub.put(by_k[k])
         time.sleep(0.004)
-    assert wait_for(lambda: len(poses) >= n, timeout=30), f"{len(poses)} poses for {n} samples: " + procs.stop(proc)
+    got = wait_for(lambda: len(poses) >= n, timeout=30)
+    assert got, f"{len(poses)} poses for {n} samples: " + procs.stop(proc)
     with lock:
         assert [p.t for p in poses[:n]] == [o.t for o in run.odometry[:n]]
         for p in poses[:n]:
