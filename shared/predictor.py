@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from shared import interval as iv
 from shared.horizon import _segment, macro_segments
-from shared.kernels import kernel_array
+from shared.kernels import dn, kernel_array, up
 from shared.messages import Odometry, PoseDomain, PoseMode, ProtectionLevels
 from shared.raster import RoadRaster
 from shared.road import RoadContractor
@@ -94,6 +94,61 @@ def protection_levels(boxes: Array, point: Array) -> ProtectionLevels:
     )
 
 
+@numba.njit(cache=True)
+def _sample_segments(
+    odo: Array, dv_rel: float, dv_abs: float, dw: float
+) -> tuple[Array, Array]:  # pragma: no cover
+    """:func:`~shared.horizon.macro_segments` over each interval of ``odo`` (n, 3), the speed and yaw
+    rate widened by their bounds and rounded outward (as ``HorizonContractor`` does)."""
+    n = odo.shape[0] - 1
+    vlo, vhi, wlo, whi = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        v, w = odo[i, 1], odo[i, 2]
+        dv = dv_rel * abs(v) + dv_abs
+        vlo[i], vhi[i] = dn(v - dv), up(v + dv)
+        wlo[i], whi[i] = dn(w - dw), up(w + dw)
+    t = odo[:, 0].copy()
+    return macro_segments(t, vlo, vhi, wlo, whi, t)
+
+
+@numba.njit(cache=True)
+def summary(boxes: Array) -> tuple[Array, Array, Array]:  # pragma: no cover (compiled)
+    """Point estimate (volume-weighted centre), hull and protection levels (horizontal, along, cross,
+    heading) of boxes (k, 3, 2) in one compiled pass: :func:`protection_levels` is the reference."""
+    k = boxes.shape[0]
+    point = np.zeros(3)
+    hull = np.empty((3, 2))
+    hull[:, 0], hull[:, 1] = np.inf, -np.inf
+    total = 0.0
+    for b in range(k):
+        vol = max(
+            (boxes[b, 0, 1] - boxes[b, 0, 0])
+            * (boxes[b, 1, 1] - boxes[b, 1, 0])
+            * (boxes[b, 2, 1] - boxes[b, 2, 0]),
+            1e-300,
+        )
+        total += vol
+        for a in range(3):
+            point[a] += vol * 0.5 * (boxes[b, a, 0] + boxes[b, a, 1])
+            hull[a, 0] = min(hull[a, 0], boxes[b, a, 0])
+            hull[a, 1] = max(hull[a, 1], boxes[b, a, 1])
+    point /= total
+    c, s = math.cos(point[2]), math.sin(point[2])
+    pl = np.zeros(4)
+    for b in range(k):
+        x0, x1 = boxes[b, 0, 0] - point[0], boxes[b, 0, 1] - point[0]
+        y0, y1 = boxes[b, 1, 0] - point[1], boxes[b, 1, 1] - point[1]
+        ax, ay = max(abs(x0), abs(x1)), max(abs(y0), abs(y1))
+        pl[0] = max(pl[0], math.sqrt(ax * ax + ay * ay))
+        for j in range(2):
+            a, bb = (c, s) if j == 0 else (-s, c)
+            fmax = max(a * x0, a * x1) + max(bb * y0, bb * y1)
+            fmin = min(a * x0, a * x1) + min(bb * y0, bb * y1)
+            pl[1 + j] = max(pl[1 + j], max(fmax, -fmin))
+        pl[3] = max(pl[3], max(abs(boxes[b, 2, 0] - point[2]), abs(boxes[b, 2, 1] - point[2])))
+    return point, hull, pl
+
+
 @dataclass
 class _Odo:
     t: list[float] = field(default_factory=list)
@@ -127,6 +182,7 @@ class Predictor:
         b = np.array([[[0.0, 1.0], [0.0, 1.0], [0.0, 0.1]]])
         gam, disp = self._segments(np.array([[0.0, 1.0, 0.0], [0.05, 1.0, 0.0]]))
         propagate_boxes(b, gam, disp)
+        summary(b)
         if self.raster is not None:
             self.raster.warm_up()
         if self.road is not None:
@@ -134,14 +190,8 @@ class Predictor:
 
     def _segments(self, odo: Array) -> tuple[Array, Array]:
         """One macro-step per odometry interval of ``odo`` (n, 3), with the stated bounds."""
-        v, w = odo[:-1, 1], odo[:-1, 2]
-        dv = self.bounds["dv_rel"] * np.abs(v) + self.bounds["dv_abs"]
-        vlo, vhi = iv.down(v - dv), iv.up(v + dv)
-        wlo, whi = iv.down(w - self.bounds["dw"]), iv.up(w + self.bounds["dw"])
-        t = kernel_array(odo[:, 0])
-        return macro_segments(
-            t, kernel_array(vlo), kernel_array(vhi), kernel_array(wlo), kernel_array(whi), t
-        )
+        b = self.bounds
+        return _sample_segments(kernel_array(odo), b["dv_rel"], b["dv_abs"], b["dw"])
 
     def _step(self, boxes: Array, odo: Array) -> Array:
         """Propagate through the odometry rows ``odo`` (first row at the boxes' time), contract, drop."""
@@ -218,9 +268,7 @@ class Predictor:
     def pose(self) -> PoseDomain:
         assert self.boxes is not None and self.t is not None and self.robust is not None
         boxes = self.boxes
-        vol = np.maximum(iv.box_volume(boxes), 1e-300)
-        centre = 0.5 * (boxes[..., 0] + boxes[..., 1])
-        point = (vol[:, None] * centre).sum(axis=0) / vol.sum()
+        point, hull, pl = summary(kernel_array(boxes))
         age = max(self.t - self.robust.t, 0.0)
         mode: PoseMode = "robust" if self.fresh or age <= self.config.robust_mode_s else "predicting"
         if age > self.config.degraded_after_s and not self.fresh:
@@ -233,9 +281,11 @@ class Predictor:
             source="predictor",
             mode=mode,
             boxes=boxes.reshape(-1, 6),
-            hull=iv.box_hull(boxes).reshape(-1),
+            hull=hull.reshape(-1),
             point=[float(x) for x in point],
-            pl=protection_levels(boxes, point),
+            pl=ProtectionLevels.model_construct(
+                horizontal=float(pl[0]), along=float(pl[1]), cross=float(pl[2]), heading=float(pl[3])
+            ),
             R=self.robust.R,
             age_s=age,
             o=self.robust.o,

@@ -169,3 +169,18 @@ def test_predictor_service_ring_buffer_json_and_cli(bus, router, procs, robust_s
     )
     assert missing.returncode == 1 and "not in the pose buffer" in missing.stderr
     assert proc.poll() is None
+
+
+def test_compiled_summary_matches_the_reference():
+    from shared.predictor import summary
+
+    rng = np.random.default_rng(3)
+    c = rng.uniform(-20, 20, (50, 3))
+    h = rng.uniform(0.1, 3.0, (50, 3))
+    boxes = np.stack([c - h, c + h], axis=-1)
+    point, hull, pl = summary(boxes)
+    vol = iv.box_volume(boxes)
+    assert np.allclose(point, (vol[:, None] * 0.5 * (boxes[..., 0] + boxes[..., 1])).sum(0) / vol.sum())
+    assert np.array_equal(hull, iv.box_hull(boxes))
+    ref = protection_levels(boxes, point)
+    assert np.allclose(pl, [ref.horizontal, ref.along, ref.cross, ref.heading])
