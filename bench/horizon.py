@@ -82,22 +82,8 @@ def main() -> int:
     # collect rounds from an o = 15 run (every 8th epoch, the service's budget)
     cfg = RobustConfig(o=15, q=1)
     rounds: list[tuple[HorizonProblem, np.ndarray, np.ndarray]] = []
-    from shared.robust import RobustEstimator
-
-    captured = []
-    orig = RobustEstimator.estimate
-
-    def capture(self, *a, **kw):
-        pose = orig(self, *a, **kw)
-        if pose is not None and self.last_round is not None and pose.o == 15:
-            captured.append(self.last_round)
-        return pose
-
-    RobustEstimator.estimate = capture  # type: ignore[method-assign]
-    try:
-        recs = list(robust_rounds(run, fixes, cfg, every=8, budget_s=0.4))
-    finally:
-        RobustEstimator.estimate = orig  # type: ignore[method-assign]
+    recs = list(robust_rounds(run, fixes, cfg, every=8, budget_s=0.4))
+    captured = [(r.problem, r.x0) for r in recs if r.problem is not None and r.pose.o == 15]
     pick = np.linspace(0, len(captured) - 1, args.rounds).round().astype(int)
     tr = run.track
     for j in pick:

@@ -423,3 +423,16 @@ def pose_contains(boxes: Array, pose: Array) -> bool:
         if box_contains(boxes, np.broadcast_to(p, (boxes.shape[0], 3))).any():
             return True
     return False
+
+
+def merge_boxes(boxes: Array, n: int) -> Array:
+    """At most ``n`` boxes covering ``boxes``: sorted along the domain's longest (e, n) axis, and
+    consecutive runs replaced by their hulls."""
+    k = boxes.shape[0]
+    if k <= n:
+        return boxes
+    c = 0.5 * (boxes[:, :2, 0] + boxes[:, :2, 1])
+    axis = int(np.argmax(c.max(axis=0) - c.min(axis=0)))
+    order = np.argsort(c[:, axis], kind="stable")
+    groups = np.array_split(order, n)
+    return np.stack([box_hull(boxes[g]) for g in groups if g.size])

@@ -21,7 +21,6 @@ import queue
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -34,12 +33,6 @@ from shared.robust import HorizonProblem, LocalSolver, RoundResult
 Array = np.ndarray
 log = logging.getLogger("setloc.pool")
 WORKER_TOKENS = keys.alive(keys.POOL, "sivia_worker", "x").rsplit("/", 1)[0] + "/*"
-
-
-@dataclass
-class _Job:
-    boxes: Array
-    tries: int = 0
 
 
 class WorkerPool:
@@ -111,9 +104,9 @@ class WorkerPool:
         order = np.argsort(-iv.box_max_width(frontier / np.asarray(problem.eps)[:, None]))
         frontier = frontier[order]
         n_jobs = min(n_chunks, frontier.shape[0])
-        jobs: queue.SimpleQueue[_Job] = queue.SimpleQueue()
+        jobs: queue.SimpleQueue[Array] = queue.SimpleQueue()  # each job's boxes
         for j in range(n_jobs):  # interleaved: each job gets large and small boxes alike
-            jobs.put(_Job(frontier[j::n_jobs]))
+            jobs.put(frontier[j::n_jobs])
         share = max(16, (self.local.max_boxes - pre.n_solution) // n_jobs)
         results: list[Array] = []
         used: set[str] = set()
@@ -133,7 +126,7 @@ class WorkerPool:
                     jobs.put(job)
                     return
                 job_id = f"{int(problem.t * 1000)}-{next(self._seq)}"
-                msg = problem.job(job_id, self.vehicle, job.boxes, left - self.reply_margin_s, share)
+                msg = problem.job(job_id, self.vehicle, job, left - self.reply_margin_s, share)
                 msg.deadline = time.time() + left - self.reply_margin_s
                 reply: SiviaResult | None = None
                 try:
@@ -156,7 +149,6 @@ class WorkerPool:
                 if reply is None or reply.status != "solved":
                     # failed (lost), or not ready (a map loading, a backlog): another worker may take
                     # the job, or this process at the end; this worker sits the rest of the round out
-                    job.tries += 1
                     jobs.put(job)
                     return
 
@@ -166,7 +158,7 @@ class WorkerPool:
         rest = []
         while True:
             try:
-                rest.append(jobs.get_nowait().boxes)
+                rest.append(jobs.get_nowait())
             except queue.Empty:
                 break
         left_whole = []
@@ -183,8 +175,7 @@ class WorkerPool:
         parts = [b for b in (*done, *results, *left_whole) if b.shape[0]]
         boxes = np.concatenate(parts) if parts else np.empty((0, 3, 2))
         boxes = boxes[~iv.box_empty(boxes)]
-        if boxes.shape[0] > MAX_BOXES:  # more boxes than a message may hold: merge the smallest in pairs
-            boxes = _merge_to(boxes, MAX_BOXES)
+        boxes = iv.merge_boxes(boxes, MAX_BOXES)  # no more than a message may hold
         with lock:
             self.counts["workers_lost"] += len(lost)
         return RoundResult(
@@ -193,18 +184,4 @@ class WorkerPool:
             n_processed=stats["processed"],
             workers_used=len(used),
             workers_lost=len(lost),
-            details={"jobs": n_jobs, "jobs_unsent_or_failed": len(left_whole)},
         )
-
-
-def _merge_to(boxes: Array, n: int) -> Array:
-    """At most ``n`` boxes covering ``boxes``: consecutive pairs of the smallest are replaced by
-    their hulls (a coarser cover of the same set, never a smaller one)."""
-    while boxes.shape[0] > n:
-        order = np.argsort(iv.box_volume(boxes))
-        k = min(boxes.shape[0] - n, boxes.shape[0] // 2)
-        pair = order[: 2 * k]
-        a, b = boxes[pair[0::2]], boxes[pair[1::2]]
-        merged = np.stack([np.minimum(a[..., 0], b[..., 0]), np.maximum(a[..., 1], b[..., 1])], axis=-1)
-        boxes = np.concatenate([np.delete(boxes, pair, axis=0), merged])
-    return boxes

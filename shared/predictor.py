@@ -55,19 +55,6 @@ def propagate_boxes(boxes: Array, gam: Array, disp: Array) -> Array:  # pragma: 
     return out
 
 
-def merge_boxes(boxes: Array, n: int) -> Array:
-    """At most ``n`` boxes covering ``boxes``: sorted along the domain's longest (e, n) axis, and
-    consecutive runs replaced by their hulls."""
-    k = boxes.shape[0]
-    if k <= n:
-        return boxes
-    c = 0.5 * (boxes[:, :2, 0] + boxes[:, :2, 1])
-    axis = int(np.argmax(c.max(axis=0) - c.min(axis=0)))
-    order = np.argsort(c[:, axis], kind="stable")
-    groups = np.array_split(order, n)
-    return np.stack([iv.box_hull(boxes[g]) for g in groups if g.size])
-
-
 def protection_levels(boxes: Array, point: Array) -> ProtectionLevels:
     """Protection levels of a domain about a point estimate (e, n, ψ): the farthest corner of any box
     from the point, overall, along the point's heading and across it; the largest heading gap.
@@ -202,7 +189,7 @@ class Predictor:
         if self.road is not None:
             out = self.road(out)
         out = out[~iv.box_empty(out)]
-        return merge_boxes(out, self.config.max_boxes)
+        return iv.merge_boxes(out, self.config.max_boxes)
 
     def _odometry_since(self, t: float) -> Array | None:
         """Buffered odometry rows from the last sample at or before ``t`` to now; None if ``t`` is
@@ -222,7 +209,7 @@ class Predictor:
         if not boxes.shape[0] or (self.robust is not None and pose.t <= self.robust.t):
             self.counts["stale_robust"] += 1
             return False
-        boxes = merge_boxes(np.array(boxes, dtype=float), self.config.max_boxes)
+        boxes = iv.merge_boxes(np.array(boxes, dtype=float), self.config.max_boxes)
         if self.t is None or pose.t >= self.t:
             self.boxes, self.t, self.robust, self.fresh = boxes, pose.t, pose, True
             return True

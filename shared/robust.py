@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -168,7 +168,6 @@ class RoundResult:
     n_processed: int = 0
     workers_used: int = 0
     workers_lost: int = 0
-    details: dict[str, float] = field(default_factory=dict)
 
 
 # solver(problem, x0 (3, 2), budget_s) -> RoundResult; the pool's solver has this signature too
@@ -360,6 +359,10 @@ class RobustEstimator:
             hc = p.horizon()
             hc(iv.box_hull(boxes)[None])
             rejected = hc.last_failed[0]
+            if rejected.sum() > p.q:
+                # only when the hull is itself empty for C_relax (a domain of unprocessed boxes cut
+                # by the deadline): the kernel stopped early and the flags name nothing
+                rejected[:] = False
             outliers = [float(t) for t in p.fix_t[rejected]]
             self.counts["outliers"] += len(outliers)
             if cfg.drop_outliers:

@@ -17,7 +17,7 @@ from shared.drivable import DrivableMap
 from shared.interval import pose_contains
 from shared.messages import Fix, PoseDomain
 from shared.positioner import Positioner, PositionerConfig
-from shared.robust import RobustConfig, RobustEstimator, Solver
+from shared.robust import HorizonProblem, RobustConfig, RobustEstimator, Solver
 from sim_feeder.generate import SimRun
 
 Array = np.ndarray
@@ -38,6 +38,8 @@ class RoundRecord:
     pose: PoseDomain
     truth: Array  # (e, n, ψ)
     inside: bool
+    problem: HorizonProblem | None = None  # the round's data (as a worker would get it)
+    x0: Array | None = None  # and its initial domain
 
     @property
     def empty(self) -> bool:
@@ -85,4 +87,5 @@ def robust_rounds(
             continue
         j = min(k, len(tr.t) - 1)
         truth = np.array([tr.e[j], tr.n[j], tr.psi[j]])
-        yield RoundRecord(pose, truth, pose_contains(pose.boxes, truth))
+        problem, x0 = est.last_round or (None, None)
+        yield RoundRecord(pose, truth, pose_contains(pose.boxes, truth), problem, x0)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import bisect
 import collections
+import math
 import threading
 import time
 
@@ -106,7 +107,9 @@ class PredictorService(Service):
             try:
                 t = float(req.params["t"])
             except ValueError:
-                raise QueryRejected(f"t={req.params['t']!r} is not a time") from None
+                t = math.nan
+            if not math.isfinite(t):
+                raise QueryRejected(f"t={req.params['t']!r} is not a time")
             i = bisect.bisect_right(self.ring_t, t) - 1
             if i < 0 or t > self.ring_t[-1] + 1.0:
                 held = f"{self.ring_t[0]:g} to {self.ring_t[-1]:g} s"
