@@ -163,7 +163,7 @@ class WorkerPool:
                 break
         left_whole = []
         if rest:  # no worker took these: solve them here with what is left of the deadline
-            left = deadline - time.monotonic()
+            left = deadline - time.monotonic() - self.reply_margin_s  # room for the union after it
             if left > 0.02:
                 self.counts["jobs_local"] = self.counts.get("jobs_local", 0) + len(rest)
                 res = self.local(problem, np.concatenate(rest), left)
