@@ -11,12 +11,10 @@ import json
 import threading
 import time
 from pathlib import Path
-from typing import IO
-
-import msgpack
 
 from shared import keys
 from shared.messages import Message, encode
+from shared.runlog import RunWriter
 from shared.service import Service, ServiceConfig
 
 
@@ -37,17 +35,17 @@ class Recorder(Service):
         self.run_dir = Path(cfg.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self._file: IO[bytes] | None = (self.run_dir / "bus.msgpack").open("wb")
+        self._file: RunWriter | None = RunWriter(self.run_dir / "bus.msgpack")
         self.per_key: dict[str, int] = {}
         self.bus.subscribe(keys.vehicle_streams(cfg.vehicle), keys.model_for_key, self._on_message)
         self.log.info("recording %s into %s", keys.vehicle_streams(cfg.vehicle), self.run_dir)
 
     def _on_message(self, msg: Message, key: str) -> None:
-        record = msgpack.packb([time.time(), key, encode(msg)], use_bin_type=True)
+        t_wall, payload = time.time(), encode(msg)
         with self._lock:
             if self._file is None:  # stopping: the recording is closed
                 return
-            self._file.write(record)
+            self._file.write_payload(key, payload, t_wall)
             self.per_key[key] = self.per_key.get(key, 0) + 1
         self.counters.inc("in")
 
