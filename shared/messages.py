@@ -304,6 +304,9 @@ class PoseDomain(Message):
     # (the outliers the q-relaxation rejected) and of fixes dropped because more than q were wrong
     outlier_t: Annotated[list[float], Field(max_length=256)] = []
     dropped_t: Annotated[list[float], Field(max_length=256)] = []
+    # Gaussian estimators (cpf/pose, §II-C): the covariance of (e, n, ψ), row-major 3×3; the boxes are
+    # then the point ± k·σ per axis, with the k the risk R stands for
+    cov: Vector | None = None
 
 
 class Integrity(Message):

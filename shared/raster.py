@@ -31,7 +31,7 @@ Array = np.ndarray
 
 
 @numba.njit(cache=True)
-def _rasterize(
+def rasterize(
     tri: Array, x0: float, y0: float, cell: float, nx: int, ny: int, grow: float
 ) -> Array:  # pragma: no cover
     """Occupancy (nx, ny): cells whose square grown by ``grow`` meets a triangle (F, 3, 2)."""
@@ -186,7 +186,7 @@ class RoadRaster:
         if nx * ny > 400_000_000:
             raise ValueError(f"a {cell} m raster of this map needs {nx}×{ny} cells: use a larger cell")
         tri = np.ascontiguousarray(drivable.tri[:, :, :2])
-        occ = _rasterize(tri, x0, y0, cell, nx, ny, float(drivable.sigma_h))
+        occ = rasterize(tri, x0, y0, cell, nx, ny, float(drivable.sigma_h))
         # the one-cell outer margin
         pad = np.pad(occ, 1)
         dil = np.zeros_like(occ)

@@ -1,0 +1,5 @@
+import sys
+
+from services.cpf.service import CpfService
+
+sys.exit(CpfService.main())
