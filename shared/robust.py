@@ -24,6 +24,7 @@ from a :class:`~shared.messages.SiviaJob` and solve a chunk of the initial domai
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -217,7 +218,14 @@ class RobustEstimator:
         self.risk_mismatches = 0
         self.last: PoseDomain | None = None  # the last non-empty robust domain
         self.last_round: tuple[HorizonProblem, Array] | None = None
-        self.counts = {"rounds": 0, "empty": 0, "prior_rejected": 0, "fixes_dropped": 0, "outliers": 0}
+        self.counts = {
+            "rounds": 0,
+            "empty": 0,
+            "prior_rejected": 0,
+            "fixes_dropped": 0,
+            "fixes_excluded": 0,
+            "outliers": 0,
+        }
 
     def warm_up(self) -> None:
         """Compile the kernels before the first round (so that no round pays for a compilation)."""
@@ -275,15 +283,16 @@ class RobustEstimator:
             map_id=self.map_id,
         )
 
-    def _wide_x0(self, p: HorizonProblem) -> Array:
-        """The newest fix grown by the farthest the odometry allows since then, ψ ∈ [−π, π]."""
+    def _wide_x0(self, p: HorizonProblem, i: int = -1) -> Array:
+        """Fix ``i`` (the newest by default) grown by the farthest the odometry allows since then,
+        ψ ∈ [−π, π]."""
         odo = p.odom
         t_seg = odo[:, 0]
-        start = np.maximum(t_seg[:-1], p.fix_t[-1])
+        start = np.maximum(t_seg[:-1], p.fix_t[i])
         dt = np.clip(t_seg[1:] - start, 0.0, None)  # time of each odometry interval after the newest fix
         speed = np.abs(odo[:-1, 1]) * (1.0 + self.bounds["dv_rel"]) + self.bounds["dv_abs"]
         reach = float(np.sum(dt * speed)) * (1.0 + 1e-12) + 0.1
-        box = p.fixes[-1]
+        box = p.fixes[i]
         x0 = np.array(
             [
                 [box[0, 0] - reach, box[0, 1] + reach],
@@ -330,6 +339,7 @@ class RobustEstimator:
                 self.counts["prior_rejected"] += 1
         dropped: list[float] = []
         used = lost = 0
+        escalated = False
         self.last_round = (p, x0)  # the round's data and initial domain, for benches and replays
         while True:
             left = budget - (time.perf_counter() - t0)
@@ -343,7 +353,21 @@ class RobustEstimator:
                 continue
             if p.o <= max(cfg.q + 1, cfg.min_fixes):
                 break
-            # more than q wrong fixes: drop the oldest and try again
+            if not escalated:
+                # more than q wrong fixes: let a more relaxed round name them
+                escalated = True
+                named = self._exclude(p, solver, t0 + budget)
+                if named:
+                    dropped += named
+                    for t in named:
+                        self._remove_fix(t)
+                    self.counts["fixes_excluded"] += len(named)
+                    p = self.problem()
+                    if p is None:
+                        break
+                    wide = x0 = self._wide_x0(p)
+                    continue
+            # none named: drop the oldest and try again
             dropped.append(float(p.fix_t[0]))
             self._remove_fix(float(p.fix_t[0]))
             self.counts["fixes_dropped"] += 1
@@ -378,6 +402,29 @@ class RobustEstimator:
         if boxes.shape[0]:
             self.last = pose
         return pose
+
+    def _exclude(self, p: HorizonProblem, solver: Solver, deadline: float) -> list[float]:
+        """Fault exclusion when the q-relaxed set is empty: the fixes that a (q + k)-relaxed round
+        (k = 1, 2), started from the hull of every fix grown by the odometry since its time (the
+        newest fix may be the wrong one), names as rejecting its whole domain; [] when none does."""
+        cfg = self.config
+        span = np.stack([self._wide_x0(p, i) for i in range(p.o)])
+        x0 = iv.box_hull(span)
+        for k in (1, 2):
+            qk = p.q + k
+            if p.o - qk < cfg.min_fixes or time.perf_counter() >= deadline:
+                break
+            pk = dataclasses.replace(p, q=qk)
+            res = solver(pk, x0, max(0.5 * (deadline - time.perf_counter()), 1e-3))
+            boxes = res.boxes.reshape(-1, 3, 2)
+            if not boxes.shape[0]:
+                continue
+            hc = pk.horizon()
+            hc(iv.box_hull(boxes)[None])
+            rejected = hc.last_failed[0]
+            if 0 < rejected.sum() <= qk:
+                return [float(t) for t in p.fix_t[rejected]]
+        return []
 
     def _remove_fix(self, t: float) -> None:
         self.positions.records = [r for r in self.positions.records if r.t != t]

@@ -27,7 +27,8 @@ def summary(records) -> dict:
     }
 
 
-@pytest.mark.parametrize(("name", "every", "budget"), [("paris-short", 2, 0.25), ("paris-loop", 8, 0.2)])
+# paris-loop: tests/test_report.py runs the whole chain (positioner, rounds, predictor) for q = 0 and 1
+@pytest.mark.parametrize(("name", "every", "budget"), [("paris-short", 2, 0.25)])
 def test_domains_hold_the_truth_at_the_promised_rate(offline_run, name, every, budget):
     run, fixes = offline_run(name)
     records = list(robust_rounds(run, fixes, RobustConfig(q=1), every=every, budget_s=budget))
@@ -63,7 +64,7 @@ def clean_fixes(run, r: float, every: int = 30, half: float = 3.0, seed: int = 4
     return out
 
 
-def test_one_wrong_fix_q1_keeps_the_truth_and_names_it_q0_does_not(offline_run):
+def test_one_wrong_fix_q1_keeps_the_truth_and_names_it_q0_excludes_it(offline_run):
     run, _ = offline_run("paris-short")
     bad_t = run.epochs[96].t  # a fix in the middle of the buffer at the last round
 
@@ -83,10 +84,10 @@ def test_one_wrong_fix_q1_keeps_the_truth_and_names_it_q0_does_not(offline_run):
     q1, q0 = first[1], first[0]
     assert q1.inside and not q1.empty
     assert q1.pose.outlier_t == [bad_t], "the wrong fix was not named"
-    # q = 0 cannot absorb it: the domain is empty (and the fixes dropped are named) or misses the truth
-    assert q0.empty or not q0.inside
-    if q0.empty:
-        assert q0.pose.dropped_t
+    # q = 0 cannot absorb it: its q-relaxed set is empty, a 1-relaxed round names the fix, and the
+    # round without it holds the truth again (the fix is reported as dropped)
+    assert q0.inside and not q0.empty
+    assert bad_t in q0.pose.dropped_t
 
 
 def test_a_fix_at_another_risk_raises_an_alarm(offline_run):
