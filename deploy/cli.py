@@ -25,7 +25,16 @@ def _base_config(args: argparse.Namespace) -> ServiceConfig:
 def cmd_up(args: argparse.Namespace) -> int:
     from deploy.launcher import up
 
-    return up(args.stack, args.vehicle, args.run_dir, args.duration, args.ready_timeout, args.quiet)
+    return up(
+        args.stack,
+        args.vehicle,
+        args.run_dir,
+        args.duration,
+        args.ready_timeout,
+        args.quiet,
+        record=args.record,
+        scenario=args.scenario,
+    )
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -94,6 +103,67 @@ def cmd_watch(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING)
     with Bus(base.bus) as bus:
         return watch(bus, base.vehicle, args.duration, args.once)
+
+
+def _q_list(text: str) -> list[int]:
+    try:
+        qs = sorted({int(x) for x in text.split(",") if x.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--q takes integers separated by commas, not {text!r}") from None
+    if not qs or min(qs) < 0:
+        raise argparse.ArgumentTypeError("--q needs at least one q ≥ 0")
+    return qs
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from deploy.evaluate import EvalError, EvalSettings, evaluate
+    from deploy.report import ReportError, table_markdown, write_report
+    from shared.runlog import RunLogError
+    from sim_feeder.scenario import ScenarioError, load_scenario
+
+    try:
+        load_scenario(args.scenario)  # a clear error before any process starts
+    except ScenarioError as err:
+        print(f"setloc eval: {err}", file=sys.stderr)
+        return 2
+    settings = EvalSettings(
+        scenario=args.scenario,
+        out=Path(args.out),
+        qs=args.q,
+        cpf=args.cpf,
+        duration_s=args.duration,
+        round_every_s=args.round_every,
+        budget_s=args.budget,
+        R=args.risk,
+        particles=args.particles,
+        jobs=args.jobs,
+    )
+    print(f"setloc eval: {args.scenario} → {settings.out}: {', '.join(settings.variants())}")
+    try:
+        evaluate(settings, show_progress=not args.quiet)
+        summary = write_report(settings.out, alert_limit=args.alert_limit)
+    except (EvalError, ReportError, RunLogError) as err:
+        print(f"setloc eval: {err}", file=sys.stderr)
+        return 1
+    print(table_markdown(summary))
+    print(f"report: {settings.out / 'report.md'} (summary.json, {len(summary['figures'])} figures)")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from deploy.report import ReportError, table_markdown, write_report
+    from shared.runlog import RunLogError
+
+    try:
+        summary = write_report(args.run_dir, alert_limit=args.alert_limit, figures=not args.no_figures)
+    except (ReportError, RunLogError) as err:
+        print(f"setloc report: {err}", file=sys.stderr)
+        return 1
+    print(table_markdown(summary))
+    print(f"report: {args.run_dir}/report.md (summary.json, {len(summary['figures'])} figures)")
+    return 0
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -197,6 +267,16 @@ def cmd_map_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (x > 0 and x < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number, not {text}")
+    return x
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="setloc", description="Guaranteed localization confidence domains.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -208,6 +288,10 @@ def parser() -> argparse.ArgumentParser:
     up.add_argument("--duration", type=float, help="stop after this many seconds")
     up.add_argument("--ready-timeout", type=float, default=60.0, help="seconds each process has to come up")
     up.add_argument("--quiet", action="store_true", help="do not stream the processes' logs")
+    up.add_argument(
+        "--record", action="store_true", help="record the run into its folder (then: setloc report RUN_DIR)"
+    )
+    up.add_argument("--scenario", help="scenario for the stack's {scenario} (default: the stack's own)")
     up.set_defaults(fn=cmd_up)
 
     router = sub.add_parser("router", help="run a Zenoh router (Python process)")
@@ -254,6 +338,27 @@ def parser() -> argparse.ArgumentParser:
     wt.add_argument("--once", action="store_true", help="print one view after --duration (default 3 s)")
     wt.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     wt.set_defaults(fn=cmd_watch)
+
+    ev = sub.add_parser("eval", help="run the estimators offline on a scenario and write the report")
+    ev.add_argument("--scenario", default="paris-loop", help="built-in scenario name or TOML file")
+    ev.add_argument("--q", type=_q_list, default=[0, 1], help="SMHF variants: tolerated wrong fixes (0,1)")
+    ev.add_argument("--cpf", action="store_true", help="also run the constrained particle filter")
+    ev.add_argument("--out", required=True, help="run folder to write")
+    ev.add_argument("--duration", type=float, help="cut the scenario after this many seconds of data")
+    ev.add_argument("--round-every", type=_positive, default=2.0, help="data seconds between robust rounds")
+    ev.add_argument("--budget", type=_positive, default=0.4, help="compute budget of a robust round (s)")
+    ev.add_argument("--risk", type=float, default=1e-3, help="target pose risk R")
+    ev.add_argument("--particles", type=int, default=3000, help="CPF particles")
+    ev.add_argument("--jobs", type=int, default=0, help="estimators run at once (default: one per core)")
+    ev.add_argument("--alert-limit", type=_positive, default=10.0, help="alert limit (m) of the report")
+    ev.add_argument("--quiet", action="store_true", help="no progress bars")
+    ev.set_defaults(fn=cmd_eval)
+
+    rp = sub.add_parser("report", help="Table I, integrity figures and plots of a run folder")
+    rp.add_argument("run_dir", help="a run folder from 'setloc eval' or 'setloc up --record'")
+    rp.add_argument("--alert-limit", type=_positive, default=10.0, help="alert limit (m)")
+    rp.add_argument("--no-figures", action="store_true", help="summary.json and report.md only")
+    rp.set_defaults(fn=cmd_report)
 
     status = sub.add_parser("status", help="counters of every process of a vehicle (or of the pool)")
     status.add_argument("--vehicle")

@@ -2,7 +2,9 @@
 
 ``positioner_fixes`` solves every GNSS epoch; ``robust_rounds`` feeds those fixes and the odometry
 to the robust estimator and runs a round every ``every`` epochs, comparing each domain with the
-truth. The same code paths as the services, only without deadlines tied to real time.
+truth; ``smhf_stream`` chains positioner fixes, robust rounds and the predictor as the live stack
+does, and ``cpf_stream`` runs the particle filter: both yield the messages the services would
+publish. The same code paths as the services, only without deadlines tied to real time.
 """
 
 from __future__ import annotations
@@ -13,22 +15,104 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.cpf import ConstrainedParticleFilter, CpfConfig
 from shared.drivable import DrivableMap
 from shared.interval import pose_contains
-from shared.messages import Fix, PoseDomain
+from shared.messages import Fix, GnssEpoch, Message, Odometry, PoseDomain
 from shared.positioner import Positioner, PositionerConfig
+from shared.predictor import Predictor, PredictorConfig
+from shared.raster import RoadRaster
+from shared.road import RoadContractor
 from shared.robust import HorizonProblem, RobustConfig, RobustEstimator, Solver
 from sim_feeder.generate import SimRun
 
 Array = np.ndarray
 
 
-def positioner_fixes(run: SimRun, config: PositionerConfig | None = None, budget_s: float = 5.0) -> list[Fix]:
+Progress = Callable[[float], None]  # called with the data time reached
+
+
+def positioner_fixes(
+    run: SimRun,
+    config: PositionerConfig | None = None,
+    budget_s: float = 5.0,
+    progress: Progress | None = None,
+) -> list[Fix]:
     """The positioner's fix for every epoch of the run, in order."""
     dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
     pos = Positioner(dmap, config)
     pos.warm_up()
-    return [pos.on_epoch(ep, budget_s=budget_s) for ep in run.epochs]
+    out = []
+    for ep in run.epochs:
+        out.append(pos.on_epoch(ep, budget_s=budget_s))
+        if progress is not None:
+            progress(ep.t)
+    return out
+
+
+def smhf_stream(
+    run: SimRun,
+    fixes: list[Fix],
+    config: RobustConfig | None = None,
+    predictor: PredictorConfig | None = None,
+    *,
+    round_every_s: float = 2.0,
+    budget_s: float | None = None,
+    raster_cell: float | None = 0.25,
+    progress: Progress | None = None,
+) -> Iterator[tuple[str, Message]]:
+    """The set-membership horizon filter as the stack runs it (Fig. 15): (stream, message) in data
+    order — every ``fix``; a robust round (``pose/robust``) at the first fix at least
+    ``round_every_s`` after the previous round, caught up by the predictor at once (no latency); a
+    ``pose`` at every odometry sample. Every pose carries the configuration's ``q``."""
+    cfg = config or RobustConfig()
+    dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
+    bounds = run.scenario.odometry.bounds()
+    est = RobustEstimator(bounds, dmap, cfg)
+    est.warm_up()
+    raster = RoadRaster.from_map(dmap, raster_cell) if raster_cell else None
+    pred = Predictor(bounds, RoadContractor(dmap, dims=(0, 1), planar=True), raster, predictor)
+    pred.warm_up()
+    next_round, epoch = -math.inf, 0
+    for _t, _name, msg in run.events():
+        if isinstance(msg, Odometry):
+            est.on_odometry(msg)
+            pose = pred.on_odometry(msg)
+            if pose is not None:
+                pose.q, pose.o = cfg.q, pose.o if pose.o is not None else cfg.o
+                yield "pose", pose
+            if progress is not None:
+                progress(msg.t)
+        elif isinstance(msg, GnssEpoch):
+            fix = fixes[epoch]
+            epoch += 1
+            if abs(fix.t - msg.t) > 1e-6:
+                raise ValueError(f"fix {epoch - 1} is for t = {fix.t:.3f} s, its epoch for t = {msg.t:.3f} s")
+            yield "fix", fix
+            est.on_fix(fix)
+            if fix.t < next_round:
+                continue
+            robust = est.estimate(budget_s=budget_s)
+            if robust is None:
+                continue
+            next_round = fix.t + round_every_s
+            yield "pose/robust", robust
+            pred.on_robust(robust)
+
+
+def cpf_stream(
+    run: SimRun, config: CpfConfig | None = None, progress: Progress | None = None
+) -> Iterator[tuple[str, Message]]:
+    """The constrained particle filter (Alg. 1) over the run: a ``cpf/pose`` per odometry sample."""
+    dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
+    cpf = ConstrainedParticleFilter(run.scenario.odometry.bounds(), dmap, config)
+    for _t, _name, msg in run.events():
+        if isinstance(msg, GnssEpoch):
+            cpf.on_epoch(msg)
+        elif isinstance(msg, Odometry):
+            yield "cpf/pose", cpf.on_odometry(msg)
+            if progress is not None:
+                progress(msg.t)
 
 
 @dataclass

@@ -1,0 +1,189 @@
+"""``setloc eval``: the estimators offline on a scenario, as fast as they go, into a run folder.
+
+Each estimator — the set-membership horizon filter (positioner → robust rounds → predictor) for
+every ``q`` asked, and the constrained particle filter — runs in its own process over the same
+simulated data and writes its messages to ``<out>/<estimator>.msgpack`` (the run-log format of the
+recorder); the truth goes to ``truth.msgpack``, the settings to ``run.json``. No deadline is tied to
+real time: every round runs to its budget, none is skipped, and its result reaches the predictor at
+its own data time. Then :mod:`deploy.report` writes the report.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from shared.runlog import write_info
+
+DEFAULT_VEHICLE = "car1"
+
+
+@dataclass
+class EvalSettings:
+    """What one evaluation runs (the command line's options)."""
+
+    scenario: str
+    out: Path
+    qs: list[int] = field(default_factory=lambda: [0, 1])
+    cpf: bool = True
+    duration_s: float | None = None
+    round_every_s: float = 2.0
+    budget_s: float = 0.4
+    R: float = 1e-3
+    o: int = 10
+    particles: int = 3000
+    jobs: int = 0  # 0: one per core
+    vehicle: str = DEFAULT_VEHICLE
+
+    def variants(self) -> list[str]:
+        return [f"smhf_q{q}" for q in self.qs] + (["cpf"] if self.cpf else [])
+
+
+def _simulate(settings: EvalSettings):
+    from sim_feeder.generate import simulate
+    from sim_feeder.scenario import load_scenario
+
+    scn = load_scenario(settings.scenario)
+    if settings.duration_s is not None:
+        scn.route.duration_s = settings.duration_s
+    return simulate(scn)
+
+
+def _run_variant(settings: EvalSettings, name: str, reached: Any, threads: int, errors: Any) -> None:
+    """One estimator over the scenario, in a child process; its messages to ``<name>.msgpack``."""
+    try:
+        import numba
+
+        from shared import keys
+        from shared.cpf import CpfConfig
+        from shared.positioner import PositionerConfig
+        from shared.risk import position_risk_for
+        from shared.robust import RobustConfig
+        from shared.runlog import RunWriter
+        from sim_feeder.offline import cpf_stream, positioner_fixes, smhf_stream
+
+        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+        run = _simulate(settings)
+
+        def progress(t: float) -> None:
+            reached.value = t
+
+        if name == "cpf":
+            stream = cpf_stream(run, CpfConfig(particles=settings.particles), progress=progress)
+        else:
+            q = int(name.removeprefix("smhf_q"))
+            cfg = RobustConfig(R=settings.R, o=settings.o, q=q, budget_s=settings.budget_s)
+            fixes = positioner_fixes(
+                run,
+                PositionerConfig(risk=position_risk_for(settings.R, settings.o, q)),
+                progress=lambda t: progress(0.2 * t),  # the fixes: the first fifth of the bar
+            )
+            stream = smhf_stream(
+                run,
+                fixes,
+                cfg,
+                round_every_s=settings.round_every_s,
+                budget_s=settings.budget_s,
+                progress=lambda t: progress(0.2 * run.duration_s + 0.8 * t),
+            )
+        with RunWriter(settings.out / f"{name}.msgpack") as w:
+            for stream_name, msg in stream:
+                w.write(keys.stream(settings.vehicle, stream_name), msg)
+        reached.value = float("inf")
+    except BaseException:
+        errors.put((name, traceback.format_exc()))
+        raise SystemExit(1) from None
+
+
+class EvalError(RuntimeError):
+    """An evaluation that could not complete (an estimator failed: its traceback is in the message)."""
+
+
+def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
+    """Run every variant (in parallel, ``jobs`` at a time), write the truth and run.json; the folder."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from shared import keys
+    from shared.runlog import RunWriter
+
+    out = settings.out
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob("*.msgpack"):
+        old.unlink()  # a re-run replaces the logs, not appends to them
+    run = _simulate(settings)
+    with RunWriter(out / "truth.msgpack") as w:
+        for tr in run.truth:
+            w.write(keys.stream(settings.vehicle, "truth"), tr)
+    variants = settings.variants()
+    jobs = settings.jobs or min(len(variants), os.cpu_count() or 1)
+    threads = max(1, (os.cpu_count() or 1) // min(jobs, len(variants)))
+    write_info(
+        out,
+        kind="offline",
+        scenario=settings.scenario,
+        vehicle=settings.vehicle,
+        duration_s=run.duration_s,
+        created=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        estimators=variants,
+        budget_s=settings.budget_s,
+        cpf_k_sigma=3.29,
+        settings={
+            "R": settings.R,
+            "o": settings.o,
+            "q": settings.qs,
+            "round_every_s": settings.round_every_s,
+            "budget_s": settings.budget_s,
+            "cpf_particles": settings.particles if settings.cpf else None,
+            "jobs": jobs,
+            "numba_threads_per_job": threads,
+        },
+    )
+    ctx = mp.get_context("spawn")
+    errors = ctx.Queue()
+    reached = {v: ctx.Value("d", 0.0) for v in variants}
+    pending = list(variants)
+    running: dict[str, Any] = {}
+    failed: list[tuple[str, str]] = []
+    with Progress(
+        TextColumn("{task.description:<10}"),
+        BarColumn(),
+        TextColumn("{task.fields[state]}"),
+        TimeElapsedColumn(),
+        disable=not show_progress,
+    ) as bar:
+        tasks = {v: bar.add_task(v, total=run.duration_s, state="waiting") for v in variants}
+        while pending or running:
+            while pending and len(running) < jobs:
+                v = pending.pop(0)
+                p = ctx.Process(target=_run_variant, args=(settings, v, reached[v], threads, errors), name=v)
+                p.start()
+                running[v] = p
+            for v, p in list(running.items()):
+                t = reached[v].value
+                done = t == float("inf")
+                bar.update(
+                    tasks[v],
+                    completed=run.duration_s if done else t,
+                    state="done" if done else f"t = {t:.0f} s",
+                )
+                if not p.is_alive():
+                    p.join()
+                    del running[v]
+                    if p.exitcode != 0:
+                        bar.update(tasks[v], state=f"FAILED ({p.exitcode})")
+                        failed.append((v, f"exited with code {p.exitcode}"))
+            time.sleep(0.2)
+    tracebacks = {}
+    while not errors.empty():
+        name, tb = errors.get()
+        tracebacks[name] = tb
+    failed = [(n, tracebacks.get(n, why)) for n, why in failed]
+    if failed:
+        detail = "\n".join(f"--- {n}:\n{tb}" for n, tb in failed)
+        raise EvalError(f"{len(failed)} estimator(s) failed:\n{detail}")
+    return out

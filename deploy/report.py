@@ -1,0 +1,289 @@
+"""``setloc report RUN_DIR``: Table I, the integrity figures and the paper's plots of a recorded run.
+
+Reads every run log of the folder (:mod:`shared.runlog`), groups the poses by estimator — ``pose``
+by the ``q`` its messages carry (``smhf_q0``, ``smhf_q1``), ``cpf/pose`` as ``cpf`` — and compares
+each with the ``truth`` stream at the same data times. Writes ``summary.json``, ``report.md`` and the
+figures (PNG) into the folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.messages import Fix, Odometry, PoseDomain, Truth
+from shared.metrics import Series, series, table_one
+from shared.robust import RobustConfig
+from shared.runlog import RunLog, read_run
+
+Array = np.ndarray
+ORDER = ("smhf_q0", "smhf_q1", "smhf_q2", "smhf_q3", "cpf")
+LABELS = {"cpf": "CPF"}
+
+
+def label(name: str) -> str:
+    return LABELS.get(name) or (
+        f"SMHF (q={name.removeprefix('smhf_q')})" if name.startswith("smhf_q") else name
+    )
+
+
+class ReportError(ValueError):
+    """A run folder that holds nothing to report on."""
+
+
+@dataclass
+class Estimator:
+    name: str
+    poses: list[tuple[float, PoseDomain]] = field(default_factory=list)
+    robust: list[tuple[float, PoseDomain]] = field(default_factory=list)
+    fixes: list[Fix] = field(default_factory=list)
+
+
+def _truth_table(run: RunLog) -> tuple[Array, Array]:
+    tr = [m for _, m in run.stream("truth") if isinstance(m, Truth)]
+    if not tr:
+        raise ReportError(f"{run.folder}: the run has no truth stream: nothing to compare the poses with")
+    tr.sort(key=lambda m: m.t)
+    t = np.array([m.t for m in tr])
+    xyz = np.array([[m.e, m.n, m.heading] for m in tr])
+    return t, xyz
+
+
+def truth_at(t_truth: Array, truth: Array, t: Array) -> Array:
+    """Truth (e, n, ψ) at times ``t``, linearly interpolated (the heading unwrapped)."""
+    psi = np.unwrap(truth[:, 2])
+    return np.stack(
+        [np.interp(t, t_truth, truth[:, 0]), np.interp(t, t_truth, truth[:, 1]), np.interp(t, t_truth, psi)],
+        axis=-1,
+    )
+
+
+def estimators(run: RunLog) -> dict[str, Estimator]:
+    """Poses, robust rounds and fixes of each estimator of the run."""
+    by_q: dict[int | None, Estimator] = {}
+    cpf = Estimator("cpf")
+    for tw, m in run.stream("pose"):
+        assert isinstance(m, PoseDomain)
+        by_q.setdefault(m.q, Estimator(f"smhf_q{m.q}")).poses.append((tw, m))
+    for tw, m in run.stream("pose/robust"):
+        assert isinstance(m, PoseDomain)
+        by_q.setdefault(m.q, Estimator(f"smhf_q{m.q}")).robust.append((tw, m))
+    for tw, m in run.stream("cpf/pose"):
+        assert isinstance(m, PoseDomain)
+        cpf.poses.append((tw, m))
+    # a live predictor says q only once it has a robust estimate: its first poses join their run
+    if None in by_q:
+        loose = by_q.pop(None)
+        if len(by_q) == 1:
+            (only,) = by_q.values()
+            only.poses = sorted(loose.poses + only.poses, key=lambda x: (x[1].t, x[0]))
+            only.robust = sorted(loose.robust + only.robust, key=lambda x: (x[1].t, x[0]))
+        elif not by_q:
+            q = RobustConfig().q if run.info.get("q") is None else run.info["q"]
+            loose.name = f"smhf_q{q}"
+            by_q[q] = loose
+    out = {e.name: e for e in by_q.values() if e.poses}
+    if cpf.poses:
+        out["cpf"] = cpf
+    fixes = [m for _, m in run.stream("fix") if isinstance(m, Fix)]
+    for e in out.values():
+        e.fixes = fixes
+    return dict(sorted(out.items(), key=lambda kv: ORDER.index(kv[0]) if kv[0] in ORDER else 99))
+
+
+def latency_ms(run: RunLog, poses: list[tuple[float, PoseDomain]]) -> dict[str, float] | None:
+    """Odometry sample received → pose received (both at the recorder), p50 and p99, in ms."""
+    if run.info.get("kind") != "realtime":
+        return None
+    odo = {m.t: tw for tw, m in run.stream("odom") if isinstance(m, Odometry)}
+    lat = np.array([tw - odo[p.t] for tw, p in poses if p.t in odo]) * 1e3
+    if not lat.size:
+        return None
+    return {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "n": int(lat.size)}
+
+
+def positioner_figures(fixes: list[Fix], t_truth: Array, truth_enu: Array) -> dict[str, Any]:
+    """Fix availability (share of epochs ``ok``), containment (share of ``ok`` fixes whose hull holds
+    the truth in (e, n)) and the median of the larger horizontal hull width."""
+    ok = [f for f in fixes if f.status == "ok" and f.hull is not None]
+    if not fixes:
+        return {"epochs": 0, "fix_availability": 0.0, "fix_containment": None, "fix_box_width_median_m": None}
+    inside, width = [], []
+    for f in ok:
+        h = np.asarray(f.hull).reshape(3, 2)
+        e = np.interp(f.t, t_truth, truth_enu[:, 0])
+        n = np.interp(f.t, t_truth, truth_enu[:, 1])
+        inside.append(h[0, 0] <= e <= h[0, 1] and h[1, 0] <= n <= h[1, 1])
+        width.append(max(h[0, 1] - h[0, 0], h[1, 1] - h[1, 0]))
+    counts: dict[str, int] = {}
+    for f in fixes:
+        counts[f.status] = counts.get(f.status, 0) + 1
+    return {
+        "epochs": len(fixes),
+        "risk": float(fixes[0].risk),
+        "fix_availability": len(ok) / len(fixes),
+        "fix_containment": float(np.mean(inside)) if ok else None,
+        "fix_misses": int(len(ok) - np.sum(inside)),
+        "fix_box_width_median_m": float(np.median(width)) if ok else None,
+        "status": dict(sorted(counts.items())),
+    }
+
+
+def _positioner(fixes: list[Fix], t_truth: Array, truth_enu: Array) -> tuple[dict, dict]:
+    """The positioner's figures: for the fixes of the default configuration's risk (or the most
+    numerous), and per risk (an offline run with several q solves every epoch once per q)."""
+    by_risk: dict[float, list[Fix]] = {}
+    for f in fixes:
+        by_risk.setdefault(round(f.risk, 12), []).append(f)
+    per = {f"{r:.3g}": positioner_figures(fs, t_truth, truth_enu) for r, fs in sorted(by_risk.items())}
+    if not by_risk:
+        return positioner_figures([], t_truth, truth_enu), {}
+    default = round(RobustConfig().r, 12)
+    pick = default if default in by_risk else max(by_risk, key=lambda r: (len(by_risk[r]), r))
+    return positioner_figures(by_risk[pick], t_truth, truth_enu), per
+
+
+def _deadlines(e: Estimator, budget_ms: float, realtime: bool) -> dict[str, int | None]:
+    """Robust rounds: how many, stopped by their budget, empty; in a real-time run, how many took
+    longer than the round budget (offline, no deadline applies)."""
+    rounds = [p for _, p in e.robust]
+    return {
+        "robust_rounds": len(rounds),
+        "rounds_timed_out": sum(p.timed_out for p in rounds),
+        "deadline_misses": sum(p.compute_ms > budget_ms for p in rounds) if realtime else None,
+        "rounds_empty": sum(not p.boxes.shape[0] for p in rounds),
+    }
+
+
+def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict[str, Series], dict]:
+    t_truth, truth = _truth_table(run)
+    ests = estimators(run)
+    if not ests:
+        raise ReportError(f"{run.folder}: the run has no pose stream (pose or cpf/pose) to report on")
+    cpf_k = run.info.get("cpf_k_sigma", 3.29)
+    budget_ms = 1e3 * float(run.info.get("budget_s", RobustConfig().budget_s))
+    summary: dict[str, Any] = {
+        "scenario": run.info.get("scenario"),
+        "kind": run.info.get("kind", "unknown"),
+        "duration_s": float(t_truth[-1] - t_truth[0]),
+        "alert_limit_m": alert_limit,
+    }
+    all_series: dict[str, Series] = {}
+    epochs = 0
+    for name, e in ests.items():
+        tt = truth_at(t_truth, truth, np.array([p.t for _, p in e.poses]))
+        s = series(name, e.poses, tt, gaussian_k=cpf_k if name == "cpf" else None)
+        all_series[name] = s
+        fig = table_one(s, alert_limit)
+        fig["latency_ms"] = latency_ms(run, e.poses)
+        if name != "cpf":
+            fig.update(_deadlines(e, budget_ms, realtime=summary["kind"] == "realtime"))
+        summary[name] = fig
+        epochs = max(epochs, len(e.poses))
+    summary["epochs"] = epochs
+    fixes = next(iter(ests.values())).fixes
+    summary["positioner"], summary["positioner_by_risk"] = _positioner(
+        fixes, t_truth, np.column_stack([truth[:, 0], truth[:, 1]])
+    )
+    summary["skipped_records"] = run.skipped
+    return summary, all_series, {k: e for k, e in ests.items()}
+
+
+def _fmt(x: Any, unit: str = "", pct: bool = False) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "–"
+    if pct:
+        return f"{100 * x:.2f} %"
+    return f"{x:.2f}{unit}"
+
+
+def table_markdown(summary: dict[str, Any]) -> str:
+    """Table I (and the integrity rows) as a Markdown table."""
+    names = [k for k in ORDER if k in summary] + [
+        k for k, v in summary.items() if k not in ORDER and isinstance(v, dict) and "hpe_mean_m" in v
+    ]
+    rows = [
+        ("Mean HPE", lambda f: _fmt(f["hpe_mean_m"], " m")),
+        ("Median HPE", lambda f: _fmt(f["hpe_median_m"], " m")),
+        ("95th percentile HPE", lambda f: _fmt(f["hpe_p95_m"], " m")),
+        ("Max HPE", lambda f: _fmt(f["hpe_max_m"], " m")),
+        ("Consistency (truth in domain)", lambda f: _fmt(f["consistency"], pct=True)),
+        ("Miss rate, 99 % upper bound", lambda f: _fmt(f["miss_rate_upper99"], pct=True)),
+        ("Stated risk", lambda f: f"{f['stated_risk']:.3g}"),
+        ("Availability", lambda f: _fmt(f["availability"], pct=True)),
+        ("Mean confidence radius", lambda f: _fmt(f["conf_radius_mean_m"], " m")),
+        ("95th pct confidence radius", lambda f: _fmt(f["conf_radius_p95_m"], " m")),
+        (
+            "Latency p50 / p99",
+            lambda f: (
+                "–"
+                if not f.get("latency_ms")
+                else f"{f['latency_ms']['p50']:.1f} / {f['latency_ms']['p99']:.1f} ms"
+            ),
+        ),
+        ("Deadline misses", lambda f: "–" if f.get("deadline_misses") is None else str(f["deadline_misses"])),
+        ("Epochs (after init.)", lambda f: str(f["epochs"])),
+    ]
+    head = "| | " + " | ".join(label(n) for n in names) + " |"
+    sep = "|---|" + "---:|" * len(names)
+    body = [f"| {r} | " + " | ".join(fn(summary[n]) for n in names) + " |" for r, fn in rows]
+    return "\n".join([head, sep, *body])
+
+
+def write_report(folder: str | Path, alert_limit: float = 10.0, figures: bool = True) -> dict[str, Any]:
+    """Read the run folder, write ``summary.json``, ``report.md`` and the figures; the summary."""
+    from deploy import figures as figs
+
+    folder = Path(folder)
+    run = read_run(folder)
+    summary, all_series, ests = build_summary(run, alert_limit)
+    pngs: list[str] = []
+    if figures:
+        pngs = figs.draw_all(folder, run, summary, all_series, ests)
+    summary["figures"] = pngs
+    (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (folder / "report.md").write_text(report_markdown(summary, run))
+    return summary
+
+
+def report_markdown(summary: dict[str, Any], run: RunLog) -> str:
+    p = summary["positioner"]
+    lines = [
+        f"# setloc run report — {summary.get('scenario') or run.folder.name}",
+        "",
+        f"{summary['kind']} run, {summary['duration_s']:.0f} s of data, {summary['epochs']} pose epochs; "
+        f"alert limit {summary['alert_limit_m']:g} m. HPE: horizontal position error of the point estimate "
+        "(the domain's volume-weighted centre; the CPF's mean). Consistency: share of epochs after "
+        "initialization whose confidence domain holds the truth (SMHF: the boxes; CPF: the ±3.29σ "
+        "ellipse). Epochs at the odometry rate are strongly correlated: the miss-rate bound assumes "
+        "independence and is optimistic.",
+        "",
+        "## Table I",
+        "",
+        table_markdown(summary),
+        "",
+        "## Positioner (tightly coupled GPS – map fixes)",
+        "",
+        f"- fixes `ok` in {_fmt(p['fix_availability'], pct=True)} of {p['epochs']} epochs; "
+        f"the hull holds the truth in {_fmt(p['fix_containment'], pct=True)} of them "
+        f"(risk r = {p.get('risk', float('nan')):.3g}); "
+        f"median hull width {_fmt(p['fix_box_width_median_m'], ' m')}",
+    ]
+    for r, f in summary.get("positioner_by_risk", {}).items():
+        lines.append(
+            f"- at r = {r}: ok {_fmt(f['fix_availability'], pct=True)}, containment "
+            f"{_fmt(f['fix_containment'], pct=True)}, median width {_fmt(f['fix_box_width_median_m'], ' m')}"
+        )
+    if run.info.get("settings"):
+        lines += ["", "## Settings", "", "```json", json.dumps(run.info["settings"], indent=2), "```"]
+    if summary["figures"]:
+        lines += ["", "## Figures", ""]
+        lines += [f"![{Path(f).stem}]({f})" for f in summary["figures"]]
+    if summary.get("skipped_records"):
+        lines += ["", f"{summary['skipped_records']} invalid records were skipped ({run.first_skip})."]
+    return "\n".join(lines) + "\n"
