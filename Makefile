@@ -17,9 +17,10 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/setloc up --stack demo --run-dir $(DEMO_DIR)
-	$(VENV)/bin/setloc sim --scenario paris-short --plot $(DEMO_DIR)/scenario.png > /dev/null
-	@echo "report: $(DEMO_DIR)/recording.json (messages per key), $(DEMO_DIR)/sim.mcap, $(DEMO_DIR)/scenario.png"
+	rm -rf $(DEMO_DIR)
+	$(VENV)/bin/setloc up --stack demo --record --quiet --run-dir $(DEMO_DIR)
+	$(VENV)/bin/setloc sim --scenario paris-lap --plot $(DEMO_DIR)/scenario.png > /dev/null
+	$(VENV)/bin/setloc report $(DEMO_DIR)
 
 test: $(STAMP)
 	@$(PY) -m pytest; code=$$?; \

@@ -9,9 +9,13 @@ A stack file (TOML, in ``deploy/stacks/`` or any path) lists processes in start 
     restart = "no"                         # or "on-failure"
     max_restarts = 3
     ends_run = false                       # true: its clean exit ends the run (e.g. a feeder)
+    record = false                         # true: started only when recording (setloc up --record)
 
-``python`` in ``cmd`` is this interpreter; ``{vehicle}``, ``{run_dir}`` and ``{instance}`` are
-substituted. Every process gets the launcher's environment plus ``SETLOC_VEHICLE``.
+A stack may name its ``scenario`` (top level); ``setloc up --scenario`` overrides it. ``python`` in
+``cmd`` is this interpreter; ``{vehicle}``, ``{run_dir}``, ``{instance}`` and ``{scenario}`` are
+substituted. Every process gets the launcher's environment plus ``SETLOC_VEHICLE``. With
+``--record`` the run folder also gets ``run.json`` (stack, vehicle, scenario), which
+``setloc report`` reads.
 
 Exit codes: 0 the run was healthy (every process started and stopped cleanly); 1 a process crashed
 (or had to be killed) while running; 2 the stack could not start (bad stack file, a process that
@@ -56,12 +60,14 @@ class ProcessSpec(BaseModel):
     ends_run: bool = False  # when this process exits with code 0, the run is complete: stop the stack
     max_restarts: int = Field(3, ge=0)
     stop_timeout_s: float = Field(5.0, gt=0)
+    record: bool = False  # a recording process: started only when the run is recorded
 
 
 class StackSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     description: str = ""
+    scenario: str | None = None  # what {scenario} stands for in the commands
     process: list[ProcessSpec] = Field(min_length=1)
 
 
@@ -127,21 +133,32 @@ class Launcher:
         bus_config: BusConfig | None = None,
         quiet: bool = False,
         out: object = None,
+        record: bool = False,
+        scenario: str | None = None,
     ) -> None:
         self.stack = stack
         self.vehicle = keys.check_vehicle(vehicle)
         self.run_dir = run_dir
+        self.record = record
+        self.scenario = scenario or stack.scenario
         self.ready_timeout_s = ready_timeout_s
         self.bus_config = bus_config or BusConfig()
         self.quiet = quiet
         self._out = out or sys.stdout
         self._print_lock = threading.Lock()
-        self.children = [self._child(p) for p in stack.process]
+        self.children = [self._child(p) for p in stack.process if record or not p.record]
         self.env = dict(os.environ, SETLOC_VEHICLE=vehicle, PYTHONUNBUFFERED="1")
         self.width = max(len(c.spec.name) for c in self.children)
 
     def _child(self, spec: ProcessSpec) -> Child:
-        subst = {"vehicle": self.vehicle, "run_dir": str(self.run_dir), "instance": spec.instance}
+        subst = {
+            "vehicle": self.vehicle,
+            "run_dir": str(self.run_dir),
+            "instance": spec.instance,
+            "scenario": self.scenario or "",
+        }
+        if "{scenario}" in " ".join(spec.cmd) and not self.scenario:
+            raise StackError(f"{spec.name} needs a scenario: give --scenario or 'scenario' in the stack file")
         argv = [sys.executable if a == "python" else a.format(**subst) for a in spec.cmd]
         if spec.ready == "none":
             ready = None
@@ -244,6 +261,17 @@ class Launcher:
         """Start the stack, supervise it until ``stop`` (SIGINT/SIGTERM) or ``duration_s``; exit code."""
         stop = stop or stop_event()
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        if self.record:
+            from shared.runlog import write_info
+
+            write_info(
+                self.run_dir,
+                kind="realtime",
+                stack=self.stack.description,
+                vehicle=self.vehicle,
+                scenario=self.scenario,
+                started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            )
         healthy = True
         code = 0
         with Bus(self.bus_config) as bus:
@@ -325,6 +353,8 @@ def up(
     duration_s: float | None = None,
     ready_timeout_s: float = 60.0,
     quiet: bool = False,
+    record: bool = False,
+    scenario: str | None = None,
 ) -> int:
     """Entry point of ``setloc up``."""
     from shared.service import ServiceConfig
@@ -340,6 +370,8 @@ def up(
             ready_timeout_s=ready_timeout_s,
             bus_config=base.bus,
             quiet=quiet,
+            record=record,
+            scenario=scenario,
         )
     except (StackError, keys.InvalidKey) as err:
         print(f"setloc up: {err}", file=sys.stderr)

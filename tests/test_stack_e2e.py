@@ -5,6 +5,9 @@ then the horizon is stopped (predicting, then degraded, with the staleness alarm
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import threading
 import time
 
@@ -13,14 +16,16 @@ import numpy as np
 from shared import keys
 from shared.interval import pose_contains
 from shared.messages import Integrity, Odometry, PoseDomain, Truth
+from shared.runlog import write_info
 
 V = "car9"
 
 
-def start_stack(procs, bus, scenario: str, speed: float, duration: float | None = None):
+def start_stack(procs, bus, scenario: str, speed: float, duration: float | None = None, extra=()):
     scn = f'scenario="{scenario}"'
     started = {}
     for name, argv, ready in (
+        *extra,
         (
             "sivia_worker",
             ["-m", "services.sivia_worker", "--instance", "e2e"],
@@ -77,10 +82,23 @@ class Listener:
             self.integrity.append(m)
 
 
-def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_for):
+def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_for, tmp_path):
     run, _ = offline_run("paris-short")
     lis = Listener(bus)
-    started = start_stack(procs, bus, "paris-short", speed=1.0)
+    rec_dir = tmp_path / "run"
+    extra = (
+        (
+            "recorder",
+            ["-m", "services.recorder", "--vehicle", V, "--set", f'run_dir="{rec_dir}"'],
+            keys.alive(V, "recorder", "0"),
+        ),
+        (
+            "cpf",
+            ["-m", "services.cpf", "--vehicle", V, "--set", 'scenario="paris-short"'],
+            keys.alive(V, "cpf", "0"),
+        ),
+    )
+    started = start_stack(procs, bus, "paris-short", speed=1.0, extra=extra)
     feeder = started["feeder"]
     view = procs.start("-m", "deploy.cli", "watch", "--vehicle", V, "--once", "--duration", "50")
     assert wait_for(lambda: feeder.poll() is not None, timeout=150), "the feeder did not finish"
@@ -118,6 +136,24 @@ def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_fo
     )
     [(_, q)] = bus.get(keys.stream(V, "integrity"), Integrity, timeout=5)
     assert q.counters["poses"] >= len(by_t)
+
+    # the recording makes a report: latency measured at the recorder, the CPF beside the SMHF
+    procs.stop(started["recorder"])
+    write_info(rec_dir, kind="realtime", scenario="paris-short", vehicle=V)
+    out = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "report", str(rec_dir)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    summary = json.loads((rec_dir / "summary.json").read_text())
+    smhf, cpf = summary["smhf_q1"], summary["cpf"]
+    print(out.stdout)
+    assert smhf["consistency"] == 1.0 and smhf["availability"] == 1.0
+    assert smhf["latency_ms"]["p50"] > 0 and smhf["latency_ms"]["n"] >= after_init
+    assert smhf["deadline_misses"] is not None
+    assert cpf["epochs"] > 0.5 * n_odo and cpf["latency_ms"]["p99"] > 0
 
 
 def hull_area(p: PoseDomain) -> float:
