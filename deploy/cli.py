@@ -118,15 +118,26 @@ def _q_list(text: str) -> list[int]:
 def cmd_eval(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from deploy.evaluate import EvalError, EvalSettings, evaluate
+    from pydantic import ValidationError
+
+    from deploy.evaluate import EvalError, EvalSettings, check_out, evaluate
     from deploy.report import ReportError, table_markdown, write_report
+    from shared.config import explain
+    from shared.cpf import CpfConfig
+    from shared.robust import RobustConfig
     from shared.runlog import RunLogError
     from sim_feeder.scenario import ScenarioError, load_scenario
 
-    try:
-        load_scenario(args.scenario)  # a clear error before any process starts
+    try:  # clear errors before any process starts
+        load_scenario(args.scenario)
+        CpfConfig(particles=args.particles)
+        for q in args.q:
+            RobustConfig(R=args.risk, q=q, budget_s=args.budget)
     except ScenarioError as err:
         print(f"setloc eval: {err}", file=sys.stderr)
+        return 2
+    except ValidationError as err:
+        print(f"setloc eval: {explain(err)}", file=sys.stderr)
         return 2
     settings = EvalSettings(
         scenario=args.scenario,
@@ -140,6 +151,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         particles=args.particles,
         jobs=args.jobs,
     )
+    try:
+        check_out(settings.out)
+    except FileExistsError as err:
+        print(f"setloc eval: {err}", file=sys.stderr)
+        return 2
     print(f"setloc eval: {args.scenario} → {settings.out}: {', '.join(settings.variants())}")
     try:
         evaluate(settings, show_progress=not args.quiet)
@@ -277,6 +293,16 @@ def _positive(text: str) -> float:
     return x
 
 
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, not {n}")
+    return n
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="setloc", description="Guaranteed localization confidence domains.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -349,7 +375,7 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--budget", type=_positive, default=0.4, help="compute budget of a robust round (s)")
     ev.add_argument("--risk", type=float, default=1e-3, help="target pose risk R")
     ev.add_argument("--particles", type=int, default=3000, help="CPF particles")
-    ev.add_argument("--jobs", type=int, default=0, help="estimators run at once (default: one per core)")
+    ev.add_argument("--jobs", type=_count, default=0, help="estimators run at once (default 0: one per core)")
     ev.add_argument("--alert-limit", type=_positive, default=10.0, help="alert limit (m) of the report")
     ev.add_argument("--quiet", action="store_true", help="no progress bars")
     ev.set_defaults(fn=cmd_eval)

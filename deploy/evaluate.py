@@ -10,6 +10,7 @@ its own data time. Then :mod:`deploy.report` writes the report.
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
 import time
@@ -18,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from shared.runlog import write_info
+from shared.runlog import RUN_INFO, write_info
 
 DEFAULT_VEHICLE = "car1"
 
@@ -104,6 +105,21 @@ class EvalError(RuntimeError):
     """An evaluation that could not complete (an estimator failed: its traceback is in the message)."""
 
 
+def check_out(out: Path) -> None:
+    """Refuse a folder that holds anything but an earlier evaluation: nothing else is overwritten."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise FileExistsError(f"{out} exists and is not a folder")
+    info = out / RUN_INFO
+    kind = json.loads(info.read_text()).get("kind") if info.exists() else None
+    if kind != "offline" and any(out.iterdir()):
+        raise FileExistsError(
+            f"{out} is not empty and not an earlier 'setloc eval' run folder "
+            f"({'a ' + kind + ' run' if kind else 'no run.json'}): choose another --out"
+        )
+
+
 def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
     """Run every variant (in parallel, ``jobs`` at a time), write the truth and run.json; the folder."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -112,9 +128,10 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
     from shared.runlog import RunWriter
 
     out = settings.out
+    check_out(out)
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("*.msgpack"):
-        old.unlink()  # a re-run replaces the logs, not appends to them
+        old.unlink()  # a re-run of an evaluation replaces its logs
     run = _simulate(settings)
     with RunWriter(out / "truth.msgpack") as w:
         for tr in run.truth:

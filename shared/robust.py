@@ -9,8 +9,9 @@ The initial domain is the newest fix box grown by the farthest the odometry allo
 with ψ ∈ [−π, π] (the heading is not measured: the history makes it observable). Once a domain
 exists, the previous domain propagated to now (Eq. 1) is the prior and the initial domain is its
 intersection with the former. When a round comes out empty the prior is dropped first; if it is
-still empty more than q buffered fixes are wrong (the q-relaxed set is empty, §V-B): the oldest fix
-is dropped and the round retried, and the pose says which fixes went. Fixes that reject the whole
+still empty more than q buffered fixes are wrong (the q-relaxed set is empty, §V-B): a round relaxed
+by one or two more names the fixes that reject its whole domain (fault exclusion), or else the
+oldest fix is dropped; the round is retried, and the pose says which fixes went. Fixes that reject the whole
 domain (tested on its hull) are the outliers the relaxation identified; they leave the buffer so
 that the next wrong fix finds the relaxation free.
 

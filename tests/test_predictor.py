@@ -16,8 +16,8 @@ import pytest
 from shared import interval as iv
 from shared import keys
 from shared.drivable import DrivableMap
-from shared.messages import Odometry, PoseDomain
 from shared.interval import merge_boxes
+from shared.messages import Odometry, PoseDomain
 from shared.predictor import Predictor, PredictorConfig, protection_levels
 from shared.robust import RobustConfig, RobustEstimator
 from sim_feeder.offline import pose_contains

@@ -59,15 +59,41 @@ def _empty(tmp_path: Path) -> Path:
     return d
 
 
-def test_eval_rejects_an_unknown_scenario(tmp_path):
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--scenario", "nowhere"], "nowhere"),
+        (["--jobs", "-1"], "must be 0 or more"),
+        (["--particles", "3"], "particles"),
+        (["--q", "0,x"], "integers separated by commas"),
+        (["--budget", "0"], "positive"),
+    ],
+)
+def test_eval_rejects_bad_input(tmp_path, args, message):
     out = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "eval", "--scenario", "nowhere", "--out", str(tmp_path / "r")],
+        [sys.executable, "-m", "deploy.cli", "eval", *args, "--out", str(tmp_path / "r")],
         cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=60,
     )
-    assert out.returncode == 2 and "nowhere" in out.stderr
+    assert out.returncode == 2 and message in out.stderr, out.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_eval_never_overwrites_a_recording(tmp_path):
+    rec = tmp_path / "rec"
+    write_info(rec, kind="realtime", vehicle="car1")
+    (rec / "bus.msgpack").write_bytes(b"kept")
+    out = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "eval", "--scenario", "paris-short", "--out", str(rec)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and "choose another --out" in out.stderr
+    assert (rec / "bus.msgpack").read_bytes() == b"kept"
 
 
 def test_paris_loop_offline_table_one(tmp_path):
