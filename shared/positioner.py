@@ -29,7 +29,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared import interval as iv
-from shared.contractors import Chain, Fixpoint
+from shared.contractors import Chain, Contractor, Fixpoint, QRelax
 from shared.drivable import DrivableMap
 from shared.kernels import PseudorangeKernel
 from shared.messages import Fix, GnssEpoch, PoseDomain
@@ -52,6 +52,8 @@ class PositionerConfig(BaseModel):
     max_boxes: int = Field(4000, ge=16, le=20000)
     min_sats_without_prior: int = 3
     min_sats_with_prior: int = 2
+    min_sats_without_map: int = 4  # (e, n, u, b): four unknowns and no surface to stand on
+    q: int = Field(0, ge=0)  # pseudoranges that may be wrong (q-relaxed intersection, Alg. 5 over Eq. 2)
     speed_max: float = 20.0  # m/s, to inflate a pose prior for its age
     pose_prior_max_age_s: float = 5.0
     clock_drift_max_mps: float = 3.0
@@ -69,16 +71,30 @@ class _Clock:
 class Positioner:
     """The positioning core (see the module docstring)."""
 
-    def __init__(self, drivable: DrivableMap, config: PositionerConfig | None = None) -> None:
+    def __init__(
+        self,
+        drivable: DrivableMap | None,
+        config: PositionerConfig | None = None,
+        region: Array | None = None,
+    ) -> None:
+        """``drivable``: the map; or None, then ``region`` (3, 2), a box in (e, n, u) known to hold
+        the antenna (a static station: its approximate position with a margin), is the prior and
+        the problem is the 4D one of (e, n, u, b) with at least ``min_sats_without_map``."""
+        if drivable is None and region is None:
+            raise ValueError("without a map the positioner needs a region (e, n, u) that holds the antenna")
         self.map = drivable
         self.config = config or PositionerConfig()
-        self.road = RoadContractor(drivable, dims=(0, 1, 2))
+        self.region = (
+            np.asarray(region, dtype=float).reshape(3, 2) if region is not None else drivable.bounds  # type: ignore[union-attr]
+        )
+        self.road = RoadContractor(drivable, dims=(0, 1, 2)) if drivable is not None else None
         self.pose: PoseDomain | None = None
         self.clock: _Clock | None = None
 
     def warm_up(self) -> None:
         """Compile the kernels (numba caches them on disk) before the first real epoch."""
-        self.road.warm_up()
+        if self.road is not None:
+            self.road.warm_up()
         from shared.kernels import warm_up
 
         warm_up()
@@ -90,7 +106,7 @@ class Positioner:
 
     def _prior_en(self, t: float) -> tuple[Array, bool]:
         """(e, n) prior (2, 2) and whether it comes from a pose domain."""
-        bounds = self.map.bounds
+        bounds = self.region
         p = self.pose
         if p is not None and p.hull is not None and 0.0 <= t - p.t <= self.config.pose_prior_max_age_s:
             grow = self.config.speed_max * (t - p.t) + 1.0
@@ -102,9 +118,13 @@ class Positioner:
         return bounds[:2].copy(), False
 
     @staticmethod
-    def _clock_from_ranges(box: Array, sats: Array, rho_lo: Array, rho_hi: Array) -> tuple[float, float]:
-        """Hull of b over the box: b ∈ ∩ᵢ ([ρᵢ] − |[x] − sᵢ|) (interval evaluation of Eq. 2)."""
-        lo, hi = -np.inf, np.inf
+    def _clock_from_ranges(
+        box: Array, sats: Array, rho_lo: Array, rho_hi: Array, q: int = 0
+    ) -> tuple[float, float]:
+        """Hull of b over the box: b ∈ ∩ᵢ ([ρᵢ] − |[x] − sᵢ|) (interval evaluation of Eq. 2); with
+        q, the hull of the b in all but q of them: [(m − q)-th smallest lower bound, (q + 1)-th
+        smallest upper bound]."""
+        los, his = [], []
         for i in range(sats.shape[0]):
             d2 = (0.0, 0.0)
             for j in range(3):
@@ -112,8 +132,10 @@ class Positioner:
                 d2 = iv.add(*d2, *s)
             dlo, dhi = iv.sqrt(*d2)
             blo, bhi = iv.sub(np.array(rho_lo[i]), np.array(rho_hi[i]), dlo, dhi)
-            lo, hi = max(lo, float(blo)), min(hi, float(bhi))
-        return lo, hi
+            los.append(float(blo))
+            his.append(float(bhi))
+        m = len(los)
+        return sorted(los)[m - q - 1], sorted(his)[q]
 
     def on_epoch(self, epoch: GnssEpoch, budget_s: float | None = None) -> Fix:
         """The position domain of one epoch (never raises on a valid epoch)."""
@@ -124,6 +146,8 @@ class Positioner:
         m = len(used)
         en, from_pose = self._prior_en(epoch.t)
         need = cfg.min_sats_with_prior if from_pose else cfg.min_sats_without_prior
+        if self.road is None:
+            need = max(need, cfg.min_sats_without_map)
         prns = [s.prn for s in used]
 
         def fix(status: str, hull: Array | None = None, boxes: Array | None = None) -> Fix:
@@ -138,15 +162,15 @@ class Positioner:
                 compute_ms=(time.perf_counter() - t0) * 1e3,
             )
 
-        if m < max(1, need):
+        if m < max(1, need, cfg.q + max(need, 1)):
             return fix("insufficient")
         sats = np.array([s.pos for s in used])
         alpha = pseudorange_alpha(cfg.risk, m)
         rho = np.array([s.rho for s in used])
         half = alpha * np.array([s.sigma for s in used])
         rho_lo, rho_hi = iv.down(rho - half), iv.up(rho + half)
-        box = np.concatenate([en, self.map.bounds[2:3], [[-np.inf, np.inf]]])
-        wide_b = self._clock_from_ranges(box, sats, rho_lo, rho_hi)
+        box = np.concatenate([en, self.region[2:3], [[-np.inf, np.inf]]])
+        wide_b = self._clock_from_ranges(box, sats, rho_lo, rho_hi, cfg.q)
         if not wide_b[0] <= wide_b[1]:
             self.clock = None
             return fix("inconsistent")
@@ -157,7 +181,15 @@ class Positioner:
             if lo <= hi:
                 priors.append((lo, hi))
         priors.append(wide_b)
-        ctc = Fixpoint(Chain([PseudorangeKernel(sats, rho_lo, rho_hi), self.road]), ratio=cfg.fixpoint_ratio)
+        if cfg.q:
+            ranges: Contractor = QRelax(
+                [PseudorangeKernel(sats[i : i + 1], rho_lo[i : i + 1], rho_hi[i : i + 1]) for i in range(m)],
+                cfg.q,
+            )
+        else:
+            ranges = PseudorangeKernel(sats, rho_lo, rho_hi)
+        parts = [ranges] + ([self.road] if self.road is not None else [])
+        ctc = Fixpoint(Chain(parts), ratio=cfg.fixpoint_ratio)
         sp = None
         for blo, bhi in priors:
             x0 = box.copy()

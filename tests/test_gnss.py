@@ -119,3 +119,85 @@ def test_missing_and_bad_rinex(tmp_path):
     bad.write_text("this is not RINEX\n")
     with pytest.raises(RinexError):
         load_observations(bad)
+
+
+def _station_fixes(obs, nav, frame, region, cfg, every=1):
+    from shared.positioner import Positioner
+    from shared.pseudorange import to_message
+
+    pos = Positioner(None, cfg, region=region)
+    pos.warm_up()
+    x0 = frame.origin
+    out = []
+    for ep in obs.epochs[::every]:
+        out.append(pos.on_epoch(to_message(correct(ep, nav, x0), frame)))
+    return out
+
+
+@needs_data
+@pytest.mark.parametrize("station", sorted(GEONET))
+def test_positioner_without_a_map_at_a_geonet_station(station):
+    """The 4D problem (e, n, u, b) with ≥ 4 satellites at the default position risk r: the share of
+    epochs whose box misses the reference (known to ±3 m) stays within r and its binomial margin."""
+    from shared.positioner import PositionerConfig
+    from shared.risk import misses_allowed
+
+    d = GNSS / "rtklib-gsi"
+    nav = load_navigation(d / f"{station}0920.05n")
+    obs = load_observations(d / f"{station}0920.05o")
+    frame = LocalFrame(obs.approx_position)
+    ref = frame.to_enu(GEONET[station])
+    region = np.array([[-50.0, 50.0], [-50.0, 50.0], [-50.0, 50.0]])  # the header position ± 50 m
+    cfg = PositionerConfig(eps=(2.0, 2.0, 2.0, 4.0), max_boxes=20000, budget_s=0.5)
+    fixes = _station_fixes(obs, nav, frame, region, cfg)
+    boxes = [np.asarray(f.hull).reshape(3, 2) for f in fixes if f.hull is not None]
+    miss = sum(not (np.all(h[:, 0] - 3.0 <= ref) and np.all(ref <= h[:, 1] + 3.0)) for h in boxes)
+    w = np.median([h[:, 1] - h[:, 0] for h in boxes], axis=0)
+    print(
+        f"\n{station}: {len(boxes)} boxes of {len(fixes)} epochs (r = {cfg.risk:.2g}); median size "
+        f"e {w[0]:.1f} × n {w[1]:.1f} × u {w[2]:.1f} m; {miss} miss the reference "
+        f"({100 * miss / len(boxes):.2f} %, allowed {misses_allowed(len(boxes), cfg.risk)})"
+    )
+    assert len(boxes) == len(fixes) == 120
+    assert miss <= misses_allowed(len(boxes), cfg.risk)
+
+
+@needs_data
+def test_hong_kong_static_point_least_squares_positioner_and_q_relaxed():
+    """A deep urban canyon with reflected signals: plain least squares is tens of metres off; the
+    positioner (q = 0) flags most epochs inconsistent and misses the point in others; relaxing q
+    pseudoranges keeps the point inside far more often, at the price of larger boxes."""
+    from shared.positioner import PositionerConfig
+
+    d = GNSS / "hk-tst-static"
+    nav = load_navigation(d / "hksc155d.20n", d / "hksc155d.20b")
+    obs = load_observations(d / "2020_06_03_TST_03.obs", systems=("G",))
+    truth = geodetic_to_ecef(22.299915404, 114.177707462, 4.89)
+    frame = LocalFrame(truth)
+    x0 = obs.approx_position  # the header's, 1.7 m from the point: the region's centre, not the truth
+    ls = []
+    for ep in obs.epochs[::25]:
+        sol = single_point(correct(ep, nav, x0), x0)
+        if sol is not None:
+            ls.append(np.hypot(*frame.to_enu(sol[0])[:2]))
+    print(
+        f"\nHong Kong static, GPS: least squares horizontal error median {np.median(ls):.1f} m, "
+        f"max {np.max(ls):.1f} m"
+    )
+    assert np.median(ls) > 10.0  # the reflections are there
+    region = frame.to_enu(x0)[:, None] + np.array([[-300.0, 300.0], [-300.0, 300.0], [-100.0, 100.0]])
+    contain = {}
+    for q in (0, 1, 2):
+        cfg = PositionerConfig(q=q, eps=(2.0, 2.0, 2.0, 4.0), max_boxes=20000, budget_s=0.4, cn0_mask=0.0)
+        fixes = _station_fixes(obs, nav, frame, region, cfg, every=25)
+        hulls = [np.asarray(f.hull).reshape(3, 2) for f in fixes if f.hull is not None]
+        inside = [bool(np.all(h[:2, 0] <= 0.0) and np.all(h[:2, 1] >= 0.0)) for h in hulls]
+        width = [max(h[0, 1] - h[0, 0], h[1, 1] - h[1, 0]) for h in hulls]
+        empty = sum(f.status == "inconsistent" for f in fixes)
+        contain[q] = np.mean(inside) if inside else 0.0
+        print(
+            f"  positioner q = {q}: {len(hulls)} boxes of {len(fixes)} epochs ({empty} inconsistent), "
+            f"truth inside {100 * contain[q]:.0f} %, "
+            f"median width {np.median(width) if width else float('nan'):.0f} m"
+        )
+    assert contain[2] > contain[0] and contain[2] >= 0.9
