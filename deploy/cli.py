@@ -128,19 +128,28 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from shared.runlog import RunLogError
     from sim_feeder.scenario import ScenarioError, load_scenario
 
+    replay = None
+    name = args.scenario
     try:  # clear errors before any process starts
-        load_scenario(args.scenario)
+        if args.obs:
+            replay = _replay_settings(args)
+            name = Path(args.obs).stem
+        else:
+            load_scenario(args.scenario)
         CpfConfig(particles=args.particles)
         for q in args.q:
             RobustConfig(R=args.risk, q=q, budget_s=args.budget)
-    except ScenarioError as err:
+    except (ScenarioError, ValueError) as err:
+        if isinstance(err, ValidationError):
+            err = explain(err)
         print(f"setloc eval: {err}", file=sys.stderr)
         return 2
-    except ValidationError as err:
-        print(f"setloc eval: {explain(err)}", file=sys.stderr)
-        return 2
     settings = EvalSettings(
-        scenario=args.scenario,
+        scenario=name,
+        replay=replay,
+        no_map=bool(args.obs) and args.no_map,
+        reference_tolerance_m=args.reference_tolerance if args.reference_ecef else 0.0,
+        cn0_mask=args.cn0_mask,
         out=Path(args.out),
         qs=args.q,
         cpf=args.cpf,
@@ -156,7 +165,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     except FileExistsError as err:
         print(f"setloc eval: {err}", file=sys.stderr)
         return 2
-    print(f"setloc eval: {args.scenario} → {settings.out}: {', '.join(settings.variants())}")
+    print(f"setloc eval: {name} → {settings.out}: {', '.join(settings.variants())}")
     try:
         evaluate(settings, show_progress=not args.quiet)
         summary = write_report(settings.out, alert_limit=args.alert_limit)
@@ -166,6 +175,114 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(table_markdown(summary))
     print(f"report: {settings.out / 'report.md'} (summary.json, {len(summary['figures'])} figures)")
     return 0
+
+
+def _replay_settings(args: argparse.Namespace, evaluating: bool = True):  # -> ReplaySettings
+    """Receiver files and their options (``setloc eval --obs`` and ``setloc replay``), checked; an
+    evaluation needs a truth and, for a moving receiver, odometry."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from sim_feeder.receiver import ReplaySettings
+
+    for f in [args.obs, *(args.nav or []), args.truth, args.map]:
+        if f and not Path(f).exists():
+            raise ValueError(f"{f} does not exist")
+    if not args.nav:
+        raise ValueError("--obs needs at least one --nav file (broadcast ephemeris)")
+    if args.odometry_from_truth and not args.truth:
+        raise ValueError("--odometry-from-truth needs --truth")
+    if evaluating and not getattr(args, "no_map", False) and not args.odometry_from_truth:
+        raise ValueError(
+            "a moving receiver needs odometry: --odometry-from-truth (or --no-map for a static station)"
+        )
+    if evaluating and not args.truth and not args.reference_ecef:
+        raise ValueError("give the ground truth: --truth FILE or --reference-ecef X Y Z")
+    flat = None
+    if args.flat_height is not None:
+        h, dh = args.flat_height
+        if not dh > 0:
+            raise ValueError("--flat-height H DH: the margin DH must be positive")
+        flat = (h, dh)
+    systems = tuple(x.strip().upper() for x in args.systems.split(",") if x.strip())
+    if not systems or set(systems) - {"G", "C"}:
+        raise ValueError("--systems takes G, C or G,C")
+    return ReplaySettings(
+        obs=Path(args.obs),
+        nav=[Path(n) for n in args.nav],
+        truth=Path(args.truth) if args.truth else None,
+        reference_ecef=np.array(args.reference_ecef) if args.reference_ecef else None,
+        odometry_from_truth=args.odometry_from_truth,
+        map_file=Path(args.map) if args.map else None,
+        flat_height=flat,
+        systems=systems,
+        duration_s=getattr(args, "duration", None),
+    )
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from shared.rinex import RinexError
+    from sim_feeder.feeder import SimFeeder, record_offline
+    from sim_feeder.receiver import ReceiverSource, ReplayError, build_replay
+
+    try:
+        rs = _replay_settings(args, evaluating=False)
+    except ValueError as err:
+        print(f"setloc replay: {err}", file=sys.stderr)
+        return 2
+    src = ReceiverSource(
+        obs=str(rs.obs),
+        nav=[str(n) for n in rs.nav],
+        truth=str(rs.truth) if rs.truth else None,
+        reference_ecef=tuple(rs.reference_ecef) if rs.reference_ecef is not None else None,
+        odometry_from_truth=rs.odometry_from_truth,
+        map_file=str(rs.map_file) if rs.map_file else None,
+        flat_height=rs.flat_height,
+        systems=rs.systems,
+    )
+    if args.offline:
+        if not args.record:
+            print("setloc replay: --offline needs --record FILE", file=sys.stderr)
+            return 2
+        try:
+            run = build_replay(src.settings())
+        except (ReplayError, RinexError) as err:
+            print(f"setloc replay: {err}", file=sys.stderr)
+            return 2
+        for note in run.notes:
+            print(f"note: {note}")
+        vehicle = args.vehicle or _base_config(args).vehicle
+        n = record_offline(run, args.record, keys.check_vehicle(vehicle))
+        print(f"recorded {n} messages ({run.duration_s:.0f} s, {len(run.epochs)} epochs) to {args.record}")
+        return 0
+    argv = [x for s in args.set for x in ("--set", s)]
+    argv += ["--set", f"receiver={src.model_dump_json()}", "--set", f"speed={args.speed}"]
+    if args.vehicle:
+        argv += ["--vehicle", args.vehicle]
+    if args.record:
+        argv += ["--set", f"record={json.dumps(args.record)}"]
+    return SimFeeder.main(argv)
+
+
+def _replay_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("real receiver files (instead of a scenario)")
+    g.add_argument("--obs", help="RINEX observation file (2.x or 3.x)")
+    g.add_argument("--nav", action="append", help="RINEX navigation file (GPS, BeiDou); repeat for several")
+    g.add_argument("--truth", help="ground truth CSV: GPS week, time of week, latitude, longitude, height")
+    g.add_argument("--reference-ecef", type=float, nargs=3, metavar=("X", "Y", "Z"), help="a static point")
+    g.add_argument("--reference-tolerance", type=float, default=3.0, help="how well it is known (m)")
+    g.add_argument("--odometry-from-truth", action="store_true", help="synthetic odometry from the truth")
+    g.add_argument("--map", help="drivable-space mesh (PLY/OBJ/GLB) in the truth's local ENU frame")
+    g.add_argument(
+        "--flat-height",
+        type=float,
+        nargs=2,
+        metavar=("H", "DH"),
+        help="no map: a horizontal plane at H ± DH m (local frame) stands in (weaker)",
+    )
+    g.add_argument("--systems", default="G", help="constellations: G, C or G,C (default G)")
+    g.add_argument("--cn0-mask", type=float, default=35.0, help="dB-Hz: weaker signals are not used")
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -378,7 +495,18 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--jobs", type=_count, default=0, help="estimators run at once (default 0: one per core)")
     ev.add_argument("--alert-limit", type=_positive, default=10.0, help="alert limit (m) of the report")
     ev.add_argument("--quiet", action="store_true", help="no progress bars")
+    ev.add_argument("--no-map", action="store_true", help="a static station: the positioner's 4D problem")
+    _replay_options(ev)
     ev.set_defaults(fn=cmd_eval)
+
+    rl = sub.add_parser("replay", help="publish real receiver files (RINEX) as the simulator publishes")
+    rl.add_argument("--speed", type=_positive, default=1.0, help="speed factor against real time")
+    rl.add_argument("--record", help="record what is published to this MCAP file")
+    rl.add_argument("--offline", action="store_true", help="no bus: write the recording as fast as it goes")
+    rl.add_argument("--vehicle")
+    rl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    _replay_options(rl)
+    rl.set_defaults(fn=cmd_replay, no_map=False)
 
     rp = sub.add_parser("report", help="Table I, integrity figures and plots of a run folder")
     rp.add_argument("run_dir", help="a run folder from 'setloc eval' or 'setloc up --record'")

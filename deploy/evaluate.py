@@ -28,7 +28,7 @@ DEFAULT_VEHICLE = "car1"
 class EvalSettings:
     """What one evaluation runs (the command line's options)."""
 
-    scenario: str
+    scenario: str  # a scenario name; for a replay, its name (the observation file's stem)
     out: Path
     qs: list[int] = field(default_factory=lambda: [0, 1])
     cpf: bool = True
@@ -40,14 +40,26 @@ class EvalSettings:
     particles: int = 3000
     jobs: int = 0  # 0: one per core
     vehicle: str = DEFAULT_VEHICLE
+    replay: Any = None  # sim_feeder.receiver.ReplaySettings: real receiver files instead of a scenario
+    no_map: bool = False  # a static station: the positioner's 4D problem only
+    reference_tolerance_m: float = 0.0  # how well the reference position is known
+    cn0_mask: float = 35.0  # dB-Hz: satellites under it are not used (positioner and CPF)
 
     def variants(self) -> list[str]:
+        if self.no_map:
+            return [f"positioner_q{q}" for q in self.qs]
         return [f"smhf_q{q}" for q in self.qs] + (["cpf"] if self.cpf else [])
 
 
 def _simulate(settings: EvalSettings):
+    """The run to evaluate: a simulated scenario, or a replay of receiver files."""
     from sim_feeder.generate import simulate
     from sim_feeder.scenario import load_scenario
+
+    if settings.replay is not None:
+        from sim_feeder.receiver import build_replay
+
+        return build_replay(settings.replay)
 
     scn = load_scenario(settings.scenario)
     if settings.duration_s is not None:
@@ -55,7 +67,9 @@ def _simulate(settings: EvalSettings):
     return simulate(scn)
 
 
-def _run_variant(settings: EvalSettings, name: str, reached: Any, threads: int, errors: Any) -> None:
+def _run_variant(
+    settings: EvalSettings, name: str, reached: Any, threads: int, errors: Any, run: Any = None
+) -> None:
     """One estimator over the scenario, in a child process; its messages to ``<name>.msgpack``."""
     try:
         import numba
@@ -66,31 +80,33 @@ def _run_variant(settings: EvalSettings, name: str, reached: Any, threads: int, 
         from shared.risk import position_risk_for
         from shared.robust import RobustConfig
         from shared.runlog import RunWriter
-        from sim_feeder.offline import cpf_stream, positioner_fixes, smhf_stream
+        from sim_feeder.offline import cpf_stream, smhf_stream
 
         numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
-        run = _simulate(settings)
+        run = run if run is not None else _simulate(settings)
+        first = _first_t(run)
 
         def progress(t: float) -> None:
-            reached.value = t
+            reached.value = t - first
 
-        if name == "cpf":
-            stream = cpf_stream(run, CpfConfig(particles=settings.particles), progress=progress)
+        if name.startswith("positioner_q"):
+            q = int(name.removeprefix("positioner_q"))
+            stream = _static_fixes(run, settings, q, progress)
+        elif name == "cpf":
+            cpf_cfg = CpfConfig(particles=settings.particles, cn0_mask=settings.cn0_mask)
+            stream = cpf_stream(run, cpf_cfg, progress=progress)
         else:
             q = int(name.removeprefix("smhf_q"))
             cfg = RobustConfig(R=settings.R, o=settings.o, q=q, budget_s=settings.budget_s)
-            fixes = positioner_fixes(
-                run,
-                PositionerConfig(risk=position_risk_for(settings.R, settings.o, q)),
-                progress=lambda t: progress(0.2 * t),  # the fixes: the first fifth of the bar
-            )
             stream = smhf_stream(
                 run,
-                fixes,
+                PositionerConfig(
+                    risk=position_risk_for(settings.R, settings.o, q), cn0_mask=settings.cn0_mask
+                ),
                 cfg,
                 round_every_s=settings.round_every_s,
                 budget_s=settings.budget_s,
-                progress=lambda t: progress(0.2 * run.duration_s + 0.8 * t),
+                progress=progress,
             )
         with RunWriter(settings.out / f"{name}.msgpack") as w:
             for stream_name, msg in stream:
@@ -99,6 +115,31 @@ def _run_variant(settings: EvalSettings, name: str, reached: Any, threads: int, 
     except BaseException:
         errors.put((name, traceback.format_exc()))
         raise SystemExit(1) from None
+
+
+def _first_t(run) -> float:
+    msgs = run.odometry or run.epochs
+    return float(msgs[0].t) if msgs else 0.0
+
+
+def _static_fixes(run, settings: EvalSettings, q: int, progress):
+    """A static station without a map: the positioner's 4D problem (e, n, u, b) in the header or
+    reference position ± 50 m, ``q`` pseudoranges tolerated; one ``fix`` per epoch."""
+    import numpy as np
+
+    from shared.positioner import Positioner, PositionerConfig
+    from shared.risk import position_risk_for
+
+    cfg = PositionerConfig(
+        risk=position_risk_for(settings.R, settings.o, 1), q=q, eps=(2.0, 2.0, 2.0, 4.0), max_boxes=20000
+    )
+    centre = run.approx_enu if getattr(run, "approx_enu", None) is not None else np.zeros(3)
+    region = centre[:, None] + np.array([[-50.0, 50.0], [-50.0, 50.0], [-50.0, 50.0]])
+    pos = Positioner(None, cfg, region=region)
+    pos.warm_up()
+    for ep in run.epochs:
+        yield "fix", pos.on_epoch(ep, budget_s=1.0)
+        progress(ep.t)
 
 
 class EvalError(RuntimeError):
@@ -133,6 +174,7 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
     for old in out.glob("*.msgpack"):
         old.unlink()  # a re-run of an evaluation replaces its logs
     run = _simulate(settings)
+    span = run.duration_s or 1.0
     with RunWriter(out / "truth.msgpack") as w:
         for tr in run.truth:
             w.write(keys.stream(settings.vehicle, "truth"), tr)
@@ -145,6 +187,8 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
         scenario=settings.scenario,
         vehicle=settings.vehicle,
         duration_s=run.duration_s,
+        notes=getattr(run, "notes", []),
+        reference_tolerance_m=settings.reference_tolerance_m,
         created=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         estimators=variants,
         budget_s=settings.budget_s,
@@ -154,6 +198,7 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
             "o": settings.o,
             "q": settings.qs,
             "round_every_s": settings.round_every_s,
+            "cn0_mask": settings.cn0_mask,
             "budget_s": settings.budget_s,
             "cpf_particles": settings.particles if settings.cpf else None,
             "jobs": jobs,
@@ -173,11 +218,16 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
         TimeElapsedColumn(),
         disable=not show_progress,
     ) as bar:
-        tasks = {v: bar.add_task(v, total=run.duration_s, state="waiting") for v in variants}
+        tasks = {v: bar.add_task(v, total=span, state="waiting") for v in variants}
         while pending or running:
             while pending and len(running) < jobs:
                 v = pending.pop(0)
-                p = ctx.Process(target=_run_variant, args=(settings, v, reached[v], threads, errors), name=v)
+                # a replay is handed over as it is (reading RINEX takes a while); a scenario is simulated
+                # again in the child (deterministic, and cheaper than pickling its city)
+                shared_run = run if settings.replay is not None else None
+                p = ctx.Process(
+                    target=_run_variant, args=(settings, v, reached[v], threads, errors, shared_run), name=v
+                )
                 p.start()
                 running[v] = p
             for v, p in list(running.items()):
@@ -185,7 +235,7 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
                 done = t == float("inf")
                 bar.update(
                     tasks[v],
-                    completed=run.duration_s if done else t,
+                    completed=span if done else t,
                     state="done" if done else f"t = {t:.0f} s",
                 )
                 if not p.is_alive():

@@ -219,6 +219,8 @@ def integrity(folder: Path, s: Series, alert_limit: float, out: list[str]) -> No
 
 def draw_all(folder: Path, run: RunLog, summary: dict, series: dict[str, Series], ests: dict) -> list[str]:
     out: list[str] = []
+    if not series:
+        return out  # a static station: the positioner's table says it all
     trajectory(folder, run, series, ests, out)
     for s in series.values():
         errors(folder, s, out)

@@ -18,6 +18,7 @@ import numpy as np
 
 from shared.messages import Fix, Odometry, PoseDomain, Truth
 from shared.metrics import Series, series, table_one
+from shared.risk import misses_allowed
 from shared.robust import RobustConfig
 from shared.runlog import RunLog, read_run
 
@@ -50,7 +51,7 @@ def _truth_table(run: RunLog) -> tuple[Array, Array]:
         raise ReportError(f"{run.folder}: the run has no truth stream: nothing to compare the poses with")
     tr.sort(key=lambda m: m.t)
     t = np.array([m.t for m in tr])
-    xyz = np.array([[m.e, m.n, m.heading] for m in tr])
+    xyz = np.array([[m.e, m.n, m.heading, m.u] for m in tr])
     return t, xyz
 
 
@@ -107,19 +108,26 @@ def latency_ms(run: RunLog, poses: list[tuple[float, PoseDomain]]) -> dict[str, 
     return {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "n": int(lat.size)}
 
 
-def positioner_figures(fixes: list[Fix], t_truth: Array, truth_enu: Array) -> dict[str, Any]:
-    """Fix availability (share of epochs ``ok``), containment (share of ``ok`` fixes whose hull holds
-    the truth in (e, n)) and the median of the larger horizontal hull width."""
-    ok = [f for f in fixes if f.status == "ok" and f.hull is not None]
+def positioner_figures(
+    fixes: list[Fix], t_truth: Array, truth_enu: Array, tolerance_m: float = 0.0, dims: int = 2
+) -> dict[str, Any]:
+    """Fix availability (share of epochs with a domain: ``ok``, or stopped by its budget — coarser,
+    still guaranteed), containment (share of those whose hull holds the truth in (e, n), or in
+    (e, n, u) with ``dims`` 3, the hull grown by the truth's own ``tolerance_m``) and the median of
+    the larger horizontal hull width (and the median widths per axis)."""
+    ok = [f for f in fixes if f.status in ("ok", "timeout") and f.hull is not None]
     if not fixes:
         return {"epochs": 0, "fix_availability": 0.0, "fix_containment": None, "fix_box_width_median_m": None}
-    inside, width = [], []
+    inside, width, widths = [], [], []
     for f in ok:
         h = np.asarray(f.hull).reshape(3, 2)
-        e = np.interp(f.t, t_truth, truth_enu[:, 0])
-        n = np.interp(f.t, t_truth, truth_enu[:, 1])
-        inside.append(h[0, 0] <= e <= h[0, 1] and h[1, 0] <= n <= h[1, 1])
+        tru = np.array([np.interp(f.t, t_truth, truth_enu[:, a]) for a in range(truth_enu.shape[1])])
+        d = min(dims, tru.size)
+        inside.append(
+            bool(np.all(h[:d, 0] - tolerance_m <= tru[:d]) and np.all(tru[:d] <= h[:d, 1] + tolerance_m))
+        )
         width.append(max(h[0, 1] - h[0, 0], h[1, 1] - h[1, 0]))
+        widths.append(h[:, 1] - h[:, 0])
     counts: dict[str, int] = {}
     for f in fixes:
         counts[f.status] = counts.get(f.status, 0) + 1
@@ -130,6 +138,7 @@ def positioner_figures(fixes: list[Fix], t_truth: Array, truth_enu: Array) -> di
         "fix_containment": float(np.mean(inside)) if ok else None,
         "fix_misses": int(len(ok) - np.sum(inside)),
         "fix_box_width_median_m": float(np.median(width)) if ok else None,
+        "fix_box_widths_median_m": [float(x) for x in np.median(widths, axis=0)] if ok else None,
         "status": dict(sorted(counts.items())),
     }
 
@@ -163,7 +172,8 @@ def _deadlines(e: Estimator, budget_ms: float, realtime: bool) -> dict[str, int 
 def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict[str, Series], dict]:
     t_truth, truth = _truth_table(run)
     ests = estimators(run)
-    if not ests:
+    static = sorted({o for o in run.origins if o.startswith("positioner_q")})
+    if not ests and not static:
         raise ReportError(f"{run.folder}: the run has no pose stream (pose or cpf/pose) to report on")
     cpf_k = run.info.get("cpf_k_sigma", 3.29)
     budget_ms = 1e3 * float(run.info.get("budget_s", RobustConfig().budget_s))
@@ -186,10 +196,22 @@ def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict
         summary[name] = fig
         epochs = max(epochs, len(e.poses))
     summary["epochs"] = epochs
-    fixes = next(iter(ests.values())).fixes
-    summary["positioner"], summary["positioner_by_risk"] = _positioner(
-        fixes, t_truth, np.column_stack([truth[:, 0], truth[:, 1]])
-    )
+    if ests:
+        fixes = next(iter(ests.values())).fixes
+        summary["positioner"], summary["positioner_by_risk"] = _positioner(
+            fixes, t_truth, np.column_stack([truth[:, 0], truth[:, 1]])
+        )
+    tol = float(run.info.get("reference_tolerance_m", 0.0))
+    for origin in static:  # a static station: the positioner's boxes against the point, in 3D
+        fixes = [m for _, m in run.stream("fix", origin=origin) if isinstance(m, Fix)]
+        enu = np.column_stack([truth[:, 0], truth[:, 1], truth[:, 3]])
+        summary[origin] = positioner_figures(fixes, t_truth, enu, tolerance_m=tol, dims=3)
+        summary[origin]["misses_allowed_at_risk"] = misses_allowed(
+            int(summary[origin]["fix_availability"] * len(fixes)), summary[origin]["risk"]
+        )
+    if static and "positioner" not in summary:
+        summary["positioner"] = summary[static[0]]
+        summary["epochs"] = summary[static[0]]["epochs"]
     summary["skipped_records"] = run.skipped
     return summary, all_series, {k: e for k, e in ests.items()}
 
@@ -229,7 +251,36 @@ def table_markdown(summary: dict[str, Any]) -> str:
         ("Deadline misses", lambda f: "–" if f.get("deadline_misses") is None else str(f["deadline_misses"])),
         ("Epochs (after init.)", lambda f: str(f["epochs"])),
     ]
+    if not names:
+        return positioner_markdown(summary)
     head = "| | " + " | ".join(label(n) for n in names) + " |"
+    sep = "|---|" + "---:|" * len(names)
+    body = [f"| {r} | " + " | ".join(fn(summary[n]) for n in names) + " |" for r, fn in rows]
+    return "\n".join([head, sep, *body])
+
+
+def positioner_markdown(summary: dict[str, Any]) -> str:
+    """The positioner's figures of a static station, one column per q."""
+    names = sorted(k for k in summary if k.startswith("positioner_q"))
+    rows = [
+        ("Epochs", lambda f: str(f["epochs"])),
+        ("Position risk r", lambda f: f"{f['risk']:.3g}"),
+        ("Epochs with a domain", lambda f: _fmt(f["fix_availability"], pct=True)),
+        (
+            "Domains missing the reference",
+            lambda f: f"{f['fix_misses']} (allowed {f['misses_allowed_at_risk']})",
+        ),
+        ("Containment", lambda f: _fmt(f["fix_containment"], pct=True)),
+        (
+            "Median box e × n × u",
+            lambda f: (
+                "–"
+                if not f["fix_box_widths_median_m"]
+                else " × ".join(f"{w:.1f}" for w in f["fix_box_widths_median_m"]) + " m"
+            ),
+        ),
+    ]
+    head = "| | " + " | ".join(f"positioner (q={n.removeprefix('positioner_q')})" for n in names) + " |"
     sep = "|---|" + "---:|" * len(names)
     body = [f"| {r} | " + " | ".join(fn(summary[n]) for n in names) + " |" for r, fn in rows]
     return "\n".join([head, sep, *body])

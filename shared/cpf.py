@@ -18,7 +18,9 @@ drawn once within the stated odometry bounds. Per odometry sample (Alg. 1):
    (line 11, §VII-C: k = 3.29).
 
 It is a baseline: nothing here is guaranteed. When every particle has died, the filter starts again
-from the next GPS position and says ``initializing`` meanwhile.
+from the next GPS position and says ``initializing`` meanwhile; when the GPS positions stay far from
+every particle (``restart_after`` fixes in a row beyond ``restart_mahalanobis``), it starts again
+from the GPS position (a safeguard of common practice, not in Alg. 1).
 """
 
 from __future__ import annotations
@@ -54,6 +56,8 @@ class CpfConfig(BaseModel):
     k_sigma: float = Field(3.29, gt=0.0)  # ±k·σ bounds: 3.29σ ↔ a two-sided 10⁻³ risk per axis
     init_spread: float = Field(3.0, gt=0.0)  # initial particles: the LS fix ± this × its σ
     max_pdop: float = Field(30.0, gt=0.0)  # a worse geometry is not used
+    restart_mahalanobis: float = Field(100.0, gt=0.0)  # a GPS fix this far from every particle …
+    restart_after: int = Field(5, ge=1)  # … this many times in a row: start again from the GPS
     robust_mode_s: float = 1.0  # mode robust while the last GPS update is this recent
     degraded_after_s: float = 3.0
     seed: int = 0
@@ -96,16 +100,20 @@ def _distance_grid(occ: Array, reach: int, cell: float) -> Array:  # pragma: no 
 
 
 class RoadLikelihood:
-    """The trapezoidal map likelihood of Alg. 1 line 7 on a grid of distances to the footprint."""
+    """The trapezoidal map likelihood of Alg. 1 line 7 on a grid of distances to the footprint (of
+    ``cell`` m, or coarser where the map would need more than ``MAX_CELLS`` cells)."""
+
+    MAX_CELLS = 20_000_000
 
     def __init__(self, drivable: DrivableMap, taper_m: float = 0.5, cell: float = 0.1) -> None:
         b = drivable.bounds[:2]
         pad = taper_m + 2 * cell
         self.x0, self.y0, self.cell, self.taper = b[0, 0] - pad, b[1, 0] - pad, cell, taper_m
+        area = (b[0, 1] - b[0, 0] + 2 * pad) * (b[1, 1] - b[1, 0] + 2 * pad)
+        cell = max(cell, math.sqrt(area / self.MAX_CELLS))  # a large map: a coarser grid
+        self.cell = cell
         nx = math.ceil((b[0, 1] + pad - self.x0) / cell)
         ny = math.ceil((b[1, 1] + pad - self.y0) / cell)
-        if nx * ny > 200_000_000:
-            raise ValueError(f"a {cell} m distance grid of this map needs {nx}×{ny} cells: use a larger cell")
         tri = np.ascontiguousarray(drivable.tri[:, :, :2])
         occ = rasterize(tri, self.x0, self.y0, cell, nx, ny, 0.0)
         self.dist = _distance_grid(occ, math.ceil(taper_m / cell) + 1, cell)
@@ -207,7 +215,15 @@ class ConstrainedParticleFilter:
         self.last_gps_t: float | None = None
         self.prns: frozenset[str] = frozenset()
         self.gps_x = np.concatenate([self.centre, [0.0]])  # the solver's next initial guess
-        self.counts = {"gps_updates": 0, "gps_skipped": 0, "resampled": 0, "lost": 0, "starts": 0}
+        self.counts = {
+            "gps_updates": 0,
+            "gps_skipped": 0,
+            "resampled": 0,
+            "lost": 0,
+            "starts": 0,
+            "restarts": 0,
+        }
+        self.far = 0  # consecutive GPS fixes far from every particle
 
     # -- GPS ------------------------------------------------------------------------------------------
     def gps_fix(self, epoch: GnssEpoch) -> tuple[Array, Array, frozenset[str]] | None:
@@ -252,6 +268,11 @@ class ConstrainedParticleFilter:
         white = (1.0 - cfg.ar_share) * cov
         d = z - (x[:, :2] + x[:, 3:5])
         m = np.einsum("ki,ij,kj->k", d, np.linalg.inv(white), d)
+        self.far = self.far + 1 if m.min() > cfg.restart_mahalanobis else 0
+        if self.far >= cfg.restart_after:  # the cloud lost the GPS for good: not in Alg. 1, a safeguard
+            self.counts["restarts"] += 1
+            self.x = None
+            return self._start(epoch.t, z, cov, prns)
         self.w = self.w * np.exp(-0.5 * (m - m.min()))  # a common factor: normalised below
         self.prns, self.last_gps_t = prns, epoch.t
         self.counts["gps_updates"] += 1
@@ -280,6 +301,7 @@ class ConstrainedParticleFilter:
         x[:, 6] = self.rng.uniform(-self.bounds["dv_rel"], self.bounds["dv_rel"], n)
         self.x, self.w = x, np.full(n, 1.0 / n)
         self.t, self.prns, self.last_gps_t = t, prns, t
+        self.far = 0
         self.counts["starts"] += 1
         return True
 

@@ -242,8 +242,9 @@ class RobustEstimator:
         return LocalSolver(self.road, self.raster, self.config.max_boxes)
 
     def on_fix(self, fix: Fix) -> str:
-        """Offer a fix to the position buffer; only ``ok`` fixes with a hull are used."""
-        if fix.status != "ok" or fix.hull is None:
+        """Offer a fix to the position buffer: ``ok`` fixes, and those the positioner's budget
+        stopped (a coarser domain, as guaranteed), with a hull."""
+        if fix.status not in ("ok", "timeout") or fix.hull is None:
             return "ignored"
         if abs(fix.risk - self.r) > 1e-6 * self.r:
             self.risk_mismatches += 1  # the positioner works at another risk: an alarm, not a silent error

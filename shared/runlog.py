@@ -68,14 +68,22 @@ class RunLog:
     folder: Path
     info: dict[str, Any]
     records: list[tuple[float, str, Message]] = field(default_factory=list)
+    origins: list[str] = field(default_factory=list)  # the log (file stem) of each record
     skipped: int = 0
     first_skip: str = ""
 
-    def stream(self, name: str, vehicle: str | None = None) -> list[tuple[float, Message]]:
-        """(t_wall, message) of one stream (e.g. ``"pose"``) of the run's vehicle, in log order."""
+    def stream(
+        self, name: str, vehicle: str | None = None, origin: str | None = None
+    ) -> list[tuple[float, Message]]:
+        """(t_wall, message) of one stream (e.g. ``"pose"``) of the run's vehicle, in log order; only
+        from the log ``origin`` (a file stem) when given."""
         veh = vehicle or self.info.get("vehicle", "car1")
         key = keys.stream(veh, name)
-        return [(tw, m) for tw, k, m in self.records if k == key]
+        return [
+            (tw, m)
+            for (tw, k, m), o in zip(self.records, self.origins, strict=True)
+            if k == key and (origin is None or o == origin)
+        ]
 
 
 def write_info(folder: str | Path, **info: Any) -> Path:
@@ -143,8 +151,11 @@ def read_run(folder: str | Path) -> RunLog:
                 continue  # not a message stream (e.g. a status key): nothing the report reads
             try:
                 run.records.append((t_wall, key, decode(payload, model)))
+                run.origins.append(path.stem)
             except MessageError as err:
                 run.skipped += 1
                 run.first_skip = run.first_skip or f"{path.name}: {key}: {err}"
-    run.records.sort(key=lambda r: r[0])
+    order = sorted(range(len(run.records)), key=lambda i: run.records[i][0])
+    run.records = [run.records[i] for i in order]
+    run.origins = [run.origins[i] for i in order]
     return run

@@ -19,6 +19,7 @@ from shared.bus import Publisher, Request
 from shared.messages import MapData, Message
 from shared.service import Service, ServiceConfig
 from sim_feeder.generate import SimRun, simulate
+from sim_feeder.receiver import ReceiverSource, build_replay
 from sim_feeder.record import Recorder, read_recording
 from sim_feeder.scenario import load_scenario
 
@@ -31,6 +32,7 @@ class FeederConfig(ServiceConfig):
     wait_subscribers_s: float = 0.0
     exit_when_done: bool = True
     duration_s: float | None = None
+    receiver: ReceiverSource | None = None  # real receiver files (RINEX) instead of the scenario
 
 
 def histogram_text(run: SimRun) -> str:
@@ -74,6 +76,22 @@ class SimFeeder(Service):
         if cfg.replay:
             self.events = [(t / 1e9, key, msg) for t, key, msg in read_recording(cfg.replay)]
             self.log.info("replaying %d messages from %s", len(self.events), cfg.replay)
+        elif cfg.receiver is not None:
+            t0 = time.perf_counter()
+            run = build_replay(cfg.receiver.settings())
+            self.log.info(
+                "replaying %s: %d epochs, %.0f s, map %s (read in %.1f s)",
+                cfg.receiver.obs,
+                len(run.epochs),
+                run.duration_s,
+                run.drivable.map_id,
+                time.perf_counter() - t0,
+            )
+            for note in run.notes:
+                self.log.warning("%s", note)
+            self.map = run.map_data()
+            self.bus.queryable(keys.map_key(self.map.map_id), self._answer_map)
+            self.events = [(t, keys.stream(cfg.vehicle, s), m) for t, s, m in run.events()]
         else:
             scn = load_scenario(cfg.scenario)
             if cfg.duration_s is not None:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.drivable import DrivableMap
 from shared.messages import GnssEpoch, MapData, Message, Odometry, Truth
 from sim_feeder.city import City, build_city
 from sim_feeder.route import Truth as TruthTrack
@@ -36,6 +37,12 @@ class SimRun:
         """Epochs per number of satellites in use (C/N0 ≥ 35 dB-Hz)."""
         counts = np.bincount(self.sats_in_use())
         return {i: int(c) for i, c in enumerate(counts)}
+
+    def drivable_map(self) -> DrivableMap:
+        return DrivableMap.from_mesh(self.city.drivable, self.city.map_id)
+
+    def odometry_bounds(self) -> dict[str, float]:
+        return self.scenario.odometry.bounds()
 
     def map_data(self) -> MapData:
         return MapData(

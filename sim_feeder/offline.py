@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.cpf import ConstrainedParticleFilter, CpfConfig
-from shared.drivable import DrivableMap
 from shared.interval import pose_contains
 from shared.messages import Fix, GnssEpoch, Message, Odometry, PoseDomain
 from shared.positioner import Positioner, PositionerConfig
@@ -39,7 +38,7 @@ def positioner_fixes(
     progress: Progress | None = None,
 ) -> list[Fix]:
     """The positioner's fix for every epoch of the run, in order."""
-    dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
+    dmap = run.drivable_map()
     pos = Positioner(dmap, config)
     pos.warm_up()
     out = []
@@ -52,7 +51,7 @@ def positioner_fixes(
 
 def smhf_stream(
     run: SimRun,
-    fixes: list[Fix],
+    fixes: list[Fix] | PositionerConfig,
     config: RobustConfig | None = None,
     predictor: PredictorConfig | None = None,
     *,
@@ -64,10 +63,17 @@ def smhf_stream(
     """The set-membership horizon filter as the stack runs it (Fig. 15): (stream, message) in data
     order — every ``fix``; a robust round (``pose/robust``) at the first fix at least
     ``round_every_s`` after the previous round, caught up by the predictor at once (no latency); a
-    ``pose`` at every odometry sample. Every pose carries the configuration's ``q``."""
+    ``pose`` at every odometry sample. Every pose carries the configuration's ``q``.
+
+    ``fixes``: one per epoch, solved beforehand; or a positioner configuration, and the positioner
+    solves each epoch as it comes with the latest pose as its prior, as in the live stack."""
     cfg = config or RobustConfig()
-    dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
-    bounds = run.scenario.odometry.bounds()
+    dmap = run.drivable_map()
+    positioner = None
+    if isinstance(fixes, PositionerConfig):
+        positioner = Positioner(dmap, fixes)
+        positioner.warm_up()
+    bounds = run.odometry_bounds()
     est = RobustEstimator(bounds, dmap, cfg)
     est.warm_up()
     raster = RoadRaster.from_map(dmap, raster_cell) if raster_cell else None
@@ -80,11 +86,17 @@ def smhf_stream(
             pose = pred.on_odometry(msg)
             if pose is not None:
                 pose.q, pose.o = cfg.q, pose.o if pose.o is not None else cfg.o
+                if positioner is not None and pose.mode != "initializing":
+                    positioner.on_pose(pose)
                 yield "pose", pose
             if progress is not None:
                 progress(msg.t)
         elif isinstance(msg, GnssEpoch):
-            fix = fixes[epoch]
+            if positioner is not None:
+                fix = positioner.on_epoch(msg)
+            else:
+                assert isinstance(fixes, list)
+                fix = fixes[epoch]
             epoch += 1
             if abs(fix.t - msg.t) > 1e-6:
                 raise ValueError(f"fix {epoch - 1} is for t = {fix.t:.3f} s, its epoch for t = {msg.t:.3f} s")
@@ -104,8 +116,8 @@ def cpf_stream(
     run: SimRun, config: CpfConfig | None = None, progress: Progress | None = None
 ) -> Iterator[tuple[str, Message]]:
     """The constrained particle filter (Alg. 1) over the run: a ``cpf/pose`` per odometry sample."""
-    dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
-    cpf = ConstrainedParticleFilter(run.scenario.odometry.bounds(), dmap, config)
+    dmap = run.drivable_map()
+    cpf = ConstrainedParticleFilter(run.odometry_bounds(), dmap, config)
     for _t, _name, msg in run.events():
         if isinstance(msg, GnssEpoch):
             cpf.on_epoch(msg)
@@ -152,8 +164,8 @@ def robust_rounds(
     """Feed the run's odometry and ``fixes`` (one per epoch) in data order; a round every ``every``
     epochs from ``start_t`` on, yielded with the truth at its time. ``fix_filter(i, fix)`` may alter
     fixes (fault injection)."""
-    dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
-    est = RobustEstimator(run.scenario.odometry.bounds(), dmap, config)
+    dmap = run.drivable_map()
+    est = RobustEstimator(run.odometry_bounds(), dmap, config)
     est.warm_up()
     step = round(run.scenario.odometry.rate_hz / run.scenario.gnss.rate_hz)
     tr = run.track

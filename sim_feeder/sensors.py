@@ -24,7 +24,7 @@ from shared.messages import GnssEpoch, Odometry, Satellite, Truth
 from sim_feeder.city import City
 from sim_feeder.constellation import Constellation
 from sim_feeder.route import Truth as TruthTrack
-from sim_feeder.scenario import Scenario
+from sim_feeder.scenario import OdometryConfig, Scenario
 
 CN0_MASK = 35.0  # dB-Hz, the paper's receiver mask
 
@@ -149,7 +149,12 @@ def simulate_gnss(
 
 
 def simulate_odometry(scn: Scenario, truth: TruthTrack, rng: np.random.Generator) -> list[Odometry]:
-    o = scn.odometry
+    return odometry_along(scn.odometry, truth, rng)
+
+
+def odometry_along(o: OdometryConfig, truth: TruthTrack, rng: np.random.Generator) -> list[Odometry]:
+    """Odometry of a true track with the errors of ``o``: a constant speed scale factor and gyro
+    bias, uniform noise, all within the bounds ``o.bounds()`` states."""
     scale = rng.uniform(-o.speed_scale_max, o.speed_scale_max)
     bias = rng.uniform(-o.gyro_bias_max, o.gyro_bias_max)
     nv = rng.uniform(-o.speed_noise_max, o.speed_noise_max, truth.t.size)
