@@ -240,6 +240,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         map_file=str(rs.map_file) if rs.map_file else None,
         flat_height=rs.flat_height,
         systems=rs.systems,
+        duration_s=rs.duration_s,
     )
     if args.offline:
         if not args.record:
@@ -257,7 +258,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"recorded {n} messages ({run.duration_s:.0f} s, {len(run.epochs)} epochs) to {args.record}")
         return 0
     argv = [x for s in args.set for x in ("--set", s)]
-    argv += ["--set", f"receiver={src.model_dump_json()}", "--set", f"speed={args.speed}"]
+    for k, v in src.model_dump(exclude_none=True).items():  # one TOML value per key
+        argv += ["--set", f"receiver.{k}={json.dumps(list(v) if isinstance(v, tuple) else v)}"]
+    argv += ["--set", f"speed={args.speed}"]
     if args.vehicle:
         argv += ["--vehicle", args.vehicle]
     if args.record:
@@ -487,7 +490,9 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--q", type=_q_list, default=[0, 1], help="SMHF variants: tolerated wrong fixes (0,1)")
     ev.add_argument("--cpf", action="store_true", help="also run the constrained particle filter")
     ev.add_argument("--out", required=True, help="run folder to write")
-    ev.add_argument("--duration", type=float, help="cut the scenario after this many seconds of data")
+    ev.add_argument(
+        "--duration", type=_positive, help="cut the scenario (the recording) after this many seconds of data"
+    )
     ev.add_argument("--round-every", type=_positive, default=2.0, help="data seconds between robust rounds")
     ev.add_argument("--budget", type=_positive, default=0.4, help="compute budget of a robust round (s)")
     ev.add_argument("--risk", type=float, default=1e-3, help="target pose risk R")
@@ -501,6 +506,7 @@ def parser() -> argparse.ArgumentParser:
 
     rl = sub.add_parser("replay", help="publish real receiver files (RINEX) as the simulator publishes")
     rl.add_argument("--speed", type=_positive, default=1.0, help="speed factor against real time")
+    rl.add_argument("--duration", type=_positive, help="keep this many seconds from the start (of the truth)")
     rl.add_argument("--record", help="record what is published to this MCAP file")
     rl.add_argument("--offline", action="store_true", help="no bus: write the recording as fast as it goes")
     rl.add_argument("--vehicle")

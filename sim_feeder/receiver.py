@@ -95,6 +95,7 @@ class ReceiverSource(BaseModel):
     map_file: str | None = None
     flat_height: tuple[float, float] | None = None
     systems: tuple[str, ...] = ("G",)
+    duration_s: float | None = PydField(None, gt=0.0)
 
     def settings(self) -> ReplaySettings:
         return ReplaySettings(
@@ -107,6 +108,7 @@ class ReceiverSource(BaseModel):
             map_file=Path(self.map_file) if self.map_file else None,
             flat_height=self.flat_height,
             systems=self.systems,
+            duration_s=self.duration_s,
         )
 
 

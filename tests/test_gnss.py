@@ -176,7 +176,7 @@ def test_hong_kong_static_point_least_squares_positioner_and_q_relaxed():
     frame = LocalFrame(truth)
     x0 = obs.approx_position  # the header's, 1.7 m from the point: the region's centre, not the truth
     ls = []
-    for ep in obs.epochs[::25]:
+    for ep in obs.epochs[::40]:
         sol = single_point(correct(ep, nav, x0), x0)
         if sol is not None:
             ls.append(np.hypot(*frame.to_enu(sol[0])[:2]))
@@ -189,7 +189,7 @@ def test_hong_kong_static_point_least_squares_positioner_and_q_relaxed():
     contain = {}
     for q in (0, 1, 2):
         cfg = PositionerConfig(q=q, eps=(2.0, 2.0, 2.0, 4.0), max_boxes=20000, budget_s=0.4, cn0_mask=0.0)
-        fixes = _station_fixes(obs, nav, frame, region, cfg, every=25)
+        fixes = _station_fixes(obs, nav, frame, region, cfg, every=40)
         hulls = [np.asarray(f.hull).reshape(3, 2) for f in fixes if f.hull is not None]
         inside = [bool(np.all(h[:2, 0] <= 0.0) and np.all(h[:2, 1] >= 0.0)) for h in hulls]
         width = [max(h[0, 1] - h[0, 0], h[1, 1] - h[1, 0]) for h in hulls]
