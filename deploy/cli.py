@@ -193,7 +193,12 @@ def _replay_settings(args: argparse.Namespace, evaluating: bool = True):  # -> R
         raise ValueError("--obs needs at least one --nav file (broadcast ephemeris)")
     if args.odometry_from_truth and not args.truth:
         raise ValueError("--odometry-from-truth needs --truth")
-    if evaluating and not getattr(args, "no_map", False) and not args.odometry_from_truth:
+    if args.odometry and args.odometry_from_truth:
+        raise ValueError("--odometry FILE or --odometry-from-truth, not both")
+    if args.odometry and not args.odometry_bounds:
+        raise ValueError("--odometry FILE needs --odometry-bounds DV_REL DV_ABS DW")
+    has_odometry = bool(args.odometry or args.odometry_from_truth)
+    if evaluating and not getattr(args, "no_map", False) and not has_odometry:
         raise ValueError(
             "a moving receiver needs odometry: --odometry-from-truth (or --no-map for a static station)"
         )
@@ -218,6 +223,10 @@ def _replay_settings(args: argparse.Namespace, evaluating: bool = True):  # -> R
         flat_height=flat,
         systems=systems,
         duration_s=getattr(args, "duration", None),
+        odometry_file=Path(args.odometry) if args.odometry else None,
+        odometry_bounds=dict(zip(("dv_rel", "dv_abs", "dw"), args.odometry_bounds, strict=True))
+        if args.odometry_bounds
+        else None,
     )
 
 
@@ -241,6 +250,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         flat_height=rs.flat_height,
         systems=rs.systems,
         duration_s=rs.duration_s,
+        odometry_file=str(rs.odometry_file) if rs.odometry_file else None,
+        odometry_bounds=rs.odometry_bounds,
     )
     if args.offline:
         if not args.record:
@@ -276,6 +287,14 @@ def _replay_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--reference-ecef", type=float, nargs=3, metavar=("X", "Y", "Z"), help="a static point")
     g.add_argument("--reference-tolerance", type=float, default=3.0, help="how well it is known (m)")
     g.add_argument("--odometry-from-truth", action="store_true", help="synthetic odometry from the truth")
+    g.add_argument("--odometry", help="odometry CSV: time of week (s), speed (m/s), yaw rate (rad/s)")
+    g.add_argument(
+        "--odometry-bounds",
+        type=float,
+        nargs=3,
+        metavar=("DV_REL", "DV_ABS", "DW"),
+        help="the odometry file's error bounds: |Δv| ≤ DV_REL·|v| + DV_ABS, |Δω| ≤ DW",
+    )
     g.add_argument("--map", help="drivable-space mesh (PLY/OBJ/GLB) in the truth's local ENU frame")
     g.add_argument(
         "--flat-height",

@@ -63,6 +63,29 @@ def read_truth_csv(path: str | Path) -> Array:
     return np.array(rows)
 
 
+def read_odometry_csv(path: Path, t_gps: float, t0: float) -> list[Odometry]:
+    """Odometry CSV rows ``time of week (s), speed (m/s), yaw rate (rad/s)`` on the replay's time axis
+    (the week of ``t_gps``, seconds since ``t0``), in time order; malformed rows are an error."""
+    if not path.exists():
+        raise ReplayError(f"odometry file {path} does not exist")
+    week0 = math.floor(t_gps / 604800.0) * 604800.0
+    out: list[Odometry] = []
+    for i, rec in enumerate(csv.reader(io.StringIO(path.read_text(errors="replace")))):
+        try:
+            tow, v, w = (float(x) for x in rec[:3])
+        except ValueError:
+            if i == 0:
+                continue  # a header line
+            raise ReplayError(f"{path}: row {i + 1} is not 'time of week, speed, yaw rate'") from None
+        t = week0 + tow - t0
+        if out and t <= out[-1].t:
+            raise ReplayError(f"{path}: row {i + 1} goes back in time")
+        out.append(Odometry(t=t, speed=v, yaw_rate=w))
+    if len(out) < 2:
+        raise ReplayError(f"{path}: fewer than two odometry rows")
+    return out
+
+
 @dataclass
 class ReplaySettings:
     obs: Path
@@ -76,6 +99,8 @@ class ReplaySettings:
     plane_margin_m: float = 300.0
     systems: tuple[str, ...] = ("G",)
     duration_s: float | None = None  # keep this many seconds from the start (of the truth, if later)
+    odometry_file: Path | None = None  # CSV: time of week (s), speed (m/s), yaw rate (rad/s)
+    odometry_bounds: dict[str, float] | None = None  # dv_rel, dv_abs (m/s), dw (rad/s)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     pseudorange: PseudorangeConfig = field(default_factory=PseudorangeConfig)
     seed: int = 7
@@ -96,6 +121,8 @@ class ReceiverSource(BaseModel):
     flat_height: tuple[float, float] | None = None
     systems: tuple[str, ...] = ("G",)
     duration_s: float | None = PydField(None, gt=0.0)
+    odometry_file: str | None = None
+    odometry_bounds: dict[str, float] | None = None
 
     def settings(self) -> ReplaySettings:
         return ReplaySettings(
@@ -109,6 +136,8 @@ class ReceiverSource(BaseModel):
             flat_height=self.flat_height,
             systems=self.systems,
             duration_s=self.duration_s,
+            odometry_file=Path(self.odometry_file) if self.odometry_file else None,
+            odometry_bounds=self.odometry_bounds,
         )
 
 
@@ -228,14 +257,29 @@ def build_replay(s: ReplaySettings) -> ReceiverRun:
     t0 = math.floor(obs.epochs[0].t)
     # epochs: corrected at the previous single-point solution (the origin at first)
     x = origin.copy()
-    epochs, spp = [], []
+    corrected, spp, isb = [], [], []
     for ep in obs.epochs:
         ce = correct(ep, nav, x, s.pseudorange)
         sol = single_point(ce, x) if len(ce.prns) >= 4 else None
         if sol is not None and np.linalg.norm(sol[0] - origin) < 1e5:
             x = sol[0]
             spp.append(frame.to_enu(x))
-        epochs.append(to_message(ce, frame, t=ep.t - t0))
+            if sol[1].size == 2:  # GPS and BeiDou: the receiver's inter-system bias, b_C − b_G
+                isb.append(float(sol[1][1] - sol[1][0]))
+        corrected.append(ce)
+    if len(set(s.systems)) > 1 and isb:
+        # the positioner has one clock: BeiDou pseudoranges are brought to the GPS clock by the run's
+        # median inter-system bias, their σ grown by its spread (a robust 1-σ)
+        bias = float(np.median(isb))
+        spread = 1.4826 * float(np.median(np.abs(np.array(isb) - bias)))
+        for ce in corrected:
+            bds = np.array([p.startswith("C") for p in ce.prns], dtype=bool)
+            ce.rho[bds] -= bias
+            ce.sigma[bds] = np.hypot(ce.sigma[bds], spread)
+        notes.append(
+            f"BeiDou brought to the GPS clock: inter-system bias {bias:.1f} m (spread {spread:.1f} m)"
+        )
+    epochs = [to_message(ce, frame, t=ce.t - t0) for ce in corrected]
     # truth and odometry
     truth: list[Truth] = []
     odometry: list[Odometry] = []
@@ -269,6 +313,13 @@ def build_replay(s: ReplaySettings) -> ReceiverRun:
             epochs = [ep for ep in epochs if odometry[0].t <= ep.t <= odometry[-1].t]
     elif s.odometry_from_truth:
         raise ReplayError("--odometry-from-truth needs --truth")
+    if s.odometry_file is not None:
+        if s.odometry_bounds is None:
+            raise ReplayError("an odometry file needs its bounds (dv_rel, dv_abs, dw)")
+        odometry = read_odometry_csv(s.odometry_file, obs.epochs[0].t, t0)
+        bounds = dict(s.odometry_bounds)
+        notes.append(f"odometry from {s.odometry_file} with the stated bounds {bounds}")
+        epochs = [ep for ep in epochs if odometry[0].t <= ep.t <= odometry[-1].t]
     # the map
     if s.map_file is not None:
         drivable = DrivableMap.from_file(s.map_file)

@@ -123,3 +123,22 @@ def test_eval_on_the_hong_kong_drive(tmp_path):
         json.loads((tmp_path / "hk" / "run.json").read_text())["notes"]
     )
     assert (tmp_path / "hk" / "report.md").exists()
+
+
+def test_odometry_file_and_its_bounds(tmp_path):
+    from sim_feeder.receiver import ReplayError, read_odometry_csv
+
+    f = tmp_path / "odo.csv"
+    f.write_text("tow,speed,yaw\n46701.0,1.0,0.0\n46701.1,1.5,0.01\n")
+    odo = read_odometry_csv(f, t_gps=2051 * 604800.0 + 46000.0, t0=2051 * 604800.0 + 46000.0)
+    assert [o.t for o in odo] == pytest.approx([701.0, 701.1]) and odo[1].speed == 1.5
+    f.write_text("46701.0,1.0,0.0\n46700.0,1.0,0.0\n")
+    with pytest.raises(ReplayError, match="back in time"):
+        read_odometry_csv(f, 0.0, 0.0)
+    f.write_text("46701.0,1.0,0.0\nx,y,z\n")
+    with pytest.raises(ReplayError, match="row 2"):
+        read_odometry_csv(f, 0.0, 0.0)
+    out = run_cli(
+        "replay", *DRIVE_ARGS[:6], "--odometry", str(f), "--offline", "--record", str(tmp_path / "x")
+    )
+    assert out.returncode == 2 and "--odometry-bounds" in out.stderr
