@@ -206,9 +206,9 @@ def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict
         fixes = [m for _, m in run.stream("fix", origin=origin) if isinstance(m, Fix)]
         enu = np.column_stack([truth[:, 0], truth[:, 1], truth[:, 3]])
         summary[origin] = positioner_figures(fixes, t_truth, enu, tolerance_m=tol, dims=3)
-        summary[origin]["misses_allowed_at_risk"] = misses_allowed(
-            int(summary[origin]["fix_availability"] * len(fixes)), summary[origin]["risk"]
-        )
+        with_domain = sum(f.status in ("ok", "timeout") and f.hull is not None for f in fixes)
+        risk = summary[origin].get("risk")
+        summary[origin]["misses_allowed_at_risk"] = misses_allowed(with_domain, risk) if risk else 0
     if static and "positioner" not in summary:
         summary["positioner"] = summary[static[0]]
         summary["epochs"] = summary[static[0]]["epochs"]

@@ -52,7 +52,7 @@ class CpfConfig(BaseModel):
     map_cell_m: float = Field(0.1, gt=0.0)  # resolution of the road distance grid
     altitude_sigma_m: float = Field(0.5, gt=0.0)  # the map altitude as a measurement
     resample_below: float = Field(0.5, gt=0.0, le=1.0)  # resample when ESS < this × N
-    roughening: float = Field(0.2, ge=0.0)  # K of the post-resampling jitter
+    roughening: float = Field(1.0, ge=0.0)  # K of the post-resampling jitter (see the README: sensitive)
     k_sigma: float = Field(3.29, gt=0.0)  # ±k·σ bounds: 3.29σ ↔ a two-sided 10⁻³ risk per axis
     init_spread: float = Field(3.0, gt=0.0)  # initial particles: the LS fix ± this × its σ
     max_pdop: float = Field(30.0, gt=0.0)  # a worse geometry is not used
@@ -64,8 +64,9 @@ class CpfConfig(BaseModel):
 
     @property
     def risk(self) -> float:
-        """Two-sided Gaussian risk of ±k·σ per axis (reported as the pose's R)."""
-        return math.erfc(self.k_sigma / math.sqrt(2.0))
+        """Risk of the horizontal k·σ ellipse, the domain the CPF is scored on (χ² with 2 degrees of
+        freedom: exp(−k²/2), 4.5·10⁻³ for k = 3.29; ±k·σ on one axis alone would be 10⁻³)."""
+        return math.exp(-0.5 * self.k_sigma**2)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -263,7 +264,8 @@ class ConstrainedParticleFilter:
         if prns != self.prns:  # a new satellite set: the correlated error starts afresh
             x[:, 3:5] = self.rng.standard_normal((n, 2)) @ chol_c.T
         else:
-            a = math.exp(-(epoch.t - (self.last_gps_t or epoch.t)) / cfg.ar_tau_s)
+            last = epoch.t if self.last_gps_t is None else self.last_gps_t
+            a = math.exp(-(epoch.t - last) / cfg.ar_tau_s)
             x[:, 3:5] = a * x[:, 3:5] + math.sqrt(1.0 - a * a) * (self.rng.standard_normal((n, 2)) @ chol_c.T)
         white = (1.0 - cfg.ar_share) * cov
         d = z - (x[:, :2] + x[:, 3:5])
@@ -296,7 +298,8 @@ class ConstrainedParticleFilter:
         x = np.zeros((n, 7))
         x[:, :2] = kept[:n]
         x[:, 2] = self.rng.uniform(-math.pi, math.pi, n)
-        x[:, 3:5] = self.rng.standard_normal((n, 2)) @ np.linalg.cholesky(cfg.ar_share * cov).T
+        chol_c = np.linalg.cholesky(cfg.ar_share * cov + 1e-9 * np.eye(2))
+        x[:, 3:5] = self.rng.standard_normal((n, 2)) @ chol_c.T
         x[:, 5] = self.rng.uniform(-self.bounds["dw"], self.bounds["dw"], n)
         x[:, 6] = self.rng.uniform(-self.bounds["dv_rel"], self.bounds["dv_rel"], n)
         self.x, self.w = x, np.full(n, 1.0 / n)
@@ -328,9 +331,8 @@ class ConstrainedParticleFilter:
         n = x.shape[0]
         vi = v * (1.0 + x[:, 6]) + 0.5 * b["dv_abs"] * self.rng.standard_normal(n)  # the bound as 2σ
         wi = omega - x[:, 5] + 0.25 * b["dw"] * self.rng.standard_normal(n)
-        mid = x[:, 2] + 0.5 * wi * dt
-        x[:, 0] += vi * dt * np.cos(mid)
-        x[:, 1] += vi * dt * np.sin(mid)
+        x[:, 0] += vi * dt * np.cos(x[:, 2])  # Eq. (1): along ψ_k, then ψ turns by ω·dt
+        x[:, 1] += vi * dt * np.sin(x[:, 2])
         x[:, 2] = np.remainder(x[:, 2] + wi * dt + math.pi, 2 * math.pi) - math.pi
 
     def _normalise(self) -> bool:
@@ -349,8 +351,12 @@ class ConstrainedParticleFilter:
             x = self.x[idx]
             k = self.config.roughening * n ** (-1.0 / 3.0)
             if k > 0.0:
-                spread = x[:, :3].max(axis=0) - x[:, :3].min(axis=0)
+                # the heading's spread around its circular mean (a cloud across ±π is not 2π wide)
+                c = math.atan2(float(np.mean(np.sin(x[:, 2]))), float(np.mean(np.cos(x[:, 2]))))
+                dpsi = np.remainder(x[:, 2] - c + math.pi, 2 * math.pi) - math.pi
+                spread = np.array([np.ptp(x[:, 0]), np.ptp(x[:, 1]), np.ptp(dpsi)])
                 x[:, :3] += self.rng.standard_normal((n, 3)) * (k * spread)
+                x[:, 2] = np.remainder(x[:, 2] + math.pi, 2 * math.pi) - math.pi
             self.x = x
             self.w = np.full(n, 1.0 / n)
             self.counts["resampled"] += 1

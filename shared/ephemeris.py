@@ -190,7 +190,7 @@ def ephemeris_from_georinex(nav) -> dict[str, Ephemeris]:
         sqrt_a = field("sqrtA")
         ok = np.isfinite(sqrt_a)
         ti, si = np.nonzero(ok)
-        prn = np.asarray(svs[cols])[si]
+        prn = np.array([p.split("_")[0] for p in np.asarray(svs[cols])[si]])  # georinex: C01_1 is C01
         toc = gps_seconds(times[ti]) + (BDT_OFFSET if system == "C" else 0.0)
         if system == "G":
             week, tgd = field("GPSWeek")[ok], field("TGD")[ok]
@@ -200,7 +200,9 @@ def ephemeris_from_georinex(nav) -> dict[str, Ephemeris]:
             week, tgd = field("BDTWeek")[ok], field("TGD1")[ok]
             toe = (week + BDT_WEEK0) * WEEK + field("Toe")[ok] + BDT_OFFSET
             fit = 3600.0
-        health = field("health")[ok] if "health" in sub else field("SatH1")[ok]
+        # a week number that is the transmission's, not the toe's: toe within half a week of toc
+        toe = toe + WEEK * np.round((toc - toe) / WEEK)
+        health = field("health")[ok] if system == "G" else field("SatH1")[ok]
         out[system] = Ephemeris(
             system=system,
             prn=prn,

@@ -63,13 +63,20 @@ def read_truth_csv(path: str | Path) -> Array:
     return np.array(rows)
 
 
+def unwrap_week(tow: Array) -> Array:
+    """Times of week made continuous across a week rollover (604,799 → 0)."""
+    tow = np.asarray(tow, dtype=float)
+    jumps = np.concatenate([[0.0], np.cumsum(np.where(np.diff(tow) < -302400.0, 604800.0, 0.0))])
+    return tow + jumps
+
+
 def read_odometry_csv(path: Path, t_gps: float, t0: float) -> list[Odometry]:
     """Odometry CSV rows ``time of week (s), speed (m/s), yaw rate (rad/s)`` on the replay's time axis
     (the week of ``t_gps``, seconds since ``t0``), in time order; malformed rows are an error."""
     if not path.exists():
         raise ReplayError(f"odometry file {path} does not exist")
     week0 = math.floor(t_gps / 604800.0) * 604800.0
-    out: list[Odometry] = []
+    rows: list[tuple[int, float, float, float]] = []
     for i, rec in enumerate(csv.reader(io.StringIO(path.read_text(errors="replace")))):
         try:
             tow, v, w = (float(x) for x in rec[:3])
@@ -77,6 +84,12 @@ def read_odometry_csv(path: Path, t_gps: float, t0: float) -> list[Odometry]:
             if i == 0:
                 continue  # a header line
             raise ReplayError(f"{path}: row {i + 1} is not 'time of week, speed, yaw rate'") from None
+        rows.append((i, tow, v, w))
+    tows = unwrap_week(np.array([r[1] for r in rows])) if rows else np.zeros(0)
+    if tows.size and t_gps - (week0 + tows[0]) > 302400.0:
+        tows = tows + 604800.0  # it starts in the week after the observations'
+    out: list[Odometry] = []
+    for (i, _, v, w), tow in zip(rows, tows, strict=True):
         t = week0 + tow - t0
         if out and t <= out[-1].t:
             raise ReplayError(f"{path}: row {i + 1} goes back in time")
@@ -181,17 +194,14 @@ class ReceiverRun:
     def events(self) -> Iterator[tuple[float, str, Message]]:
         """(t, stream, message) in data order: odometry and truth at each sample, a GNSS epoch right
         after the last sample at or before its time."""
-        odo, tru, eps = self.odometry, {m.t: m for m in self.truth}, self.epochs
-        j = 0
-        for o in odo:
-            while j < len(eps) and eps[j].t < o.t:
-                yield eps[j].t, "gnss/epoch", eps[j]
-                j += 1
-            yield o.t, "odom", o
-            if o.t in tru:
-                yield o.t, "truth", tru[o.t]
-        for ep in eps[j:]:
-            yield ep.t, "gnss/epoch", ep
+        # merged by time; at equal times odometry first, then truth, then the epoch (as the simulator)
+        order = {"odom": 0, "truth": 1, "gnss/epoch": 2}
+        items = [(m.t, order["odom"], "odom", m) for m in self.odometry]
+        items += [(m.t, order["truth"], "truth", m) for m in self.truth]
+        items += [(m.t, order["gnss/epoch"], "gnss/epoch", m) for m in self.epochs]
+        items.sort(key=lambda x: (x[0], x[1]))
+        for t, _, name, msg in items:
+            yield t, name, msg
 
 
 def _track_from_truth(t: Array, enu: Array, rate_hz: float) -> TruthTrack:
@@ -234,7 +244,7 @@ def build_replay(s: ReplaySettings) -> ReceiverRun:
     if s.truth is not None:
         rows = read_truth_csv(s.truth)
         t_obs0 = obs.epochs[0].t
-        t_truth = np.floor(t_obs0 / 604800.0) * 604800.0 + rows[:, 1]  # in the week of the observations
+        t_truth = np.floor(t_obs0 / 604800.0) * 604800.0 + unwrap_week(rows[:, 1])  # the obs' week
         t_truth += np.round((t_obs0 - t_truth[0]) / 604800.0) * 604800.0
         truth_ecef = geodetic_to_ecef(rows[:, 2], rows[:, 3], rows[:, 4])
     if s.duration_s is not None:  # from the start of the truth (a drive's truth may start later)
@@ -260,11 +270,12 @@ def build_replay(s: ReplaySettings) -> ReceiverRun:
     corrected, spp, isb = [], [], []
     for ep in obs.epochs:
         ce = correct(ep, nav, x, s.pseudorange)
-        sol = single_point(ce, x) if len(ce.prns) >= 4 else None
+        sol = single_point(ce, x, systems=[c for c in ("G", "C") if any(p[0] == c for p in ce.prns)])
+        sol = sol if len(ce.prns) >= 4 else None
         if sol is not None and np.linalg.norm(sol[0] - origin) < 1e5:
             x = sol[0]
             spp.append(frame.to_enu(x))
-            if sol[1].size == 2:  # GPS and BeiDou: the receiver's inter-system bias, b_C − b_G
+            if sol[1].size == 2:  # clocks in the order G, C: the receiver's inter-system bias b_C − b_G
                 isb.append(float(sol[1][1] - sol[1][0]))
         corrected.append(ce)
     if len(set(s.systems)) > 1 and isb:

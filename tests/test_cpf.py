@@ -68,7 +68,7 @@ def test_cpf_tracks_paris_short(offline_run):
     box = p.boxes.reshape(3, 2)
     sd = np.sqrt(np.diag(cov))
     assert np.allclose(box[:, 1] - box[:, 0], 2 * 3.29 * sd)
-    assert pytest.approx(math.erfc(3.29 / math.sqrt(2))) == p.R
+    assert pytest.approx(math.exp(-0.5 * 3.29**2)) == p.R  # the horizontal 3.29σ ellipse
 
 
 def test_cpf_restarts_when_every_particle_dies():
