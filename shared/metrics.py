@@ -42,8 +42,10 @@ def radius_in_ellipse(cov: Array, k: float, u: Array) -> float:
     ``u`` is zero)."""
     if not np.any(u):
         return float(k * math.sqrt(max(np.linalg.eigvalsh(cov)[-1], 0.0)))
-    m = float(u @ np.linalg.solve(cov, u))
-    return float(k / math.sqrt(m)) if m > 0 else math.inf
+    lam, vec = np.linalg.eigh(cov)
+    lam = np.maximum(lam, 1e-12)  # a cloud collapsed onto a line: a (very) thin ellipse, not none
+    m = float(np.sum((vec.T @ u) ** 2 / lam))
+    return float(k / math.sqrt(m))
 
 
 @dataclass
