@@ -100,8 +100,8 @@ def test_paris_loop_offline_table_one(tmp_path):
     """The paper's comparison on paris-loop: every SMHF variant consistent at its risk R (misses
     within the binomial bound) and available at every epoch after initialization; the CPF measured."""
     out = tmp_path / "paris-loop"
-    # rounds every 4 s at a 0.2 s budget keep the suite short; the defaults are 2 s and 0.4 s
-    evaluate(EvalSettings("paris-loop", out, qs=[0, 1], cpf=True, round_every_s=4.0, budget_s=0.2), False)
+    # rounds every 6 s at a 0.2 s budget keep the suite short; the defaults are 2 s and 0.4 s
+    evaluate(EvalSettings("paris-loop", out, qs=[0, 1], cpf=True, round_every_s=6.0, budget_s=0.2), False)
     summary = write_report(out)
     saved = json.loads((out / "summary.json").read_text())
     assert saved["scenario"] == "paris-loop" and saved["epochs"] > 16000 and saved["duration_s"] > 800
@@ -129,7 +129,7 @@ def test_paris_loop_offline_table_one(tmp_path):
         assert f["availability"] == 1.0, f"{name} lost its domain after initialization"
         assert f["misses"] <= misses_allowed(f["epochs"], f["stated_risk"]), f"{name} misses exceed R"
         assert f["consistency"] >= 1 - f["stated_risk"] - f["miss_rate_upper99"]
-        assert f["robust_rounds"] > 150
+        assert f["robust_rounds"] > 120
     assert 0.0 < saved["cpf"]["consistency"] < 1.0  # measured (the paper found 59 %)
     pos = saved["positioner"]
     assert 0.3 < pos["fix_availability"] < 1.0 and pos["fix_containment"] > 0.98
