@@ -132,7 +132,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     name = args.scenario
     try:  # clear errors before any process starts
         if args.obs:
-            replay = _replay_settings(args)
+            replay = _replay_settings(args).settings()
             name = Path(args.obs).stem
         else:
             load_scenario(args.scenario)
@@ -177,16 +177,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _replay_settings(args: argparse.Namespace, evaluating: bool = True):  # -> ReplaySettings
+def _replay_settings(args: argparse.Namespace, evaluating: bool = True):  # -> ReceiverSource
     """Receiver files and their options (``setloc eval --obs`` and ``setloc replay``), checked; an
     evaluation needs a truth and, for a moving receiver, odometry."""
     from pathlib import Path
 
-    import numpy as np
+    from sim_feeder.receiver import ReceiverSource
 
-    from sim_feeder.receiver import ReplaySettings
-
-    for f in [args.obs, *(args.nav or []), args.truth, args.map]:
+    for f in [args.obs, *(args.nav or []), args.truth, args.map, args.odometry]:
         if f and not Path(f).exists():
             raise ValueError(f"{f} does not exist")
     if not args.nav:
@@ -213,17 +211,17 @@ def _replay_settings(args: argparse.Namespace, evaluating: bool = True):  # -> R
     systems = tuple(x.strip().upper() for x in args.systems.split(",") if x.strip())
     if not systems or set(systems) - {"G", "C"}:
         raise ValueError("--systems takes G, C or G,C")
-    return ReplaySettings(
-        obs=Path(args.obs),
-        nav=[Path(n) for n in args.nav],
-        truth=Path(args.truth) if args.truth else None,
-        reference_ecef=np.array(args.reference_ecef) if args.reference_ecef else None,
+    return ReceiverSource(
+        obs=args.obs,
+        nav=list(args.nav),
+        truth=args.truth,
+        reference_ecef=tuple(args.reference_ecef) if args.reference_ecef else None,
         odometry_from_truth=args.odometry_from_truth,
-        map_file=Path(args.map) if args.map else None,
+        map_file=args.map,
         flat_height=flat,
         systems=systems,
         duration_s=getattr(args, "duration", None),
-        odometry_file=Path(args.odometry) if args.odometry else None,
+        odometry_file=args.odometry,
         odometry_bounds=dict(zip(("dv_rel", "dv_abs", "dw"), args.odometry_bounds, strict=True))
         if args.odometry_bounds
         else None,
@@ -233,26 +231,13 @@ def _replay_settings(args: argparse.Namespace, evaluating: bool = True):  # -> R
 def cmd_replay(args: argparse.Namespace) -> int:
     from shared.rinex import RinexError
     from sim_feeder.feeder import SimFeeder, record_offline
-    from sim_feeder.receiver import ReceiverSource, ReplayError, build_replay
+    from sim_feeder.receiver import ReplayError, build_replay
 
     try:
-        rs = _replay_settings(args, evaluating=False)
+        src = _replay_settings(args, evaluating=False)
     except ValueError as err:
         print(f"setloc replay: {err}", file=sys.stderr)
         return 2
-    src = ReceiverSource(
-        obs=str(rs.obs),
-        nav=[str(n) for n in rs.nav],
-        truth=str(rs.truth) if rs.truth else None,
-        reference_ecef=tuple(rs.reference_ecef) if rs.reference_ecef is not None else None,
-        odometry_from_truth=rs.odometry_from_truth,
-        map_file=str(rs.map_file) if rs.map_file else None,
-        flat_height=rs.flat_height,
-        systems=rs.systems,
-        duration_s=rs.duration_s,
-        odometry_file=str(rs.odometry_file) if rs.odometry_file else None,
-        odometry_bounds=rs.odometry_bounds,
-    )
     if args.offline:
         if not args.record:
             print("setloc replay: --offline needs --record FILE", file=sys.stderr)
