@@ -166,6 +166,7 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from shared import keys
+    from shared.cpf import CpfConfig
     from shared.runlog import RunWriter
 
     out = settings.out
@@ -192,7 +193,7 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
         created=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         estimators=variants,
         budget_s=settings.budget_s,
-        cpf_k_sigma=3.29,
+        cpf_k_sigma=CpfConfig().k_sigma,
         settings={
             "R": settings.R,
             "o": settings.o,

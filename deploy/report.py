@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.cpf import CpfConfig
 from shared.messages import Fix, Odometry, PoseDomain, Truth
 from shared.metrics import Series, series, table_one
 from shared.risk import misses_allowed
@@ -175,7 +176,7 @@ def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict
     static = sorted({o for o in run.origins if o.startswith("positioner_q")})
     if not ests and not static:
         raise ReportError(f"{run.folder}: the run has no pose stream (pose or cpf/pose) to report on")
-    cpf_k = run.info.get("cpf_k_sigma", 3.29)
+    cpf_k = run.info.get("cpf_k_sigma", CpfConfig().k_sigma)
     budget_ms = 1e3 * float(run.info.get("budget_s", RobustConfig().budget_s))
     summary: dict[str, Any] = {
         "scenario": run.info.get("scenario"),
@@ -213,7 +214,7 @@ def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict
         summary["positioner"] = summary[static[0]]
         summary["epochs"] = summary[static[0]]["epochs"]
     summary["skipped_records"] = run.skipped
-    return summary, all_series, {k: e for k, e in ests.items()}
+    return summary, all_series, ests
 
 
 def _fmt(x: Any, unit: str = "", pct: bool = False) -> str:

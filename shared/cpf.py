@@ -319,8 +319,7 @@ class ConstrainedParticleFilter:
             self.t = odo.t
         assert self.w is not None
         self.w = self.w * self.road(self.x[:, 0], self.x[:, 1])
-        if not self._normalise():
-            return self.pose(odo.t)
+        self._normalise()  # when every particle died, the pose says initializing
         return self.pose(odo.t)
 
     def _move(self, dt: float, v: float, omega: float) -> None:

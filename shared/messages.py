@@ -308,6 +308,12 @@ class PoseDomain(Message):
     # then the point ± k·σ per axis, with the k the risk R stands for
     cov: Vector | None = None
 
+    @model_validator(mode="after")
+    def _cov_is_3x3(self) -> PoseDomain:
+        if self.cov is not None and self.cov.size != 9:
+            raise ValueError(f"cov holds {self.cov.size} numbers, not the 9 of a 3×3 covariance")
+        return self
+
 
 class Integrity(Message):
     """Integrity monitor output at the pose rate (§VI, §VII-C); ``true_error`` etc. only in simulation."""

@@ -162,7 +162,7 @@ class Positioner:
                 compute_ms=(time.perf_counter() - t0) * 1e3,
             )
 
-        if m < max(1, need, cfg.q + max(need, 1)):
+        if m < cfg.q + max(need, 1):  # q of them may be wrong: the others must still suffice
             return fix("insufficient")
         sats = np.array([s.pos for s in used])
         alpha = pseudorange_alpha(cfg.risk, m)

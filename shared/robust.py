@@ -291,7 +291,7 @@ class RobustEstimator:
         odo = p.odom
         t_seg = odo[:, 0]
         start = np.maximum(t_seg[:-1], p.fix_t[i])
-        dt = np.clip(t_seg[1:] - start, 0.0, None)  # time of each odometry interval after the newest fix
+        dt = np.clip(t_seg[1:] - start, 0.0, None)  # time of each odometry interval after fix i
         speed = np.abs(odo[:-1, 1]) * (1.0 + self.bounds["dv_rel"]) + self.bounds["dv_abs"]
         reach = float(np.sum(dt * speed)) * (1.0 + 1e-12) + 0.1
         box = p.fixes[i]

@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -271,7 +272,6 @@ def build_replay(s: ReplaySettings) -> ReceiverRun:
     for ep in obs.epochs:
         ce = correct(ep, nav, x, s.pseudorange)
         sol = single_point(ce, x, systems=[c for c in ("G", "C") if any(p[0] == c for p in ce.prns)])
-        sol = sol if len(ce.prns) >= 4 else None
         if sol is not None and np.linalg.norm(sol[0] - origin) < 1e5:
             x = sol[0]
             spp.append(frame.to_enu(x))
@@ -341,7 +341,8 @@ def build_replay(s: ReplaySettings) -> ReceiverRun:
         ext = np.stack(
             [pts[:, :2].min(axis=0) - s.plane_margin_m, pts[:, :2].max(axis=0) + s.plane_margin_m], axis=-1
         )
-        drivable = flat_map(h, dh, ext, map_id=f"flat-{Path(s.obs).stem}"[:64])
+        stem = re.sub(r"[^A-Za-z0-9_.-]", "_", Path(s.obs).stem)  # a key chunk: no spaces, no slashes
+        drivable = flat_map(h, dh, ext, map_id=f"flat-{stem}"[:64])
         notes.append(
             f"no map: a horizontal plane at {h:g} ± {dh:g} m over the single-point solutions ± "
             f"{s.plane_margin_m:g} m stands in for the drivable space (it bounds the height only)"

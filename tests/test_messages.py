@@ -70,6 +70,15 @@ def test_rejects_garbage_and_truncation() -> None:
     assert "map" in _reason(msgpack.packb([1, 2, 3]), PoseDomain)
 
 
+def test_a_pose_covariance_is_three_by_three() -> None:
+    pose = PoseDomain(
+        t=0.0, source="cpf", mode="robust", boxes=np.zeros((1, 6)), R=1e-3, cov=np.eye(3).ravel()
+    )
+    assert pose.cov.size == 9
+    with pytest.raises(MessageError, match="9 of a 3×3"):
+        decode(encode(pose.model_copy(update={"cov": np.ones(5)})), PoseDomain)
+
+
 def test_rejects_non_finite() -> None:
     pose = samples()["pose"]
     assert "finite" in _reason(_tamper(pose, R=math.nan), PoseDomain)
