@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 DEMO_DIR ?= runs/demo
 
-.PHONY: venv demo test test-fast lint format bench clean
+.PHONY: venv demo test test-multihost test-fast lint format bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "setloc needs Python >= 3.11"'
@@ -25,6 +25,11 @@ demo: $(STAMP)
 test: $(STAMP)
 	@$(PY) -m pytest; code=$$?; \
 	if [ $$code -eq 5 ]; then echo "make test: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
+
+# the slower suite: several hosts (Linux network namespaces, root), TLS and access control, a fleet
+test-multihost: $(STAMP)
+	@$(PY) -m pytest -m multihost tests/multihost; code=$$?; \
+	if [ $$code -eq 5 ]; then echo "make test-multihost: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

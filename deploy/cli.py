@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
+from pathlib import Path
 from urllib.parse import quote
 
 from shared import keys
@@ -38,13 +40,12 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    from deploy.router import run_router
+    from deploy.router import router_config, run_router
 
     base = _base_config(args)
     setup_logging(f"router/{args.instance}", base.log_level, base.log_format)
-    listen = args.listen or base.bus.connect
     try:
-        run_router(listen, args.connect or [], args.instance, stop_event())
+        run_router(router_config(base.bus, args.listen, args.connect), args.instance, stop_event())
     except BusError as err:
         logging.getLogger("setloc.router").error("%s", err)
         return 2
@@ -116,7 +117,6 @@ def _q_list(text: str) -> list[int]:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from pathlib import Path
 
     from pydantic import ValidationError
 
@@ -180,7 +180,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def _replay_settings(args: argparse.Namespace, evaluating: bool = True):  # -> ReceiverSource
     """Receiver files and their options (``setloc eval --obs`` and ``setloc replay``), checked; an
     evaluation needs a truth and, for a moving receiver, odometry."""
-    from pathlib import Path
 
     from sim_feeder.receiver import ReceiverSource
 
@@ -378,7 +377,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_map_build(args: argparse.Namespace) -> int:
-    from pathlib import Path
 
     from sim_feeder.city import build_city
     from sim_feeder.scenario import ScenarioError, load_scenario
@@ -427,11 +425,19 @@ def _count(text: str) -> int:
     return n
 
 
+ZENOH_CONFIG_HELP = (
+    "Zenoh JSON5 configuration to start from (deploy/zenoh/); same as SETLOC_BUS__CONFIG_FILE, "
+    "which the processes of 'setloc up' inherit"
+)
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="setloc", description="Guaranteed localization confidence domains.")
     sub = p.add_subparsers(dest="command", required=True)
+    on_bus = argparse.ArgumentParser(add_help=False)
+    on_bus.add_argument("--zenoh-config", metavar="FILE", help=ZENOH_CONFIG_HELP)
 
-    up = sub.add_parser("up", help="run a stack of processes (default: the local stack)")
+    up = sub.add_parser("up", help="run a stack of processes (default: the local stack)", parents=[on_bus])
     up.add_argument("--stack", default="local", help="stack name in deploy/stacks, or a stack file path")
     up.add_argument("--vehicle", help="vehicle id (default: SETLOC_VEHICLE or car1)")
     up.add_argument("--run-dir", help="run folder (default: runs/<date-time>)")
@@ -444,7 +450,7 @@ def parser() -> argparse.ArgumentParser:
     up.add_argument("--scenario", help="scenario for the stack's {scenario} (default: the stack's own)")
     up.set_defaults(fn=cmd_up)
 
-    router = sub.add_parser("router", help="run a Zenoh router (Python process)")
+    router = sub.add_parser("router", help="run a Zenoh router (Python process)", parents=[on_bus])
     router.add_argument(
         "--listen", action="append", help="endpoint to listen on (default: the bus connect list)"
     )
@@ -453,7 +459,7 @@ def parser() -> argparse.ArgumentParser:
     router.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     router.set_defaults(fn=cmd_router)
 
-    pose = sub.add_parser("pose", help="ask the stack for a vehicle's pose domain")
+    pose = sub.add_parser("pose", help="ask the stack for a vehicle's pose domain", parents=[on_bus])
     pose.add_argument("--vehicle")
     pose.add_argument("--at", type=float, help="data time (s) to answer from the pose ring buffer")
     pose.add_argument("--timeout", type=float, default=2.0)
@@ -461,7 +467,9 @@ def parser() -> argparse.ArgumentParser:
     pose.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     pose.set_defaults(fn=cmd_pose)
 
-    sim = sub.add_parser("sim", help="run the simulator: publish a scenario on the bus, record it, plot it")
+    sim = sub.add_parser(
+        "sim", help="run the simulator: publish a scenario on the bus, record it, plot it", parents=[on_bus]
+    )
     sim.add_argument("--scenario", default="paris-loop", help="built-in scenario name or TOML file")
     sim.add_argument("--speed", type=float, default=1.0, help="speed factor against real time")
     sim.add_argument("--duration", type=float, help="cut the scenario after this many seconds of data")
@@ -482,7 +490,9 @@ def parser() -> argparse.ArgumentParser:
     build.add_argument("--out", default="runs/map")
     build.set_defaults(fn=cmd_map_build)
 
-    wt = sub.add_parser("watch", help="a live view of a vehicle: mode, protection levels, alarms, rates")
+    wt = sub.add_parser(
+        "watch", help="a live view of a vehicle: mode, protection levels, alarms, rates", parents=[on_bus]
+    )
     wt.add_argument("--vehicle")
     wt.add_argument("--duration", type=float, help="stop after this many seconds")
     wt.add_argument("--once", action="store_true", help="print one view after --duration (default 3 s)")
@@ -508,7 +518,9 @@ def parser() -> argparse.ArgumentParser:
     _replay_options(ev)
     ev.set_defaults(fn=cmd_eval)
 
-    rl = sub.add_parser("replay", help="publish real receiver files (RINEX) as the simulator publishes")
+    rl = sub.add_parser(
+        "replay", help="publish real receiver files (RINEX) as the simulator publishes", parents=[on_bus]
+    )
     rl.add_argument("--speed", type=_positive, default=1.0, help="speed factor against real time")
     rl.add_argument("--duration", type=_positive, help="keep this many seconds from the start (of the truth)")
     rl.add_argument("--record", help="record what is published to this MCAP file")
@@ -524,7 +536,9 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-figures", action="store_true", help="summary.json and report.md only")
     rp.set_defaults(fn=cmd_report)
 
-    status = sub.add_parser("status", help="counters of every process of a vehicle (or of the pool)")
+    status = sub.add_parser(
+        "status", help="counters of every process of a vehicle (or of the pool)", parents=[on_bus]
+    )
     status.add_argument("--vehicle")
     status.add_argument("--scope", help="'pool' for the shared processes")
     status.add_argument("--timeout", type=float, default=2.0)
@@ -536,6 +550,12 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    if getattr(args, "zenoh_config", None):
+        path = Path(args.zenoh_config)
+        if not path.is_file():
+            print(f"setloc {args.command}: --zenoh-config: no file {path}", file=sys.stderr)
+            return 2
+        os.environ["SETLOC_BUS__CONFIG_FILE"] = str(path.resolve())  # this process and its children
     try:
         return args.fn(args)
     except (ConfigError, keys.InvalidKey) as err:

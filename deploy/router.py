@@ -1,8 +1,10 @@
 """``setloc router``: a Zenoh router in a Python process (there is no zenohd package to install).
 
-The local stack's peers connect to it to meet each other (multicast scouting is off); it also lets
-clients on other hosts join the stack. It holds the liveliness token ``setloc/pool/alive/router/<id>``
-so that the launcher can tell when it is up.
+The local stack's peers connect to it to meet each other (multicast scouting is off); on several
+hosts, every process is a client of a router (``deploy/zenoh/``) and routers may join each other.
+With ``bus.access_control`` it enforces who may publish, subscribe, query and answer what. It
+holds the liveliness token ``setloc/pool/alive/router/<id>`` so that the launcher can tell when it
+is up.
 """
 
 from __future__ import annotations
@@ -14,12 +16,34 @@ from shared import keys
 from shared.bus import Bus, BusConfig
 
 
-def run_router(listen: list[str], connect: list[str], instance: str, stop: threading.Event) -> None:
-    """Run a router listening on ``listen`` (and joining other routers in ``connect``) until ``stop``."""
+def router_config(
+    base: BusConfig, listen: list[str] | None = None, connect: list[str] | None = None
+) -> BusConfig:
+    """The router's bus settings from a process's ``[bus]``, in router mode.
+
+    It listens on ``listen``, else on ``bus.listen`` when given, else on its config file's, else on
+    the endpoint the local stack connects to (``bus.connect``). It joins the routers in ``connect``
+    only, or those of its config file: ``bus.connect`` names the router the *other* processes of a
+    shared environment join, not one this router should dial.
+    """
+    from_file = base.config_file is not None
+    update: dict[str, object] = {"mode": "router", "connect": connect or []}
+    if listen:
+        update["listen"] = listen
+    elif "listen" not in base.model_fields_set and not from_file:
+        update["listen"] = base.connect
+    cfg = base.model_copy(update=update)
+    if from_file and not connect:
+        cfg.__pydantic_fields_set__.discard("connect")  # the file's own routers, if any
+    return cfg
+
+
+def run_router(cfg: BusConfig, instance: str, stop: threading.Event) -> None:
+    """Run a router with the settings ``cfg`` (see :func:`router_config`) until ``stop``."""
     log = logging.getLogger("setloc.router")
-    cfg = BusConfig(mode="router", listen=listen, connect=connect)
     with Bus(cfg, log) as bus:
         bus.token(keys.alive(keys.POOL, "router", instance))
-        log.info("router %s listening on %s", bus.zid, ", ".join(listen))
+        where = cfg.config_file if "listen" not in cfg.model_fields_set else ", ".join(cfg.listen)
+        log.info("router %s listening on %s", bus.zid, where)
         stop.wait()
     log.info("router stopped")

@@ -27,10 +27,11 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
 import zenoh
-from pydantic import BaseModel, BeforeValidator, ConfigDict
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 from shared.messages import Message, MessageError, decode, decode_json, encode, encode_json
 
@@ -56,8 +57,16 @@ class BusConfig(BaseModel):
     The default is the local stack: a peer on loopback, multicast scouting off, connecting to the
     stack's router on ``tcp/127.0.0.1:7447`` (a Python process, ``setloc router``) and meeting the
     other peers through it by gossip; peers keep talking to each other if the router goes away.
-    ``config_file`` names a complete Zenoh JSON5 configuration used as it is (the other fields are
-    then ignored) for deployments this model does not cover.
+
+    Deployments on several hosts use ``client`` sessions joined to routers (``deploy/zenoh/``):
+    ``config_file`` names a Zenoh JSON5 configuration to start from; the fields given explicitly
+    (in the process's TOML, ``SETLOC_BUS__*`` or ``--set bus.*``) are applied on top of it, so that
+    one file serves every host of a layout. ``lease_ms`` shortens the time a silent link (a cut
+    cable, a frozen host) takes to be declared lost (Zenoh's default: 10 s). ``tls_*`` name the PEM
+    files of TLS on ``tls/`` endpoints: the CA that signs every certificate, and this process's own
+    certificate and key (mutual TLS: a router with ``tls_cert`` asks every client for one).
+    ``access_control`` names a JSON5 file holding a Zenoh ``access_control`` object (a router's
+    rules of who may publish, subscribe, query and answer what; see ``deploy/zenoh/acl.json5``).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -66,22 +75,67 @@ class BusConfig(BaseModel):
     connect: EndpointList = [DEFAULT_ROUTER]
     listen: EndpointList = ["tcp/127.0.0.1:0"]
     connect_timeout_ms: int = 0
+    lease_ms: int | None = Field(None, ge=500, le=600_000)
+    tls_root_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    access_control: str | None = None
     config_file: str | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> BusConfig:
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together")
+        uses_tls = any(e.startswith("tls/") for e in (*self.connect, *self.listen))
+        if uses_tls and self.tls_root_ca is None and self.config_file is None:
+            raise ValueError("tls/ endpoints need tls_root_ca (the CA that signs the certificates)")
+        for name in ("tls_root_ca", "tls_cert", "tls_key", "access_control", "config_file"):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise ValueError(f"{name}: no file {path}")
+        return self
 
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
-    """Build the Zenoh configuration of a :class:`BusConfig`."""
+    """Build the Zenoh configuration of a :class:`BusConfig` (see there for what overrides what)."""
     if cfg.config_file:
-        return zenoh.Config.from_file(cfg.config_file)
-    zc = zenoh.Config()
-    zc.insert_json5("mode", json.dumps(cfg.mode))
-    zc.insert_json5("scouting/multicast/enabled", "false")
-    zc.insert_json5("scouting/delay", "0")
-    zc.insert_json5("connect/endpoints", json.dumps(cfg.connect))
-    zc.insert_json5("listen/endpoints", json.dumps(cfg.listen))
-    zc.insert_json5("connect/retry", "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}")
+        try:
+            zc = zenoh.Config.from_file(cfg.config_file)
+        except zenoh.ZError as exc:
+            raise BusError(f"Zenoh configuration {cfg.config_file}: {exc}") from None
+        given = cfg.model_fields_set
+    else:
+        zc = zenoh.Config()
+        zc.insert_json5("scouting/multicast/enabled", "false")
+        zc.insert_json5("scouting/delay", "0")
+        retry = "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}"
+        zc.insert_json5("connect/retry", retry)
+        given = set(BusConfig.model_fields)
+    values: list[tuple[str, str]] = []
+    if "mode" in given:
+        values.append(("mode", json.dumps(cfg.mode)))
+    if "connect" in given:
+        values.append(("connect/endpoints", json.dumps(cfg.connect)))
+    if "listen" in given:
+        values.append(("listen/endpoints", json.dumps(cfg.listen)))
     if cfg.connect_timeout_ms:
-        zc.insert_json5("connect/timeout_ms", str(cfg.connect_timeout_ms))
+        values.append(("connect/timeout_ms", str(cfg.connect_timeout_ms)))
+    if cfg.lease_ms is not None:
+        values.append(("transport/link/tx/lease", str(cfg.lease_ms)))
+    if cfg.tls_root_ca is not None:
+        values.append(("transport/link/tls/root_ca_certificate", json.dumps(cfg.tls_root_ca)))
+    if cfg.tls_cert is not None and cfg.tls_key is not None:
+        for side in ("listen", "connect"):
+            values.append((f"transport/link/tls/{side}_certificate", json.dumps(cfg.tls_cert)))
+            values.append((f"transport/link/tls/{side}_private_key", json.dumps(cfg.tls_key)))
+        values.append(("transport/link/tls/enable_mtls", "true"))
+    if cfg.access_control is not None:
+        values.append(("access_control", Path(cfg.access_control).read_text()))
+    for key, value in values:
+        try:
+            zc.insert_json5(key, value)
+        except zenoh.ZError as exc:
+            raise BusError(f"Zenoh configuration {key}: {exc}") from None
     return zc
 
 

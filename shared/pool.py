@@ -11,6 +11,11 @@ a job unprocessed (its map still loading, or the job stale behind another) is no
 out of the round. Jobs nobody took are solved in this process with what is left of the deadline.
 The union of every returned box is the round's subpaving: coarser where work was lost, never
 wrong. With no live worker the round is solved in this process.
+
+A worker that gave no reply (dead, frozen, or cut off by the network while its liveliness token
+outlives the link's lease) is *suspended*: later rounds do not wait for it. A probe thread asks each
+suspended worker's status queryable every ``probe_period_s``; the first answer (or its token
+coming back after it vanished) puts it back into the pool.
 """
 
 from __future__ import annotations
@@ -51,19 +56,33 @@ class WorkerPool:
         chunks_per_worker: int = 8,
         reply_margin_s: float = 0.03,
         max_workers: int = 64,
+        probe_period_s: float = 0.5,
     ) -> None:
         self.bus, self.vehicle, self.local = bus, keys.check_vehicle(vehicle), local
         self.chunks_per_worker = chunks_per_worker
         self.reply_margin_s = reply_margin_s
         self.max_workers = max_workers
         self._live: set[str] = set()
+        self._suspended: set[str] = set()
         self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self.probe_period_s = probe_period_s
         self._seq = itertools.count()
         self._executor = ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="pool")
-        self.counts = {"rounds": 0, "local_rounds": 0, "jobs": 0, "jobs_failed": 0, "workers_lost": 0}
+        self.counts = {
+            "rounds": 0,
+            "local_rounds": 0,
+            "jobs": 0,
+            "jobs_failed": 0,
+            "workers_lost": 0,
+            "workers_suspended": 0,
+            "workers_resumed": 0,
+        }
         bus.watch(WORKER_TOKENS, self._on_token)
         for key in bus.alive(WORKER_TOKENS, timeout=0.5):  # the watch's history comes asynchronously
             self._on_token(key, True)
+        self._prober = threading.Thread(target=self._probe, name="pool-probe", daemon=True)
+        self._prober.start()
 
     def _on_token(self, key: str, alive: bool) -> None:
         worker = key.rsplit("/", 1)[-1]
@@ -73,16 +92,51 @@ class WorkerPool:
                 self._live.add(worker)
             else:
                 self._live.discard(worker)
+            if known != alive:  # a worker that left and came back starts afresh
+                self._suspended.discard(worker)
         if known != alive:
             log.info("worker %s %s", worker, "joined" if alive else "left")
 
     @property
     def workers(self) -> list[str]:
+        """The live workers a round may use (suspended ones left out)."""
         with self._lock:
-            return sorted(self._live)
+            return sorted(self._live - self._suspended)
+
+    @property
+    def suspended(self) -> list[str]:
+        with self._lock:
+            return sorted(self._suspended)
+
+    def _suspend(self, workers: set[str]) -> None:
+        with self._lock:
+            new = (workers & self._live) - self._suspended
+            self._suspended |= new
+            self.counts["workers_suspended"] += len(new)
+        for w in sorted(new):
+            log.warning("worker %s gave no reply: suspended until it answers again", w)
+
+    def _probe(self) -> None:
+        """Ask each suspended worker's status queryable; one that answers is used again."""
+        while not self._closed.wait(self.probe_period_s):
+            for worker in self.suspended:
+                key = keys.status(keys.POOL, "sivia_worker", worker)
+                try:
+                    answered = bool(self.bus.get_raw(key, timeout=max(0.1, self.probe_period_s)))
+                except Exception:  # a closing session: the loop ends with it
+                    answered = False
+                if answered and not self._closed.is_set():
+                    with self._lock:
+                        resumed = worker in self._suspended
+                        self._suspended.discard(worker)
+                        self.counts["workers_resumed"] += int(resumed)
+                    if resumed:
+                        log.info("worker %s answers again: back in the pool", worker)
 
     def close(self) -> None:
+        self._closed.set()
         self._executor.shutdown(wait=False, cancel_futures=True)
+        self._prober.join(timeout=2.0)
 
     def __call__(self, problem: HorizonProblem, x0: Array, budget_s: float) -> RoundResult:
         t0 = time.monotonic()
@@ -178,6 +232,8 @@ class WorkerPool:
         boxes = iv.merge_boxes(boxes, MAX_BOXES)  # no more than a message may hold
         with lock:
             self.counts["workers_lost"] += len(lost)
+        if lost:
+            self._suspend(lost)
         return RoundResult(
             boxes,
             timed_out=bool(left_whole) or stats["timed_out"] > 0,

@@ -225,6 +225,11 @@ class Service:
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key")
         p.add_argument("--vehicle", help="vehicle id (same as --set vehicle=...)")
         p.add_argument("--instance", help="instance id (same as --set instance=...)")
+        p.add_argument(
+            "--zenoh-config",
+            metavar="FILE",
+            help="Zenoh JSON5 file to start from (same as --set bus.config_file=...)",
+        )
         return p
 
     @classmethod
@@ -236,6 +241,8 @@ class Service:
             sets.append(f"vehicle={json.dumps(args.vehicle)}")
         if args.instance:
             sets.append(f"instance={json.dumps(args.instance)}")
+        if args.zenoh_config:
+            sets.append(f"bus.config_file={json.dumps(args.zenoh_config)}")
         try:
             config = load_config(cls.config_model, args.config, sets)
         except ConfigError as err:

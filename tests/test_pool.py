@@ -132,6 +132,38 @@ def test_a_worker_killed_mid_round_loses_its_chunk_not_the_truth(bus, router, pr
         pool.close()
 
 
+def test_a_frozen_worker_is_suspended_then_used_again_when_it_answers(bus, router, procs, run, wait_for):
+    """A worker that stops answering (frozen here; cut off by the network alike) while its token lives
+    on costs one round its chunk; the next rounds do not wait for it; once it answers a probe it is
+    used again."""
+    serve_map(bus, run)
+    ps = start_workers(procs, bus, ["f1"], run)
+    dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
+    road = RoadContractor(dmap, dims=(0, 1), planar=True)
+    pool = WorkerPool(bus, "car1", LocalSolver(road), probe_period_s=0.2)
+    try:
+        ps["f1"].send_signal(signal.SIGSTOP)
+        p, truth = problem_at(run, 1000)
+        budget = 1.0
+        t0 = time.monotonic()
+        res = pool(p, x0_around(truth), budget)
+        assert time.monotonic() - t0 < budget + 0.3 and res.workers_lost == 1
+        assert covers(res.boxes, truth), "the round lost the true pose"
+        assert pool.suspended == ["f1"] and pool.workers == []
+        p2, truth2 = problem_at(run, 1100)
+        t0 = time.monotonic()
+        res2 = pool(p2, x0_around(truth2), budget)
+        assert time.monotonic() - t0 < budget + 0.3 and res2.workers_used == 0 and res2.workers_lost == 0
+        assert covers(res2.boxes, truth2) and not res2.timed_out, "in process, the round has its whole budget"
+        ps["f1"].send_signal(signal.SIGCONT)
+        assert wait_for(lambda: pool.workers == ["f1"], timeout=10), "the worker was not probed back"
+        p3, truth3 = problem_at(run, 1200)
+        res3 = pool(p3, x0_around(truth3), 5.0)
+        assert res3.workers_used == 1 and pool.counts["workers_resumed"] == 1 and covers(res3.boxes, truth3)
+    finally:
+        pool.close()
+
+
 def test_no_worker_means_in_process(bus, run):
     dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
     pool = WorkerPool(bus, "car1", LocalSolver(RoadContractor(dmap, dims=(0, 1), planar=True)))
