@@ -36,6 +36,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         args.quiet,
         record=args.record,
         scenario=args.scenario,
+        vehicles=args.vehicles,
     )
 
 
@@ -102,8 +103,23 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
     base = _base_config(args)
     logging.basicConfig(level=logging.WARNING)
+    if args.fleet and args.vehicle:
+        print("setloc watch: --fleet shows every vehicle: give no --vehicle", file=sys.stderr)
+        return 2
     with Bus(base.bus) as bus:
-        return watch(bus, base.vehicle, args.duration, args.once)
+        return watch(bus, None if args.fleet else base.vehicle, args.duration, args.once)
+
+
+def _id_list(text: str) -> list[str]:
+    ids = [v.strip() for v in text.split(",") if v.strip()]
+    if not ids:
+        raise argparse.ArgumentTypeError("give at least one vehicle id")
+    for v in ids:
+        try:
+            keys.check_vehicle(v)
+        except keys.InvalidKey as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+    return ids
 
 
 def _q_list(text: str) -> list[int]:
@@ -440,6 +456,11 @@ def parser() -> argparse.ArgumentParser:
     up = sub.add_parser("up", help="run a stack of processes (default: the local stack)", parents=[on_bus])
     up.add_argument("--stack", default="local", help="stack name in deploy/stacks, or a stack file path")
     up.add_argument("--vehicle", help="vehicle id (default: SETLOC_VEHICLE or car1)")
+    up.add_argument(
+        "--vehicles",
+        type=_id_list,
+        help="a fleet on one stack: vehicle ids, comma-separated (vehicle processes run once per vehicle)",
+    )
     up.add_argument("--run-dir", help="run folder (default: runs/<date-time>)")
     up.add_argument("--duration", type=float, help="stop after this many seconds")
     up.add_argument("--ready-timeout", type=float, default=60.0, help="seconds each process has to come up")
@@ -494,6 +515,7 @@ def parser() -> argparse.ArgumentParser:
         "watch", help="a live view of a vehicle: mode, protection levels, alarms, rates", parents=[on_bus]
     )
     wt.add_argument("--vehicle")
+    wt.add_argument("--fleet", action="store_true", help="every vehicle of the stack, one line each")
     wt.add_argument("--duration", type=float, help="stop after this many seconds")
     wt.add_argument("--once", action="store_true", help="print one view after --duration (default 3 s)")
     wt.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")

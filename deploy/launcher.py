@@ -17,6 +17,11 @@ substituted. Every process gets the launcher's environment plus ``SETLOC_VEHICLE
 ``--record`` the run folder also gets ``run.json`` (stack, vehicle, scenario), which
 ``setloc report`` reads.
 
+A fleet (``setloc up --vehicles car1,car2``) runs one copy of every process whose ``cmd`` names
+``{vehicle}`` per vehicle (its log prefix ``name@vehicle``, its ``{run_dir}`` the run folder's
+``<vehicle>/`` with its own ``run.json``), and one of every other process (the router, the worker
+pool) for all of them. The run is complete when every ``ends_run`` process has exited cleanly.
+
 Exit codes: 0 the run was healthy (every process started and stopped cleanly); 1 a process crashed
 (or had to be killed) while running; 2 the stack could not start (bad stack file, a process that
 exited or did not announce liveliness in time — named, with its last log lines).
@@ -61,6 +66,11 @@ class ProcessSpec(BaseModel):
     max_restarts: int = Field(3, ge=0)
     stop_timeout_s: float = Field(5.0, gt=0)
     record: bool = False  # a recording process: started only when the run is recorded
+
+    @property
+    def per_vehicle(self) -> bool:
+        """One copy per vehicle of a fleet: the processes whose command names the vehicle."""
+        return any("{vehicle}" in a for a in self.cmd)
 
 
 class StackSpec(BaseModel):
@@ -113,6 +123,8 @@ class Child:
     spec: ProcessSpec
     argv: list[str]
     ready_key: str | None
+    label: str
+    vehicle: str
     proc: subprocess.Popen[bytes] | None = None
     tail: deque[str] = field(default_factory=lambda: deque(maxlen=40))
     restarts: int = 0
@@ -135,9 +147,13 @@ class Launcher:
         out: object = None,
         record: bool = False,
         scenario: str | None = None,
+        fleet: list[str] | None = None,
     ) -> None:
         self.stack = stack
         self.vehicle = keys.check_vehicle(vehicle)
+        self.fleet = [keys.check_vehicle(v) for v in (fleet or [vehicle])]
+        if len(set(self.fleet)) != len(self.fleet):
+            raise StackError(f"a vehicle appears twice in the fleet {','.join(self.fleet)}")
         self.run_dir = run_dir
         self.record = record
         self.scenario = scenario or stack.scenario
@@ -146,14 +162,23 @@ class Launcher:
         self.quiet = quiet
         self._out = out or sys.stdout
         self._print_lock = threading.Lock()
-        self.children = [self._child(p) for p in stack.process if record or not p.record]
+        self.children = [
+            self._child(p, v)
+            for p in stack.process
+            if record or not p.record
+            for v in (self.fleet if p.per_vehicle else [self.vehicle])
+        ]
         self.env = dict(os.environ, SETLOC_VEHICLE=vehicle, PYTHONUNBUFFERED="1")
-        self.width = max(len(c.spec.name) for c in self.children)
+        self.width = max(len(c.label) for c in self.children)
 
-    def _child(self, spec: ProcessSpec) -> Child:
+    def vehicle_dir(self, vehicle: str) -> Path:
+        """Run folder of one vehicle: the run folder itself, or its ``<vehicle>/`` in a fleet."""
+        return self.run_dir if len(self.fleet) == 1 else self.run_dir / vehicle
+
+    def _child(self, spec: ProcessSpec, vehicle: str) -> Child:
         subst = {
-            "vehicle": self.vehicle,
-            "run_dir": str(self.run_dir),
+            "vehicle": vehicle,
+            "run_dir": str(self.vehicle_dir(vehicle) if spec.per_vehicle else self.run_dir),
             "instance": spec.instance,
             "scenario": self.scenario or "",
         }
@@ -163,10 +188,11 @@ class Launcher:
         if spec.ready == "none":
             ready = None
         elif spec.ready == "alive":
-            ready = keys.alive(self.vehicle, spec.name, spec.instance)
+            ready = keys.alive(vehicle, spec.name, spec.instance)
         else:
             ready = spec.ready.format(**subst)
-        return Child(spec, argv, ready)
+        label = f"{spec.name}@{vehicle}" if spec.per_vehicle and len(self.fleet) > 1 else spec.name
+        return Child(spec, argv, ready, label, vehicle)
 
     # -- output -----------------------------------------------------------------------------------------
     def say(self, text: str) -> None:
@@ -180,7 +206,7 @@ class Launcher:
             child.tail.append(line)
             if not self.quiet:
                 with self._print_lock:
-                    print(f"{child.spec.name:>{self.width}} | {line}", file=self._out, flush=True)
+                    print(f"{child.label:>{self.width}} | {line}", file=self._out, flush=True)
 
     def _last_lines(self, child: Child, n: int = 15) -> str:
         if child.reader is not None:
@@ -195,7 +221,7 @@ class Launcher:
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
-            env=self.env,
+            env=dict(self.env, SETLOC_VEHICLE=child.vehicle),
             start_new_session=True,  # Ctrl-C reaches the launcher only; it stops the others in order
             preexec_fn=_die_with_parent,
         )
@@ -211,7 +237,7 @@ class Launcher:
             if child.proc.poll() is not None:
                 child.state, child.exit_code = "failed", child.proc.returncode
                 raise StackError(
-                    f"{child.spec.name} exited with code {child.proc.returncode} during start-up; "
+                    f"{child.label} exited with code {child.proc.returncode} during start-up; "
                     f"its last lines:\n{self._last_lines(child)}"
                 )
             if bus.alive(child.ready_key, timeout=0.5):
@@ -221,12 +247,12 @@ class Launcher:
             if time.monotonic() > deadline:
                 child.state = "failed"
                 raise StackError(
-                    f"{child.spec.name} did not announce liveliness on {child.ready_key} within "
+                    f"{child.label} did not announce liveliness on {child.ready_key} within "
                     f"{self.ready_timeout_s:g} s; its last lines:\n{self._last_lines(child)}"
                 )
             time.sleep(0.05)
         child.state = "running"
-        self.say(f"{child.spec.name} is up (pid {child.proc.pid})")
+        self.say(f"{child.label} is up (pid {child.proc.pid})")
 
     def _stop_all(self) -> bool:
         """SIGTERM every live process (the last started first), SIGKILL it after its stop timeout.
@@ -242,7 +268,7 @@ class Launcher:
             try:
                 proc.wait(timeout=child.spec.stop_timeout_s)
             except subprocess.TimeoutExpired:
-                self.say(f"{child.spec.name} ignored SIGTERM for {child.spec.stop_timeout_s:g} s: killing it")
+                self.say(f"{child.label} ignored SIGTERM for {child.spec.stop_timeout_s:g} s: killing it")
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
                 child.state = "killed"
@@ -252,7 +278,7 @@ class Launcher:
                 child.state = "stopped" if proc.returncode == 0 else "failed"
                 if proc.returncode != 0:
                     clean = False
-                    self.say(f"{child.spec.name} exited with code {proc.returncode} on stop")
+                    self.say(f"{child.label} exited with code {proc.returncode} on stop")
             if child.reader is not None:
                 child.reader.join(timeout=1.0)
         return clean
@@ -264,20 +290,21 @@ class Launcher:
         if self.record:
             from shared.runlog import write_info
 
-            write_info(
-                self.run_dir,
-                kind="realtime",
-                stack=self.stack.description,
-                vehicle=self.vehicle,
-                scenario=self.scenario,
-                started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            )
+            for vehicle in self.fleet:
+                write_info(
+                    self.vehicle_dir(vehicle),
+                    kind="realtime",
+                    stack=self.stack.description,
+                    vehicle=vehicle,
+                    scenario=self.scenario,
+                    started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                )
         healthy = True
         code = 0
         with Bus(self.bus_config) as bus:
             try:
                 for child in self.children:
-                    self.say(f"starting {child.spec.name}: {' '.join(child.argv)}")
+                    self.say(f"starting {child.label}: {' '.join(child.argv)}")
                     self._spawn(child)
                     self._wait_ready(bus, child, stop)
             except StackError as err:
@@ -313,17 +340,22 @@ class Launcher:
                 continue
             child.exit_code = proc.returncode
             if proc.returncode == 0 and child.spec.ends_run:
-                child.state = "finished"
-                self.say(f"{child.spec.name} finished: the run is complete")
-                return "finished"
+                if child.state != "finished":
+                    child.state = "finished"
+                    self.say(f"{child.label} finished")
+                ending = [c for c in self.children if c.spec.ends_run]
+                if all(c.state == "finished" for c in ending):
+                    self.say("the run is complete")
+                    return "finished"
+                continue
             self.say(
-                f"{child.spec.name} crashed with exit code {proc.returncode}; last lines:\n"
+                f"{child.label} crashed with exit code {proc.returncode}; last lines:\n"
                 f"{self._last_lines(child)}"
             )
             can_restart = child.spec.restart == "on-failure" and child.restarts < child.spec.max_restarts
             if proc.returncode != 0 and can_restart:
                 child.restarts += 1
-                self.say(f"restarting {child.spec.name} ({child.restarts}/{child.spec.max_restarts})")
+                self.say(f"restarting {child.label} ({child.restarts}/{child.spec.max_restarts})")
                 time.sleep(0.5)
                 self._spawn(child)
                 try:
@@ -341,7 +373,7 @@ class Launcher:
             pid = child.proc.pid if child.proc else "-"
             code = "-" if child.exit_code is None else child.exit_code
             self.say(
-                f"  {child.spec.name:<{self.width}}  pid {pid}  {child.state}  exit {code}  "
+                f"  {child.label:<{self.width}}  pid {pid}  {child.state}  exit {code}  "
                 f"restarts {child.restarts}"
             )
 
@@ -355,12 +387,13 @@ def up(
     quiet: bool = False,
     record: bool = False,
     scenario: str | None = None,
+    vehicles: list[str] | None = None,
 ) -> int:
-    """Entry point of ``setloc up``."""
+    """Entry point of ``setloc up`` (``vehicles``: a fleet on one stack)."""
     from shared.service import ServiceConfig
 
     base = load_config(ServiceConfig)  # vehicle and bus settings from the environment
-    vehicle = vehicle or base.vehicle
+    vehicle = vehicles[0] if vehicles else vehicle or base.vehicle
     try:
         spec = load_stack(find_stack(stack))
         launcher = Launcher(
@@ -372,6 +405,7 @@ def up(
             quiet=quiet,
             record=record,
             scenario=scenario,
+            fleet=vehicles,
         )
     except (StackError, keys.InvalidKey) as err:
         print(f"setloc up: {err}", file=sys.stderr)

@@ -1,6 +1,7 @@
 """``setloc watch``: a live terminal view of one vehicle — mode, protection levels, age, risk,
 alarms, message rates and the odometry → pose latency measured here (arrival of a pose minus
-arrival of the odometry sample of the same data time)."""
+arrival of the odometry sample of the same data time). ``setloc watch --fleet``: one line per
+vehicle of the stack (every vehicle with a live process), and the shared worker pool."""
 
 from __future__ import annotations
 
@@ -108,9 +109,89 @@ class Watch:
         return Group(head, rt)
 
 
-def watch(bus: Bus, vehicle: str, duration: float | None, once: bool) -> int:
-    """Show the live view until Ctrl-C (or ``duration``); ``once`` prints one view at the end instead."""
-    w = Watch(bus, vehicle)
+class FleetWatch:
+    """Every vehicle on the bus: found by its processes' liveliness tokens, followed by its streams."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.lock = threading.Lock()
+        self.alive: dict[str, set[str]] = collections.defaultdict(set)  # scope -> "service/instance"
+        self.last: dict[tuple[str, str], object] = {}
+        self.poses: dict[str, collections.deque[float]] = collections.defaultdict(collections.deque)
+        self.rounds: dict[str, list[int]] = collections.defaultdict(lambda: [0, 0, 0])  # all, pool, late
+        bus.watch(keys.alive_all(), self._on_token)
+        for stream in ("pose", "pose/robust", "integrity"):
+            bus.subscribe(f"{keys.ROOT}/*/{stream}", STREAMS[stream], self._on(stream))
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        scope, rest = keys.parse(key)
+        who = rest.removeprefix("alive/")
+        with self.lock:
+            (self.alive[scope].add if alive else self.alive[scope].discard)(who)
+
+    def _on(self, stream: str):
+        def handle(msg, key: str) -> None:
+            vehicle, _ = keys.parse(key)
+            now = time.monotonic()
+            with self.lock:
+                self.last[(vehicle, stream)] = msg
+                if stream == "pose":
+                    q = self.poses[vehicle]
+                    q.append(now)
+                    while q and q[0] < now - WINDOW_S:
+                        q.popleft()
+                elif stream == "pose/robust":
+                    r = self.rounds[vehicle]
+                    r[0] += 1
+                    r[1] += int(msg.workers_used > 0)
+                    r[2] += int(msg.timed_out)
+
+        return handle
+
+    def vehicles(self) -> list[str]:
+        with self.lock:
+            seen = {s for s, who in self.alive.items() if who and s != keys.POOL}
+            seen |= {v for v, _ in self.last}
+        return sorted(seen)
+
+    def render(self) -> Group:
+        vehicles = self.vehicles()
+        table = Table(title=f"setloc watch — fleet of {len(vehicles)} vehicle(s)")
+        cols = ("vehicle", "processes", "mode", "data t (s)", "HPL (m)", "integrity", "alarms")
+        for col in (*cols, "pose /s", "rounds (pool, timed out)", "last round"):
+            table.add_column(col)
+        with self.lock:
+            for v in vehicles:
+                pose: PoseDomain | None = self.last.get((v, "pose"))  # type: ignore[assignment]
+                robust: PoseDomain | None = self.last.get((v, "pose/robust"))  # type: ignore[assignment]
+                integ: Integrity | None = self.last.get((v, "integrity"))  # type: ignore[assignment]
+                n, pool, late = self.rounds[v]
+                table.add_row(
+                    v,
+                    str(len(self.alive.get(v, ()))),
+                    pose.mode if pose else "no pose yet",
+                    f"{pose.t:.1f}" if pose else "–",
+                    f"{pose.pl.horizontal:.2f}" if pose and pose.pl else "–",
+                    ("available" if integ.available else "NOT available") if integ else "–",
+                    ", ".join(integ.alarms) if integ and integ.alarms else "none",
+                    f"{len(self.poses[v]) / WINDOW_S:.1f}",
+                    f"{n} ({pool}, {late})",
+                    f"{robust.compute_ms:.0f} ms, workers {robust.workers_used} (lost {robust.workers_lost})"
+                    if robust
+                    else "–",
+                )
+            pool_procs = sorted(self.alive.get(keys.POOL, ()))
+        workers = [w.split("/", 1)[1] for w in pool_procs if w.startswith("sivia_worker/")]
+        foot = Table(show_header=False, box=None)
+        foot.add_row("pool", f"{len(workers)} SIVIA worker(s): {', '.join(workers) or 'none'}")
+        return Group(table, foot)
+
+
+def watch(bus: Bus, vehicle: str | None, duration: float | None, once: bool) -> int:
+    """Show the live view until Ctrl-C (or ``duration``); ``once`` prints one view at the end instead.
+
+    ``vehicle`` None: the fleet view.
+    """
+    w = Watch(bus, vehicle) if vehicle is not None else FleetWatch(bus)
     console = Console()
     t_end = time.monotonic() + duration if duration is not None else None
     try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -200,4 +201,53 @@ def test_unknown_stack_name() -> None:
         text=True,
         timeout=60,
     )
-    assert proc.returncode == 2 and "known stacks: demo, local" in proc.stderr
+    assert (
+        proc.returncode == 2 and "known stacks: compute-host, demo, fleet, local, vehicle-host" in proc.stderr
+    )
+
+
+def test_a_fleet_runs_each_vehicle_process_once_per_vehicle(tmp_path: Path, endpoint: str) -> None:
+    stack = _stack(
+        tmp_path,
+        """
+[[process]]
+name = "recorder"
+cmd = ["python", "-m", "services.recorder", "--vehicle", "{vehicle}", "--set", "run_dir={run_dir}"]
+record = true
+
+[[process]]
+name = "crasher"
+cmd = ["python", "-m", "tests.procs.crasher", "--vehicle", "{vehicle}", "--set", "crash_after_s=1000"]
+""",
+    )
+    proc = _up(stack, "--vehicles", "va,vb", "--record")
+    head = _wait_line(proc, "stack is up")
+    assert len(_pids_of(head)) == 5, head  # one router, a recorder and a crasher per vehicle
+    for label in ("recorder@va", "recorder@vb", "crasher@va", "crasher@vb"):
+        assert f"{label} is up" in head, head
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, head + out
+    for v in ("va", "vb"):
+        info = json.loads((tmp_path / "run" / v / "run.json").read_text())
+        assert info["vehicle"] == v and info["kind"] == "realtime"
+        assert (tmp_path / "run" / v / "recording.json").exists()
+
+
+def test_a_fleet_names_each_vehicle_once(tmp_path: Path) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "up", "--stack", "local", "--vehicles", "a,b,a"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and "appears twice" in out.stderr
+    out = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "up", "--stack", "local", "--vehicles", "a,pool"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and "reserved" in out.stderr
