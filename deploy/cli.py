@@ -53,6 +53,24 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_certs(args: argparse.Namespace) -> int:
+    from deploy.certs import ROLES, make_certs
+
+    out = Path(args.out)
+    if (out / "ca.key").exists() and not args.force:
+        print(f"setloc certs: {out} already holds a CA (--force makes a new one)", file=sys.stderr)
+        return 2
+    try:
+        make_certs(out, args.router_name, args.role or list(ROLES), days=args.days)
+    except ValueError as err:
+        print(f"setloc certs: {err}", file=sys.stderr)
+        return 2
+    roles = ", ".join(args.role or list(ROLES))
+    print(f"wrote the CA, the router's certificate ({', '.join(args.router_name)}) and {roles} to {out}")
+    print(f"give every process SETLOC_BUS__TLS_DIR={out.resolve()}; keep ca.key off the hosts")
+    return 0
+
+
 def _print_pose(key: str, pose: PoseDomain) -> None:
     print(
         f"{key}  t={pose.t:.3f}  mode={pose.mode}  source={pose.source}  R={pose.R:.3g}  "
@@ -479,6 +497,21 @@ def parser() -> argparse.ArgumentParser:
     router.add_argument("--instance", default="0")
     router.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     router.set_defaults(fn=cmd_router)
+
+    certs = sub.add_parser("certs", help="make a CA and the certificates of a TLS deployment")
+    certs.add_argument("--out", required=True, help="folder to write (SETLOC_BUS__TLS_DIR of every process)")
+    certs.add_argument(
+        "--router-name",
+        action="append",
+        required=True,
+        help="an address or host name clients dial the router at (repeat for several)",
+    )
+    certs.add_argument(
+        "--role", action="append", help="roles to certify (default: sensor, estimator, worker, viewer)"
+    )
+    certs.add_argument("--days", type=int, default=365, help="validity (days)")
+    certs.add_argument("--force", action="store_true", help="replace an existing CA")
+    certs.set_defaults(fn=cmd_certs)
 
     pose = sub.add_parser("pose", help="ask the stack for a vehicle's pose domain", parents=[on_bus])
     pose.add_argument("--vehicle")

@@ -32,6 +32,8 @@ def router_config(
         update["listen"] = listen
     elif "listen" not in base.model_fields_set and not from_file:
         update["listen"] = base.connect
+    if "tls_role" not in base.model_fields_set:
+        update["tls_role"] = "router"
     cfg = base.model_copy(update=update)
     if from_file and not connect:
         cfg.__pydantic_fields_set__.discard("connect")  # the file's own routers, if any

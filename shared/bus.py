@@ -62,11 +62,15 @@ class BusConfig(BaseModel):
     ``config_file`` names a Zenoh JSON5 configuration to start from; the fields given explicitly
     (in the process's TOML, ``SETLOC_BUS__*`` or ``--set bus.*``) are applied on top of it, so that
     one file serves every host of a layout. ``lease_ms`` shortens the time a silent link (a cut
-    cable, a frozen host) takes to be declared lost (Zenoh's default: 10 s). ``tls_*`` name the PEM
-    files of TLS on ``tls/`` endpoints: the CA that signs every certificate, and this process's own
-    certificate and key (mutual TLS: a router with ``tls_cert`` asks every client for one).
-    ``access_control`` names a JSON5 file holding a Zenoh ``access_control`` object (a router's
-    rules of who may publish, subscribe, query and answer what; see ``deploy/zenoh/acl.json5``).
+    cable, a frozen host) takes to be declared lost (Zenoh's default: 10 s).
+
+    TLS on ``tls/`` endpoints is mutual: every session shows a certificate signed by the
+    deployment's CA, whose common name is its *role* (``sensor``, ``estimator``, ``worker``,
+    ``viewer``, ``router``), and the router's access control grants each role its keys
+    (``deploy/zenoh/router-tls.json5``). ``tls_dir`` is a folder made by ``setloc certs``: the
+    process takes ``ca.pem`` and ``<tls_role>.pem``/``.key`` from it, its role being its service's
+    unless ``tls_role`` says otherwise; ``tls_root_ca``, ``tls_cert`` and ``tls_key`` name the PEM
+    files one by one instead.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -76,24 +80,39 @@ class BusConfig(BaseModel):
     listen: EndpointList = ["tcp/127.0.0.1:0"]
     connect_timeout_ms: int = 0
     lease_ms: int | None = Field(None, ge=500, le=600_000)
+    tls_dir: str | None = None
+    tls_role: str = "viewer"
     tls_root_ca: str | None = None
     tls_cert: str | None = None
     tls_key: str | None = None
-    access_control: str | None = None
     config_file: str | None = None
 
     @model_validator(mode="after")
     def _check(self) -> BusConfig:
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("tls_cert and tls_key go together")
+        if self.tls_dir is not None and not Path(self.tls_dir).is_dir():
+            raise ValueError(f"tls_dir: no folder {self.tls_dir} (make one with 'setloc certs')")
         uses_tls = any(e.startswith("tls/") for e in (*self.connect, *self.listen))
-        if uses_tls and self.tls_root_ca is None and self.config_file is None:
-            raise ValueError("tls/ endpoints need tls_root_ca (the CA that signs the certificates)")
-        for name in ("tls_root_ca", "tls_cert", "tls_key", "access_control", "config_file"):
+        if uses_tls and self.tls_files()[0] is None and self.config_file is None:
+            raise ValueError(
+                "tls/ endpoints need tls_dir or tls_root_ca (the CA that signs the certificates)"
+            )
+        for name in ("tls_root_ca", "tls_cert", "tls_key", "config_file"):
             path = getattr(self, name)
             if path is not None and not Path(path).is_file():
                 raise ValueError(f"{name}: no file {path}")
         return self
+
+    def tls_files(self) -> tuple[str | None, str | None, str | None]:
+        """(CA, certificate, key) this process uses: the named files, else those of ``tls_dir``."""
+        ca, cert, key = self.tls_root_ca, self.tls_cert, self.tls_key
+        if self.tls_dir is not None:
+            d = Path(self.tls_dir)
+            ca = ca or str(d / "ca.pem")
+            if cert is None:
+                cert, key = str(d / f"{self.tls_role}.pem"), str(d / f"{self.tls_role}.key")
+        return ca, cert, key
 
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
@@ -122,15 +141,17 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         values.append(("connect/timeout_ms", str(cfg.connect_timeout_ms)))
     if cfg.lease_ms is not None:
         values.append(("transport/link/tx/lease", str(cfg.lease_ms)))
-    if cfg.tls_root_ca is not None:
-        values.append(("transport/link/tls/root_ca_certificate", json.dumps(cfg.tls_root_ca)))
-    if cfg.tls_cert is not None and cfg.tls_key is not None:
-        for side in ("listen", "connect"):
-            values.append((f"transport/link/tls/{side}_certificate", json.dumps(cfg.tls_cert)))
-            values.append((f"transport/link/tls/{side}_private_key", json.dumps(cfg.tls_key)))
+    ca, cert, key = cfg.tls_files()
+    for path in (ca, cert, key):
+        if path is not None and not Path(path).is_file():
+            raise BusError(f"TLS: no file {path} (role {cfg.tls_role}; make them with 'setloc certs')")
+    if ca is not None:
+        values.append(("transport/link/tls/root_ca_certificate", json.dumps(ca)))
+    if cert is not None and key is not None:
+        for side in ("listen", "connect"):  # a router listens, a client connects: both show it
+            values.append((f"transport/link/tls/{side}_certificate", json.dumps(cert)))
+            values.append((f"transport/link/tls/{side}_private_key", json.dumps(key)))
         values.append(("transport/link/tls/enable_mtls", "true"))
-    if cfg.access_control is not None:
-        values.append(("access_control", Path(cfg.access_control).read_text()))
     for key, value in values:
         try:
             zc.insert_json5(key, value)

@@ -126,6 +126,8 @@ class Service:
     pool: ClassVar[bool] = False
     #: Seconds between calls of :meth:`tick`; None: no periodic work.
     tick_period_s: ClassVar[float | None] = None
+    #: Its certificate's role in a TLS deployment (``bus.tls_dir``): what the router lets it do.
+    role: ClassVar[str] = "viewer"
 
     def __init__(self, config: ServiceConfig, bus: Bus, log: logging.Logger | None = None) -> None:
         self.config = config
@@ -248,6 +250,8 @@ class Service:
         except ConfigError as err:
             print(f"{cls.name}: {err}", file=sys.stderr)
             return 2
+        if "tls_role" not in config.bus.model_fields_set:
+            config.bus.tls_role = cls.role
         log = setup_logging(f"{cls.name}/{config.instance}", config.log_level, config.log_format)
         stop = stop_event()
         try:

@@ -67,6 +67,7 @@ class SimFeeder(Service):
     """Publishes a simulated run (or replays a recording) on the bus."""
 
     name = "sim_feeder"
+    role = "sensor"
     config_model = FeederConfig
 
     def setup(self) -> None:

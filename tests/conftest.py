@@ -43,7 +43,7 @@ class Procs:
         proc = subprocess.Popen(
             [sys.executable, *argv],
             cwd=ROOT,
-            env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
+            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
         )

@@ -24,6 +24,7 @@ class CpfService(Service):
     """Constrained particle filter: a Gaussian pose at every odometry sample."""
 
     name = "cpf"
+    role = "estimator"
     config_model = CpfServiceConfig
 
     def setup(self) -> None:

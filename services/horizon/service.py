@@ -32,6 +32,7 @@ class HorizonService(Service):
     """Robust pose estimation on the data horizon with the q-relaxed horizon contractor."""
 
     name = "horizon"
+    role = "estimator"
     config_model = HorizonServiceConfig
 
     def setup(self) -> None:

@@ -55,6 +55,7 @@ class IntegrityService(Service):
     """Integrity monitor: availability against the alert limit, staleness and fault alarms."""
 
     name = "integrity"
+    role = "estimator"
     config_model = IntegrityConfig
     tick_period_s = 0.05
 

@@ -29,6 +29,7 @@ class PositionerService(Service):
     """Tightly coupled GPS – 3D map positioning, one fix per epoch."""
 
     name = "positioner"
+    role = "estimator"
     config_model = PositionerServiceConfig
 
     def setup(self) -> None:

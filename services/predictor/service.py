@@ -40,6 +40,7 @@ class PredictorService(Service):
     """Map-constrained box-particle predictor: a pose domain at every odometry sample."""
 
     name = "predictor"
+    role = "estimator"
     config_model = PredictorServiceConfig
 
     def setup(self) -> None:

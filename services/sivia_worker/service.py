@@ -43,6 +43,7 @@ class SiviaWorker(Service):
     """A SIVIA worker of the pool: solves horizon-round chunks within their deadline."""
 
     name = "sivia_worker"
+    role = "worker"
     config_model = SiviaWorkerConfig
     pool = True
 

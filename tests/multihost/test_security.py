@@ -1,0 +1,147 @@
+"""TLS and access control on the transport: the pipeline runs over mutual TLS through a router that
+grants each role its keys; a session with a certificate of the right CA but no role cannot publish a
+pose or submit SIVIA jobs; a viewer can still query the pose; a foreign certificate cannot connect."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from deploy.certs import make_certs
+from shared import keys
+from shared.bus import Bus, BusConfig, BusError
+from shared.messages import PoseDomain, SiviaResult
+from tests.conftest import free_port
+from tests.multihost.conftest import ZENOH, clean_env
+
+pytestmark = pytest.mark.multihost
+V = "car1"
+
+
+def session(ep: str, certs, role: str, **more) -> Bus:
+    cfg = BusConfig(
+        config_file=str(ZENOH / "client-tls.json5"), connect=[ep], tls_dir=str(certs), tls_role=role, **more
+    )
+    return Bus(cfg)
+
+
+def test_tls_and_access_control_on_the_pipeline(tmp_path, procs, wait_for):
+    certs = make_certs(
+        tmp_path / "certs",
+        ["localhost", "127.0.0.1"],
+        ["sensor", "estimator", "worker", "viewer", "intruder"],
+    )
+    foreign = make_certs(tmp_path / "foreign", ["localhost"], ["viewer"], ca_name="another CA")
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    env = clean_env(SETLOC_BUS__TLS_DIR=str(certs))
+    router = procs.start(
+        "-m",
+        "deploy.cli",
+        "router",
+        "--zenoh-config",
+        str(ZENOH / "router-tls.json5"),
+        "--listen",
+        ep,
+        env=env,
+    )
+    client_env = dict(env, SETLOC_BUS__CONNECT=ep, SETLOC_BUS__CONFIG_FILE=str(ZENOH / "client-tls.json5"))
+    with session(ep, certs, "viewer") as viewer:
+        assert viewer.wait_alive(keys.alive(keys.POOL, "router", "0"), timeout=20), procs.stop(router)
+        worker = procs.start("-m", "services.sivia_worker", "--instance", "w1", env=client_env)
+        assert viewer.wait_alive(keys.alive(keys.POOL, "sivia_worker", "w1"), timeout=90), procs.stop(worker)
+        seen: list[PoseDomain] = []
+        lock = threading.Lock()
+
+        def on_pose(p: PoseDomain, _k: str) -> None:
+            with lock:
+                seen.append(p)
+
+        viewer.subscribe(keys.stream(V, "pose"), PoseDomain, on_pose)
+        vehicle = procs.start(
+            "-m",
+            "deploy.cli",
+            "up",
+            "--stack",
+            "vehicle-host",
+            "--quiet",
+            "--run-dir",
+            str(tmp_path / "run"),
+            env=client_env,
+        )
+        # the whole pipeline over TLS: the predictor's poses reach the viewer; the viewer's query is answered
+        assert wait_for(lambda: any(p.mode != "initializing" for p in list(seen)), timeout=180), procs.stop(
+            vehicle
+        )
+        answers = viewer.get(keys.stream(V, "pose"), PoseDomain, timeout=5)
+        assert answers and answers[0][1].source == "predictor", "an authorised viewer cannot query the pose"
+
+        with session(ep, certs, "intruder") as intruder:  # signed by the CA, but no role
+            fake = PoseDomain(
+                t=1.0,
+                source="intruder",
+                mode="robust",
+                boxes=np.array([[1e5, 1e5 + 1, 0, 1, 0, 1]]),
+                R=0.5,
+            )
+            pub = intruder.publisher(keys.stream(V, "pose"), PoseDomain)
+            for _ in range(20):
+                pub.put(fake)
+                time.sleep(0.05)
+            # a job as the horizon would send it: the worker never sees it
+            with session(ep, certs, "estimator") as estimator:
+                job = sivia_job()
+                ok = estimator.get(keys.sivia_job(V, "w1"), SiviaResult, payload=job, timeout=10)
+                assert ok and ok[0][1].job_id == job.job_id, "the estimator's own job got no answer"
+                try:
+                    denied = intruder.get(keys.sivia_job(V, "w1"), SiviaResult, payload=job, timeout=3)
+                except BusError:
+                    denied = []
+                assert denied == [], "an unauthorised session submitted a SIVIA job"
+                assert intruder.get(keys.stream(V, "pose"), PoseDomain, timeout=2) == [], (
+                    "the intruder read the pose"
+                )
+            time.sleep(1.0)
+        with lock:
+            assert seen and not any(p.source == "intruder" for p in seen), (
+                "an unauthorised pose was delivered"
+            )
+        # a viewer may read, not publish (another viewer session: a session sees its own puts)
+        before = len(seen)
+        with session(ep, certs, "viewer") as other:
+            pub = other.publisher(keys.stream(V, "pose"), PoseDomain)
+            forged = PoseDomain(
+                t=2.0, source="viewer", mode="robust", boxes=np.array([[0.0, 1, 0, 1, 0, 1]]), R=0.5
+            )
+            for _ in range(10):
+                pub.put(forged)
+                time.sleep(0.05)
+            time.sleep(0.5)
+        with lock:
+            assert not any(p.source == "viewer" for p in seen[before:]), "a viewer published a pose"
+    # a certificate from another CA does not get a session at all
+    t0 = time.monotonic()
+    with pytest.raises(BusError):  # the router is there: the client gives up when its wait is over
+        session(ep, foreign, "viewer", connect_timeout_ms=2000).close()
+    assert time.monotonic() - t0 < 10
+    procs.stop(vehicle)
+
+
+def sivia_job():
+    """A small valid job (the worker's own warm-up problem, on the scenario's map id)."""
+    from shared.robust import HorizonProblem
+
+    odo = np.column_stack([np.arange(21) * 0.05, np.ones(21), np.zeros(21)])
+    problem = HorizonProblem(
+        1.0,
+        odo,
+        {"dv_rel": 0.01, "dv_abs": 0.03, "dw": 0.004},
+        np.array([0.0, 1.0]),
+        np.array([[[0.0, 3.0], [0.0, 3.0]], [[0.5, 3.5], [0.0, 3.0]]]),
+        1,
+        np.array([0.5, 0.5, 0.1]),
+    )
+    return problem.job("acl-test", V, np.array([[[0.0, 5.0], [0.0, 5.0], [-3.2, 3.2]]]), 1.0, 100)
