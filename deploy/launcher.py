@@ -151,6 +151,7 @@ class Launcher:
     ) -> None:
         self.stack = stack
         self.vehicle = keys.check_vehicle(vehicle)
+        self.is_fleet = fleet is not None
         self.fleet = [keys.check_vehicle(v) for v in (fleet or [vehicle])]
         if len(set(self.fleet)) != len(self.fleet):
             raise StackError(f"a vehicle appears twice in the fleet {','.join(self.fleet)}")
@@ -173,7 +174,7 @@ class Launcher:
 
     def vehicle_dir(self, vehicle: str) -> Path:
         """Run folder of one vehicle: the run folder itself, or its ``<vehicle>/`` in a fleet."""
-        return self.run_dir if len(self.fleet) == 1 else self.run_dir / vehicle
+        return self.run_dir / vehicle if self.is_fleet else self.run_dir
 
     def _child(self, spec: ProcessSpec, vehicle: str) -> Child:
         subst = {
@@ -191,7 +192,7 @@ class Launcher:
             ready = keys.alive(vehicle, spec.name, spec.instance)
         else:
             ready = spec.ready.format(**subst)
-        label = f"{spec.name}@{vehicle}" if spec.per_vehicle and len(self.fleet) > 1 else spec.name
+        label = f"{spec.name}@{vehicle}" if spec.per_vehicle and self.is_fleet else spec.name
         return Child(spec, argv, ready, label, vehicle)
 
     # -- output -----------------------------------------------------------------------------------------
