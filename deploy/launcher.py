@@ -341,13 +341,14 @@ class Launcher:
                 continue
             child.exit_code = proc.returncode
             if proc.returncode == 0 and child.spec.ends_run:
-                if child.state != "finished":
-                    child.state = "finished"
-                    self.say(f"{child.label} finished")
-                ending = [c for c in self.children if c.spec.ends_run]
-                if all(c.state == "finished" for c in ending):
-                    self.say("the run is complete")
+                if child.state == "finished":
+                    continue
+                child.state = "finished"
+                waiting = [c.label for c in self.children if c.spec.ends_run and c.state != "finished"]
+                if not waiting:
+                    self.say(f"{child.label} finished: the run is complete")
                     return "finished"
+                self.say(f"{child.label} finished; the run goes on until {', '.join(waiting)} finish")
                 continue
             self.say(
                 f"{child.label} crashed with exit code {proc.returncode}; last lines:\n"
