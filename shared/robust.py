@@ -226,7 +226,11 @@ class RobustEstimator:
             "fixes_dropped": 0,
             "fixes_excluded": 0,
             "outliers": 0,
+            "overruns": 0,
         }
+        #: Time kept back from each round's solvers for what follows them (the union, the outlier
+        #: test, a loaded machine's scheduling): learnt from the rounds that overran (see estimate).
+        self.reserve_s = 0.0
 
     def warm_up(self) -> None:
         """Compile the kernels before the first round (so that no round pays for a compilation)."""
@@ -319,10 +323,16 @@ class RobustEstimator:
 
     def estimate(self, budget_s: float | None = None, solver: Solver | None = None) -> PoseDomain | None:
         """One round: the robust pose domain at the last odometry time, or None while the history is
-        too short. An empty domain (more than q wrong fixes) is returned with no boxes."""
+        too short. An empty domain (more than q wrong fixes) is returned with no boxes.
+
+        The round ends within ``budget_s``: its solvers get the budget less :attr:`reserve_s`, which
+        grows by the overrun of a round that ended late and decays by 2 % a round otherwise (at
+        most 30 % of the budget), so that a loaded host still gets its poses on time.
+        """
         cfg = self.config
         t0 = time.perf_counter()
-        budget = cfg.budget_s if budget_s is None else budget_s
+        full = cfg.budget_s if budget_s is None else budget_s
+        budget = full - self.reserve_s
         solver = solver or self.local_solver()
         p = self.problem()
         if p is None:
@@ -398,7 +408,13 @@ class RobustEstimator:
             self.counts["empty"] += 1
         o = p.o if p is not None else len(self.positions)
         pose = self._pose(p.t if p is not None else float(self.odometry.array()[-1, 0]), boxes, o, res)
-        pose.compute_ms = (time.perf_counter() - t0) * 1e3
+        elapsed = time.perf_counter() - t0
+        pose.compute_ms = elapsed * 1e3
+        if elapsed > full:
+            self.counts["overruns"] += 1
+            self.reserve_s = min(0.3 * full, self.reserve_s + (elapsed - full))
+        else:
+            self.reserve_s *= 0.98
         pose.workers_used, pose.workers_lost = used, lost
         pose.outlier_t, pose.dropped_t = outliers, dropped
         if boxes.shape[0]:

@@ -5,6 +5,7 @@ wrong fix is absorbed by q = 1 and named, and q = 0 cannot absorb it."""
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -109,3 +110,36 @@ def test_heading_branches():
     assert pose_contains(boxes, np.array([0.5, 0.5, 3.2 - 2 * math.pi]))  # the same heading, other branch
     assert not pose_contains(boxes, np.array([0.5, 0.5, 0.0]))
     assert not pose_contains(np.zeros((0, 3, 2)), np.zeros(3))
+
+
+def test_rounds_that_overrun_teach_the_next_ones_to_end_in_time(offline_run):
+    """A host that adds a fixed tail after the solvers (here 40 ms) makes the first round late; the
+    next rounds keep that time back and end within the budget."""
+    run, _ = offline_run("paris-short")
+    est = RobustEstimator(run.scenario.odometry.bounds(), None, RobustConfig())
+    local = est.local_solver()
+
+    def slow_host(p, x0, budget_s):
+        t0 = time.perf_counter()
+        res = local(p, x0, budget_s)
+        time.sleep(max(0.0, budget_s - (time.perf_counter() - t0)) + 0.04)  # all its time, and a tail
+        return res
+
+    fixes = clean_fixes(run, est.r)
+    k = 0
+    late = []
+    for fix in fixes:
+        while k < len(run.odometry) and run.odometry[k].t <= fix.t:
+            est.on_odometry(run.odometry[k])
+            k += 1
+        est.on_fix(fix)
+        if fix.t < 20.0:
+            continue
+        pose = est.estimate(budget_s=0.15, solver=slow_host)
+        if pose is not None:
+            late.append(pose.compute_ms > 150.0 + 5.0)
+        if len(late) == 12:
+            break
+    assert len(late) == 12 and est.counts["overruns"] >= 1
+    assert not any(late[3:]), f"rounds still late after learning: {late}"
+    assert 0.02 < est.reserve_s <= 0.3 * 0.15

@@ -3,8 +3,9 @@
 Each incoming fix (one per GNSS epoch) is offered to the position buffer and starts a round at the
 time of the latest odometry sample, with a deadline of ``robust.budget_s`` (keep it below the GNSS
 period). Rounds run on the SIVIA worker pool when workers are alive (``use_pool``), in this process
-otherwise. Fixes that arrive while a round runs wait; only the newest round is worth running, so
-older pending fixes are buffered without a round of their own (counted). A fix whose position risk
+otherwise; a worker that gave no reply is suspended until it answers again (``shared.pool``).
+Fixes that arrive while a round runs wait; only the newest round is worth running, so older
+pending fixes are buffered without a round of their own (counted). A fix whose position risk
 differs from the one the configuration implies (R, o, q) raises an alarm: it is counted, logged
 and shown in the status.
 """
@@ -56,6 +57,7 @@ class HorizonService(Service):
             self.core.r,
             cfg.robust.budget_s * 1e3,
         )
+        self.pool_seen = {"workers_suspended": 0, "workers_resumed": 0}
         self.pub = self.bus.publisher(keys.stream(cfg.vehicle, "pose/robust"), PoseDomain, block=True)
         self.odo_in: collections.deque[Odometry] = collections.deque()
         self.fix_in: collections.deque[Fix] = collections.deque()
@@ -127,10 +129,18 @@ class HorizonService(Service):
             self.counters.timing("round", pose.compute_ms / 1e3)
             if pose.timed_out:
                 self.counters.inc("rounds_timed_out")
+            if pose.compute_ms > self.config.robust.budget_s * 1e3:
+                self.counters.inc("rounds_over_budget")  # the next rounds keep more time back
             if not pose.boxes.shape[0]:
                 self.counters.inc("rounds_empty")
             if pose.workers_lost:
                 self.counters.inc("workers_lost", pose.workers_lost)
+            if self.worker_pool is not None:  # workers that gave no reply, and those back since
+                for name, seen in self.pool_seen.items():
+                    now = self.worker_pool.counts[name]
+                    if now > seen:
+                        self.counters.inc(name, now - seen)
+                        self.pool_seen[name] = now
             if pose.outlier_t:
                 self.counters.inc("outliers", len(pose.outlier_t))
             if pose.dropped_t:

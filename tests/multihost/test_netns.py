@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from deploy.netns import Lab
+from shared import keys
 from shared.runlog import read_run
 from sim_feeder.offline import pose_contains
 from tests.multihost.conftest import ZENOH, HostProc, clean_env, needs_netns
@@ -100,6 +101,8 @@ def test_pipeline_across_three_hosts_survives_a_cut_link_to_the_workers(tmp_path
     assert all(p.compute_ms <= BUDGET_MS * 1.1 + 30.0 for _, p in rounds), summary
     assert sum(p.workers_used == 0 and not p.timed_out for p in cut) >= len(cut) // 2, summary
     assert any(p.workers_used > 0 for p in after), f"the workers were not used again:\n{workers_log}"
+    status = [m for _, k, m in run.records if k == keys.status("car1", "horizon", "0")]
+    assert status and status[-1].counters.get("workers_suspended", 0) >= 1, "no worker was suspended"
     for _, p in rounds:  # every domain holds the true pose
         if p.boxes.shape[0] == 0:
             continue

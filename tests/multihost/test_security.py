@@ -13,7 +13,7 @@ import pytest
 from deploy.certs import make_certs
 from shared import keys
 from shared.bus import Bus, BusConfig, BusError
-from shared.messages import PoseDomain, SiviaResult
+from shared.messages import Odometry, PoseDomain, SiviaResult
 from tests.conftest import free_port
 from tests.multihost.conftest import ZENOH, clean_env
 
@@ -109,19 +109,29 @@ def test_tls_and_access_control_on_the_pipeline(tmp_path, procs, wait_for):
             assert seen and not any(p.source == "intruder" for p in seen), (
                 "an unauthorised pose was delivered"
             )
-        # a viewer may read, not publish (another viewer session: a session sees its own puts)
-        before = len(seen)
-        with session(ep, certs, "viewer") as other:
-            pub = other.publisher(keys.stream(V, "pose"), PoseDomain)
-            forged = PoseDomain(
-                t=2.0, source="viewer", mode="robust", boxes=np.array([[0.0, 1, 0, 1, 0, 1]]), R=0.5
-            )
+        # only the estimators publish poses, only the sensor side publishes sensor streams (other
+        # sessions than the viewer's own: a session sees its own puts)
+        odom: list[Odometry] = []
+        viewer.subscribe(keys.stream(V, "odom"), Odometry, lambda m, _k: odom.append(m))
+        for role in ("viewer", "sensor", "worker"):
+            with session(ep, certs, role) as other:
+                pub = other.publisher(keys.stream(V, "pose"), PoseDomain)
+                forged = PoseDomain(
+                    t=2.0, source=role, mode="robust", boxes=np.array([[0.0, 1, 0, 1, 0, 1]]), R=0.5
+                )
+                for _ in range(10):
+                    pub.put(forged)
+                    time.sleep(0.02)
+        with session(ep, certs, "estimator") as other:
+            pub = other.publisher(keys.stream(V, "odom"), Odometry)
             for _ in range(10):
-                pub.put(forged)
-                time.sleep(0.05)
-            time.sleep(0.5)
+                pub.put(Odometry(t=99999.5, speed=50.0, yaw_rate=0.0))
+                time.sleep(0.02)
+        time.sleep(0.5)
         with lock:
-            assert not any(p.source == "viewer" for p in seen[before:]), "a viewer published a pose"
+            wrong = {p.source for p in seen} & {"viewer", "sensor", "worker"}
+            assert not wrong, f"a pose from {wrong} was delivered"
+        assert odom and not any(m.t == 99999.5 for m in odom), "an estimator published odometry"
     # a certificate from another CA does not get a session at all
     t0 = time.monotonic()
     with pytest.raises(BusError):  # the router is there: the client gives up when its wait is over
