@@ -39,7 +39,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
 
-BENCHES := bench/bus_latency.py bench/sivia_gps.py bench/positioner.py bench/horizon.py bench/predictor.py
+BENCHES := bench/bus_latency.py bench/sivia_gps.py bench/positioner.py bench/horizon.py bench/predictor.py bench/fleet.py
 
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[test,bench]'
