@@ -122,7 +122,8 @@ class WorkerPool:
             for worker in self.suspended:
                 key = keys.status(keys.POOL, "sivia_worker", worker)
                 try:
-                    answered = bool(self.bus.get_raw(key, timeout=max(0.1, self.probe_period_s)))
+                    replies = self.bus.get_raw(key, timeout=max(0.1, self.probe_period_s))
+                    answered = any(ok for _, _, ok in replies)  # not a timeout's error reply
                 except Exception:  # a closing session: the loop ends with it
                     answered = False
                 if answered and not self._closed.is_set():

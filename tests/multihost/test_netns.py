@@ -97,6 +97,8 @@ def test_pipeline_across_three_hosts_survives_a_cut_link_to_the_workers(tmp_path
     assert any(p.workers_used > 0 for p in before), "the remote workers were never used"
     assert len(cut) >= 5, "no round while the link was cut"
     assert sum(p.workers_lost for _, p in rounds) >= 1, "the cut was not seen by the pool"
+    # a worker that gave no reply is not waited for again while cut off (it answers no probe)
+    assert sum(p.workers_lost > 0 for p in cut) <= 1, summary
     # while cut: the rounds go on in the vehicle's host and keep their deadline
     assert all(p.compute_ms <= BUDGET_MS * 1.1 + 30.0 for _, p in rounds), summary
     assert sum(p.workers_used == 0 and not p.timed_out for p in cut) >= len(cut) // 2, summary
