@@ -150,6 +150,8 @@ def test_a_frozen_worker_is_suspended_then_used_again_when_it_answers(bus, route
         assert time.monotonic() - t0 < budget + 0.3 and res.workers_lost == 1
         assert covers(res.boxes, truth), "the round lost the true pose"
         assert pool.suspended == ["f1"] and pool.workers == []
+        time.sleep(1.0)  # probes time out meanwhile: a timeout is no answer
+        assert pool.suspended == ["f1"] and pool.workers == []
         p2, truth2 = problem_at(run, 1100)
         t0 = time.monotonic()
         res2 = pool(p2, x0_around(truth2), budget)
