@@ -35,12 +35,14 @@ def _name(cn: str) -> x509.Name:
 def _write(path: Path, key: ec.EllipticCurvePrivateKey, cert: x509.Certificate) -> None:
     path.with_suffix(".pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
     key_path = path.with_suffix(".key")
-    key_path.write_bytes(
-        key.private_bytes(
-            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    key_path.unlink(missing_ok=True)
+    fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)  # never readable by others
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(
+            key.private_bytes(
+                serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+            )
         )
-    )
-    os.chmod(key_path, 0o600)
 
 
 def _alt_name(name: str) -> x509.GeneralName:
@@ -61,6 +63,10 @@ def make_certs(
     ``<role>.pem``/``.key`` per role (default :data:`ROLES`) into ``out``; return it."""
     if not router_names:
         raise ValueError("give at least one address or host name the router is dialled at")
+    roles = list(ROLES) if roles is None else roles
+    for role in roles:  # all checked before anything is written
+        if role in ("ca", "router") or not role.replace("-", "").replace("_", "").isalnum():
+            raise ValueError(f"{role!r} is not a role name (letters, digits, '-', '_'; not ca or router)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     now = datetime.datetime.now(datetime.UTC)
@@ -114,8 +120,6 @@ def make_certs(
 
     # the router is dialled (server) and may dial other routers (client)
     leaf("router", [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH], router_names)
-    for role in roles if roles is not None else list(ROLES):
-        if role in ("ca", "router") or not role.replace("-", "").replace("_", "").isalnum():
-            raise ValueError(f"{role!r} is not a role name (letters, digits, '-', '_'; not ca or router)")
+    for role in roles:
         leaf(role, [ExtendedKeyUsageOID.CLIENT_AUTH], [])
     return out

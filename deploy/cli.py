@@ -473,8 +473,9 @@ def parser() -> argparse.ArgumentParser:
 
     up = sub.add_parser("up", help="run a stack of processes (default: the local stack)", parents=[on_bus])
     up.add_argument("--stack", default="local", help="stack name in deploy/stacks, or a stack file path")
-    up.add_argument("--vehicle", help="vehicle id (default: SETLOC_VEHICLE or car1)")
-    up.add_argument(
+    one_or_fleet = up.add_mutually_exclusive_group()
+    one_or_fleet.add_argument("--vehicle", help="vehicle id (default: SETLOC_VEHICLE or car1)")
+    one_or_fleet.add_argument(
         "--vehicles",
         type=_id_list,
         help="a fleet on one stack: vehicle ids, comma-separated (vehicle processes run once per vehicle)",
@@ -613,7 +614,7 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["SETLOC_BUS__CONFIG_FILE"] = str(path.resolve())  # this process and its children
     try:
         return args.fn(args)
-    except (ConfigError, keys.InvalidKey) as err:
+    except (ConfigError, keys.InvalidKey, BusError) as err:
         print(f"setloc {args.command}: {err}", file=sys.stderr)
         return 2
 

@@ -21,22 +21,23 @@ def router_config(
 ) -> BusConfig:
     """The router's bus settings from a process's ``[bus]``, in router mode.
 
-    It listens on ``listen``, else on ``bus.listen`` when given, else on its config file's, else on
-    the endpoint the local stack connects to (``bus.connect``). It joins the routers in ``connect``
-    only, or those of its config file: ``bus.connect`` names the router the *other* processes of a
-    shared environment join, not one this router should dial.
+    It listens on ``listen``, else where its config file says, else on the endpoint the local
+    stack's peers connect to (``bus.connect``); it joins the routers in ``connect`` and no other.
+    ``bus.listen`` and ``bus.connect`` come from an environment the router shares with the other
+    processes of a stack (where they say how *those* listen and which router they join), so they
+    are not the router's own.
     """
     from_file = base.config_file is not None
     update: dict[str, object] = {"mode": "router", "connect": connect or []}
     if listen:
         update["listen"] = listen
-    elif "listen" not in base.model_fields_set and not from_file:
+    elif not from_file:
         update["listen"] = base.connect
     if "tls_role" not in base.model_fields_set:
         update["tls_role"] = "router"
     cfg = base.model_copy(update=update)
-    if from_file and not connect:
-        cfg.__pydantic_fields_set__.discard("connect")  # the file's own routers, if any
+    if from_file and not listen:
+        cfg.__pydantic_fields_set__.discard("listen")  # the file's own
     return cfg
 
 

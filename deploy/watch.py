@@ -159,7 +159,11 @@ class FleetWatch:
         cols = ("vehicle", "processes", "mode", "data t (s)", "HPL (m)", "integrity", "alarms")
         for col in (*cols, "pose /s", "rounds (pool, timed out)", "last round"):
             table.add_column(col)
+        now = time.monotonic()
         with self.lock:
+            for q in self.poses.values():  # a vehicle gone quiet shows 0 /s, not its last rate
+                while q and q[0] < now - WINDOW_S:
+                    q.popleft()
             for v in vehicles:
                 pose: PoseDomain | None = self.last.get((v, "pose"))  # type: ignore[assignment]
                 robust: PoseDomain | None = self.last.get((v, "pose/robust"))  # type: ignore[assignment]

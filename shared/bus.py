@@ -164,6 +164,10 @@ class BusError(RuntimeError):
     """The bus could not be opened, or a request got no valid answer."""
 
 
+class QueryTimeout(BusError):
+    """A query's only replies were Zenoh's timeout: nobody answered in time (unlike an error reply)."""
+
+
 # --------------------------------------------------------------------------------------------------------
 # counted drops
 
@@ -481,6 +485,8 @@ class Bus:
                 continue
             out.append((key, msg))
         if not out and errors:
+            if all(e == "Timeout" for e in errors):
+                raise QueryTimeout(f"{selector}: no reply within {timeout:g} s")
             raise BusError(f"{selector}: {'; '.join(errors)}")
         return out
 

@@ -4,13 +4,14 @@ One round: a short in-process SIVIA splits the initial domain into a frontier of
 left after a few contractions, so that the chunks hold the work evenly); the chunks are grouped
 into jobs, and one thread per live worker pulls the next job, sends it to its worker with what is
 left of the deadline and collects the partial subpaving. Whatever misses the deadline comes back
-whole: a job never sent, a worker that errs, answers garbage, or dies mid-round (Zenoh ends its
+whole: a job never sent, a worker that answers garbage, freezes or dies mid-round (Zenoh ends its
 query at once with no reply). A failed job goes back to the queue, so that a live worker can take
 it; the failed worker is not used again in this round and is counted lost. A worker that answers
-a job unprocessed (its map still loading, or the job stale behind another) is not lost, only left
-out of the round. Jobs nobody took are solved in this process with what is left of the deadline.
-The union of every returned box is the round's subpaving: coarser where work was lost, never
-wrong. With no live worker the round is solved in this process.
+a job unprocessed (its map still loading, or the job stale behind another) or with an error (a map
+it cannot fetch, a job it rejects) is not lost, only left out of the round. Jobs nobody took are
+solved in this process with what is left of the deadline. The union of every returned box is the
+round's subpaving: coarser where work was lost, never wrong. With no live worker the round is
+solved in this process.
 
 A worker that gave no reply (dead, frozen, or cut off by the network while its liveliness token
 outlives the link's lease) is *suspended*: later rounds do not wait for it. A probe thread asks each
@@ -31,7 +32,7 @@ import numpy as np
 
 from shared import interval as iv
 from shared import keys
-from shared.bus import Bus, BusError
+from shared.bus import Bus, BusError, QueryTimeout
 from shared.messages import MAX_BOXES, SiviaResult
 from shared.robust import HorizonProblem, LocalSolver, RoundResult
 
@@ -184,14 +185,20 @@ class WorkerPool:
                 msg = problem.job(job_id, self.vehicle, job, left - self.reply_margin_s, share)
                 msg.deadline = time.time() + left - self.reply_margin_s
                 reply: SiviaResult | None = None
+                refused = False
                 try:
                     replies = self.bus.get(key, SiviaResult, payload=msg, timeout=max(left - 0.01, 0.01))
                     reply = next((r for _, r in replies if r.job_id == job_id), None)
-                except BusError as err:
-                    log.warning("worker %s failed job %s: %s", worker, job_id, err)
+                except QueryTimeout:
+                    pass  # no reply in time: lost, as a dead or cut-off worker
+                except BusError as err:  # it answered, with an error: alive, only not for this job
+                    refused = True
+                    log.warning("worker %s refused job %s: %s", worker, job_id, err)
                 with lock:
                     self.counts["jobs"] += 1
-                    if reply is None:
+                    if refused:
+                        self.counts["jobs_refused"] = self.counts.get("jobs_refused", 0) + 1
+                    elif reply is None:
                         self.counts["jobs_failed"] += 1
                         lost.add(worker)
                     elif reply.status != "solved":

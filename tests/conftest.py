@@ -39,11 +39,16 @@ class Procs:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen[bytes]] = []
 
-    def start(self, *argv: str, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+    def start(
+        self, *argv: str, env: dict[str, str] | None = None, clean: bool = False
+    ) -> subprocess.Popen[bytes]:
+        """Start ``python *argv`` with this environment plus ``env``; ``clean``: without the caller's
+        ``SETLOC_*`` settings."""
+        base = {k: v for k, v in os.environ.items() if not (clean and k.startswith("SETLOC_"))}
         proc = subprocess.Popen(
             [sys.executable, *argv],
             cwd=ROOT,
-            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+            env={**base, "PYTHONUNBUFFERED": "1", **(env or {})},
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
         )

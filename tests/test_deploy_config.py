@@ -52,9 +52,17 @@ def test_the_router_listens_where_told_and_never_dials_its_clients_endpoint() ->
     local = router_config(BusConfig(connect=["tcp/127.0.0.1:7500"]))
     assert local.mode == "router" and local.listen == ["tcp/127.0.0.1:7500"] and local.connect == []
     assert router_config(BusConfig(), connect=["tcp/10.0.0.2:7447"]).connect == ["tcp/10.0.0.2:7447"]
-    shared_env = BusConfig(config_file=str(ZENOH / "router.json5"), connect=["tcp/10.0.0.1:7447"])
+    # the stack's environment says how the other processes listen and whom they join: not the router
+    stack_env = BusConfig(connect=["tcp/127.0.0.1:7500"], listen=["tcp/0.0.0.0:0"])
+    assert router_config(stack_env).listen == ["tcp/127.0.0.1:7500"]
+    shared_env = BusConfig(
+        config_file=str(ZENOH / "router.json5"), connect=["tcp/10.0.0.1:7447"], listen=["tcp/10.0.0.9:0"]
+    )
     cfg = router_config(shared_env)
     assert get(cfg, "connect/endpoints") == [] and get(cfg, "listen/endpoints") == ["tcp/0.0.0.0:7447"]
+    # a client's file inherited from `setloc up --zenoh-config`: in router mode, dialling nobody
+    inherited = router_config(BusConfig(config_file=str(ZENOH / "client.json5")))
+    assert get(inherited, "mode") == "router" and get(inherited, "connect/endpoints") == []
     assert get(router_config(shared_env, listen=["tcp/10.0.0.1:7448"]), "listen/endpoints") == [
         "tcp/10.0.0.1:7448"
     ]
@@ -77,7 +85,10 @@ def test_certificates_name_their_role_and_the_router_its_addresses(tmp_path: Pat
     with pytest.raises(ValueError, match="router"):
         make_certs(tmp_path / "x", [], ["viewer"])
     with pytest.raises(ValueError, match="not a role"):
-        make_certs(tmp_path / "y", ["localhost"], ["../etc"])
+        make_certs(tmp_path / "y", ["localhost"], ["viewer", "../etc"])
+    assert not (tmp_path / "y").exists(), "a refused role left a partial folder"
+    again = make_certs(out, ["10.0.0.1"], ["viewer"])  # --force: keys are replaced, still private
+    assert (again / "viewer.key").stat().st_mode & 0o077 == 0
 
 
 def test_tls_files_follow_the_role_and_missing_ones_are_named(tmp_path: Path) -> None:

@@ -142,4 +142,4 @@ def test_rounds_that_overrun_teach_the_next_ones_to_end_in_time(offline_run):
             break
     assert len(late) == 12 and est.counts["overruns"] >= 1
     assert not any(late[3:]), f"rounds still late after learning: {late}"
-    assert 0.02 < est.reserve_s <= 0.3 * 0.15
+    assert est.counts["overruns"] <= 3 and 0.04 < est.reserve_s <= 0.3 * 0.15

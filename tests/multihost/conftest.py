@@ -16,8 +16,14 @@ from deploy.netns import Lab, unavailable
 
 ROOT = Path(__file__).resolve().parents[2]
 ZENOH = ROOT / "deploy" / "zenoh"
-WHY_NOT = unavailable()
-needs_netns = pytest.mark.skipif(WHY_NOT is not None, reason=f"no network namespaces here: {WHY_NOT}")
+
+
+@pytest.fixture
+def netns() -> None:
+    """Skip, saying why, where network namespaces cannot be made (asked only by tests that need them)."""
+    why_not = unavailable()
+    if why_not is not None:
+        pytest.skip(f"no network namespaces here: {why_not}")
 
 
 class HostProc:
@@ -71,12 +77,17 @@ def clean_env(**extra: str) -> dict[str, str]:
     return env
 
 
+def stop_all(started: list[HostProc]) -> None:
+    """Stop a lab's processes, the last started first (call it before the lab goes)."""
+    for p in reversed(started):
+        p.stop()
+
+
 @pytest.fixture
 def lab_procs() -> Iterator[list[HostProc]]:
-    """Processes a test starts in its lab: stopped (last first) before the lab goes."""
+    """Processes a test starts in its lab; any still running at the end (a failed test) are stopped."""
     started: list[HostProc] = []
     try:
         yield started
     finally:
-        for p in reversed(started):
-            p.stop()
+        stop_all(started)

@@ -15,7 +15,7 @@ from shared import keys
 from shared.bus import Bus, BusConfig, BusError
 from shared.messages import Odometry, PoseDomain, SiviaResult
 from tests.conftest import free_port
-from tests.multihost.conftest import ZENOH, clean_env
+from tests.multihost.conftest import ZENOH
 
 pytestmark = pytest.mark.multihost
 V = "car1"
@@ -37,7 +37,7 @@ def test_tls_and_access_control_on_the_pipeline(tmp_path, procs, wait_for):
     foreign = make_certs(tmp_path / "foreign", ["localhost"], ["viewer"], ca_name="another CA")
     port = free_port()
     ep = f"tls/127.0.0.1:{port}"
-    env = clean_env(SETLOC_BUS__TLS_DIR=str(certs))
+    env = {"SETLOC_BUS__TLS_DIR": str(certs)}
     router = procs.start(
         "-m",
         "deploy.cli",
@@ -47,11 +47,12 @@ def test_tls_and_access_control_on_the_pipeline(tmp_path, procs, wait_for):
         "--listen",
         ep,
         env=env,
+        clean=True,
     )
     client_env = dict(env, SETLOC_BUS__CONNECT=ep, SETLOC_BUS__CONFIG_FILE=str(ZENOH / "client-tls.json5"))
     with session(ep, certs, "viewer") as viewer:
         assert viewer.wait_alive(keys.alive(keys.POOL, "router", "0"), timeout=20), procs.stop(router)
-        worker = procs.start("-m", "services.sivia_worker", "--instance", "w1", env=client_env)
+        worker = procs.start("-m", "services.sivia_worker", "--instance", "w1", env=client_env, clean=True)
         assert viewer.wait_alive(keys.alive(keys.POOL, "sivia_worker", "w1"), timeout=90), procs.stop(worker)
         seen: list[PoseDomain] = []
         lock = threading.Lock()
@@ -71,6 +72,7 @@ def test_tls_and_access_control_on_the_pipeline(tmp_path, procs, wait_for):
             "--run-dir",
             str(tmp_path / "run"),
             env=client_env,
+            clean=True,
         )
         # the whole pipeline over TLS: the predictor's poses reach the viewer; the viewer's query is answered
         assert wait_for(lambda: any(p.mode != "initializing" for p in list(seen)), timeout=180), procs.stop(
@@ -104,6 +106,12 @@ def test_tls_and_access_control_on_the_pipeline(tmp_path, procs, wait_for):
                 assert intruder.get(keys.stream(V, "pose"), PoseDomain, timeout=2) == [], (
                     "the intruder read the pose"
                 )
+            # nor fake a worker (a token that would join every horizon's pool)
+            with session(ep, certs, "viewer") as other:
+                other.token(keys.alive(keys.POOL, "sivia_worker", "phantom"))
+                time.sleep(0.5)
+                workers = viewer.alive(keys.alive(keys.POOL, "sivia_worker", "x").rsplit("/", 1)[0] + "/*")
+                assert workers == [keys.alive(keys.POOL, "sivia_worker", "w1")], workers
             time.sleep(1.0)
         with lock:
             assert seen and not any(p.source == "intruder" for p in seen), (
