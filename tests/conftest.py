@@ -19,6 +19,13 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
 
+def setloc_cli(*argv: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    """Run ``setloc *argv`` to its end (output captured as text)."""
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

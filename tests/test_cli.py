@@ -3,24 +3,16 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 from shared import keys
 from shared.bus import Bus
 from shared.messages import PoseDomain
-from tests.conftest import ROOT
+from tests.conftest import setloc_cli
 from tests.samples import samples
 
 
-def _setloc(*argv: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "deploy.cli", *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout
-    )
-
-
 def test_pose_says_plainly_when_nothing_answers(endpoint: str) -> None:
-    res = _setloc("pose", "--vehicle", "ghost", "--timeout", "0.5")
+    res = setloc_cli("pose", "--vehicle", "ghost", "--timeout", "0.5")
     assert res.returncode == 1
     assert "no pose service answered on setloc/ghost/pose" in res.stderr
 
@@ -34,10 +26,10 @@ def test_pose_prints_human_and_json(bus: Bus, router) -> None:
         return pose
 
     bus.queryable(keys.stream("car7", "pose"), answer)
-    res = _setloc("pose", "--vehicle", "car7", "--timeout", "5")
+    res = setloc_cli("pose", "--vehicle", "car7", "--timeout", "5")
     assert res.returncode == 0, res.stderr
     assert "mode=predicting" in res.stdout and "PL     horizontal 4.50 m" in res.stdout
-    res = _setloc("pose", "--vehicle", "car7", "--json", "--at", "100.25", "--timeout", "5")
+    res = setloc_cli("pose", "--vehicle", "car7", "--json", "--at", "100.25", "--timeout", "5")
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     assert doc["key"] == "setloc/car7/pose" and doc["mode"] == "predicting"
@@ -46,15 +38,15 @@ def test_pose_prints_human_and_json(bus: Bus, router) -> None:
 
 
 def test_pose_rejects_bad_vehicle(endpoint: str) -> None:
-    res = _setloc("pose", "--vehicle", "pool")
+    res = setloc_cli("pose", "--vehicle", "pool")
     assert res.returncode == 2 and "reserved" in res.stderr
 
 
 def test_status_lists_processes(bus: Bus, router, procs) -> None:
     procs.start("-m", "services.recorder", "--vehicle", "car8", "--set", 'run_dir="/tmp/setloc-test-status"')
     assert bus.wait_alive(keys.alive("car8", "recorder", "0"), timeout=30)
-    res = _setloc("status", "--vehicle", "car8", "--timeout", "5")
+    res = setloc_cli("status", "--vehicle", "car8", "--timeout", "5")
     assert res.returncode == 0, res.stderr
     assert "recorder/0" in res.stdout and "dropped 0" in res.stdout
-    res = _setloc("status", "--scope", "pool", "--timeout", "1")
+    res = setloc_cli("status", "--scope", "pool", "--timeout", "1")
     assert res.returncode == 1  # the router holds a token but has no status queryable

@@ -4,8 +4,6 @@ role, the certificates `setloc certs` makes, and clear errors for what is missin
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -18,7 +16,7 @@ from deploy.router import router_config
 from shared.bus import BusConfig, BusError, zenoh_config
 from shared.config import ConfigError, load_config
 from shared.service import ServiceConfig
-from tests.conftest import ROOT
+from tests.conftest import ROOT, setloc_cli
 
 ZENOH = ROOT / "deploy" / "zenoh"
 
@@ -125,30 +123,10 @@ def test_a_service_shows_its_roles_certificate() -> None:
 
 
 def test_cli_names_a_missing_zenoh_file_and_makes_certificates(tmp_path: Path) -> None:
-    res = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "status", "--zenoh-config", str(tmp_path / "no.json5")],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    res = setloc_cli("status", "--zenoh-config", str(tmp_path / "no.json5"))
     assert res.returncode == 2 and "no file" in res.stderr
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "deploy.cli",
-            "certs",
-            "--out",
-            str(tmp_path / "c"),
-            "--router-name",
-            "localhost",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    certs = ("certs", "--out", str(tmp_path / "c"), "--router-name", "localhost")
+    res = setloc_cli(*certs)
     assert res.returncode == 0, res.stderr
     assert {p.name for p in (tmp_path / "c").iterdir()} >= {
         "ca.pem",
@@ -156,20 +134,5 @@ def test_cli_names_a_missing_zenoh_file_and_makes_certificates(tmp_path: Path) -
         "sensor.key",
         "viewer.pem",
     }
-    again = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "deploy.cli",
-            "certs",
-            "--out",
-            str(tmp_path / "c"),
-            "--router-name",
-            "localhost",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    again = setloc_cli(*certs)
     assert again.returncode == 2 and "already holds a CA" in again.stderr

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, setloc_cli
 
 ROUTER = """
 [[process]]
@@ -234,20 +234,8 @@ cmd = ["python", "-m", "tests.procs.crasher", "--vehicle", "{vehicle}", "--set",
         assert (tmp_path / "run" / v / "recording.json").exists()
 
 
-def test_a_fleet_names_each_vehicle_once(tmp_path: Path) -> None:
-    out = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "up", "--stack", "local", "--vehicles", "a,b,a"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+def test_a_fleet_names_each_vehicle_once() -> None:
+    out = setloc_cli("up", "--stack", "local", "--vehicles", "a,b,a")
     assert out.returncode == 2 and "appears twice" in out.stderr
-    out = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "up", "--stack", "local", "--vehicles", "a,pool"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    out = setloc_cli("up", "--stack", "local", "--vehicles", "a,pool")
     assert out.returncode == 2 and "reserved" in out.stderr
