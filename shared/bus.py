@@ -152,11 +152,11 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
             values.append((f"transport/link/tls/{side}_certificate", json.dumps(cert)))
             values.append((f"transport/link/tls/{side}_private_key", json.dumps(key)))
         values.append(("transport/link/tls/enable_mtls", "true"))
-    for key, value in values:
+    for name, value in values:
         try:
-            zc.insert_json5(key, value)
+            zc.insert_json5(name, value)
         except zenoh.ZError as exc:
-            raise BusError(f"Zenoh configuration {key}: {exc}") from None
+            raise BusError(f"Zenoh configuration {name}: {exc}") from None
     return zc
 
 
