@@ -27,18 +27,16 @@ def router_config(
     processes of a stack (where they say how *those* listen and which router they join), so they
     are not the router's own.
     """
-    from_file = base.config_file is not None
-    update: dict[str, object] = {"mode": "router", "connect": connect or []}
+    fields = {name: getattr(base, name) for name in base.model_fields_set}  # what was given
+    fields.update(mode="router", connect=connect or [])
     if listen:
-        update["listen"] = listen
-    elif not from_file:
-        update["listen"] = base.connect
-    if "tls_role" not in base.model_fields_set:
-        update["tls_role"] = "router"
-    cfg = base.model_copy(update=update)
-    if from_file and not listen:
-        cfg.__pydantic_fields_set__.discard("listen")  # the file's own
-    return cfg
+        fields["listen"] = listen
+    elif base.config_file is not None:
+        fields.pop("listen", None)  # the file's own
+    else:
+        fields["listen"] = base.connect
+    fields.setdefault("tls_role", "router")
+    return BusConfig.model_validate(fields)
 
 
 def run_router(cfg: BusConfig, instance: str, stop: threading.Event) -> None:
