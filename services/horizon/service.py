@@ -17,7 +17,7 @@ import threading
 
 from shared import keys
 from shared.map_source import MapSource, load_map
-from shared.messages import Fix, Odometry, PoseDomain
+from shared.messages import Fix, Odometry, PoseDomain, ServiceStatus
 from shared.pool import WorkerPool
 from shared.robust import RobustConfig, RobustEstimator
 from shared.service import Service, ServiceConfig
@@ -57,7 +57,6 @@ class HorizonService(Service):
             self.core.r,
             cfg.robust.budget_s * 1e3,
         )
-        self.pool_seen = {"workers_suspended": 0, "workers_resumed": 0}
         self.pub = self.bus.publisher(keys.stream(cfg.vehicle, "pose/robust"), PoseDomain, block=True)
         self.odo_in: collections.deque[Odometry] = collections.deque()
         self.fix_in: collections.deque[Fix] = collections.deque()
@@ -67,6 +66,14 @@ class HorizonService(Service):
 
     def warm_up(self) -> None:
         self.core.warm_up()
+
+    def status(self) -> ServiceStatus:
+        """The counters, with the pool's workers that gave no reply and those back since."""
+        st = super().status()
+        if getattr(self, "worker_pool", None) is not None:
+            for name in ("workers_suspended", "workers_resumed"):
+                st.counters[name] = self.worker_pool.counts[name]
+        return st
 
     def start(self) -> None:
         self.thread = threading.Thread(target=self._work, name="horizon", daemon=True)
@@ -135,12 +142,6 @@ class HorizonService(Service):
                 self.counters.inc("rounds_empty")
             if pose.workers_lost:
                 self.counters.inc("workers_lost", pose.workers_lost)
-            if self.worker_pool is not None:  # workers that gave no reply, and those back since
-                for name, seen in self.pool_seen.items():
-                    now = self.worker_pool.counts[name]
-                    if now > seen:
-                        self.counters.inc(name, now - seen)
-                        self.pool_seen[name] = now
             if pose.outlier_t:
                 self.counters.inc("outliers", len(pose.outlier_t))
             if pose.dropped_t:
