@@ -60,13 +60,14 @@ def cmd_certs(args: argparse.Namespace) -> int:
     if (out / "ca.key").exists() and not args.force:
         print(f"setloc certs: {out} already holds a CA (--force makes a new one)", file=sys.stderr)
         return 2
+    roles = args.role or list(ROLES)
     try:
-        make_certs(out, args.router_name, args.role or list(ROLES), days=args.days)
+        make_certs(out, args.router_name, roles, days=args.days)
     except ValueError as err:
         print(f"setloc certs: {err}", file=sys.stderr)
         return 2
-    roles = ", ".join(args.role or list(ROLES))
-    print(f"wrote the CA, the router's certificate ({', '.join(args.router_name)}) and {roles} to {out}")
+    names = ", ".join(args.router_name)
+    print(f"wrote the CA, the router's certificate ({names}) and {', '.join(roles)} to {out}")
     print(f"give every process SETLOC_BUS__TLS_DIR={out.resolve()}; keep ca.key off the hosts")
     return 0
 
@@ -121,9 +122,6 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
     base = _base_config(args)
     logging.basicConfig(level=logging.WARNING)
-    if args.fleet and args.vehicle:
-        print("setloc watch: --fleet shows every vehicle: give no --vehicle", file=sys.stderr)
-        return 2
     with Bus(base.bus) as bus:
         return watch(bus, None if args.fleet else base.vehicle, args.duration, args.once)
 
@@ -548,8 +546,9 @@ def parser() -> argparse.ArgumentParser:
     wt = sub.add_parser(
         "watch", help="a live view of a vehicle: mode, protection levels, alarms, rates", parents=[on_bus]
     )
-    wt.add_argument("--vehicle")
-    wt.add_argument("--fleet", action="store_true", help="every vehicle of the stack, one line each")
+    one_or_all = wt.add_mutually_exclusive_group()
+    one_or_all.add_argument("--vehicle")
+    one_or_all.add_argument("--fleet", action="store_true", help="every vehicle of the stack, one line each")
     wt.add_argument("--duration", type=float, help="stop after this many seconds")
     wt.add_argument("--once", action="store_true", help="print one view after --duration (default 3 s)")
     wt.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
