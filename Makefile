@@ -31,9 +31,11 @@ test-multihost: $(STAMP)
 	@$(PY) -m pytest -m multihost tests/multihost; code=$$?; \
 	if [ $$code -eq 5 ]; then echo "make test-multihost: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
 
+# ruff, then the import layering contracts of .importlinter (no cache directory left behind)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports --no-cache
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .

@@ -31,8 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shared.bus import Bus, BusConfig
-from shared.messages import PoseDomain, ProtectionLevels, decode, encode
+from shared.protocol.messages import PoseDomain, ProtectionLevels, decode, encode
+from shared.transport.bus import Bus, BusConfig
 
 RAW_KEY, TYPED_KEY, STATS_KEY = "bench/raw", "bench/typed", "bench/stats"
 TARGET_OVERHEAD_US = 100.0

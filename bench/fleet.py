@@ -41,8 +41,8 @@ sys.path.insert(0, str(ROOT))
 
 from deploy.netns import Lab, unavailable  # noqa: E402
 from deploy.report import latency_ms  # noqa: E402
-from shared import keys  # noqa: E402
-from shared.runlog import read_run  # noqa: E402
+from shared.protocol import keys  # noqa: E402
+from shared.protocol.runlog import read_run  # noqa: E402
 
 GNSS_PERIOD_MS = 500.0
 ROUND_BUDGET_MS = 400.0

@@ -30,16 +30,16 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shared import interval as iv
-from shared import keys
-from shared.bus import Bus, BusConfig
-from shared.drivable import DrivableMap
-from shared.pool import WorkerPool
-from shared.raster import RoadRaster
-from shared.road import RoadContractor
-from shared.robust import HorizonProblem, LocalSolver, RobustConfig
+from shared.estimators.pipeline import positioner_fixes, robust_rounds
+from shared.estimators.robust import HorizonProblem, LocalSolver, RobustConfig
+from shared.intervals import interval as iv
+from shared.map.drivable import DrivableMap
+from shared.map.raster import RoadRaster
+from shared.map.road import RoadContractor
+from shared.protocol import keys
+from shared.transport.bus import Bus, BusConfig
+from shared.transport.pool import WorkerPool
 from sim_feeder.generate import simulate
-from sim_feeder.offline import positioner_fixes, robust_rounds
 from sim_feeder.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -101,7 +101,7 @@ def main() -> int:
     if raster is not None:
         raster.warm_up()
     local = LocalSolver(road, raster)  # the service's configuration: the road raster in the passes
-    from shared.horizon import warm_up
+    from shared.estimators.horizon_contractor import warm_up
 
     warm_up()
 

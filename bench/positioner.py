@@ -20,9 +20,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shared.drivable import DrivableMap
-from shared.positioner import Positioner
-from shared.road import RoadContractor, road_contract_numpy
+from shared.estimators.positioner import Positioner
+from shared.map.drivable import DrivableMap
+from shared.map.road import RoadContractor, road_contract_numpy
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import load_scenario
 

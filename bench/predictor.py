@@ -29,9 +29,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shared import keys
-from shared.bus import Bus, BusConfig
-from shared.messages import Odometry, PoseDomain
+from shared.protocol import keys
+from shared.protocol.messages import Odometry, PoseDomain
+from shared.transport.bus import Bus, BusConfig
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import load_scenario
 

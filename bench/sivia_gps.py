@@ -37,9 +37,9 @@ sys.path.insert(0, str(ROOT))
 
 from bench.lib import gps_problem as gp  # noqa: E402
 from bench.lib.codac_pave import pack, unpack  # noqa: E402
-from shared.contractors import Chain, Linear, Pseudorange  # noqa: E402
-from shared.kernels import PseudorangeKernel, warm_up  # noqa: E402
-from shared.sivia import sivia  # noqa: E402
+from shared.gnss.pseudorange_kernel import PseudorangeKernel, warm_up  # noqa: E402
+from shared.intervals.contractors import Chain, Linear, Pseudorange  # noqa: E402
+from shared.intervals.sivia import sivia  # noqa: E402
 
 EPS = (0.5, 0.2)
 RATIO = 0.49  # codac 2's pave bisects at lb + 0.49·diam

@@ -10,11 +10,11 @@ import sys
 from pathlib import Path
 from urllib.parse import quote
 
-from shared import keys
-from shared.bus import Bus, BusError, stop_event
-from shared.config import ConfigError, load_config
-from shared.messages import PoseDomain, ServiceStatus, to_jsonable
-from shared.service import ServiceConfig, setup_logging
+from shared.protocol import keys
+from shared.protocol.config import ConfigError, load_config
+from shared.protocol.messages import PoseDomain, ServiceStatus, to_jsonable
+from shared.transport.bus import Bus, BusError, stop_event
+from shared.transport.service import ServiceConfig, setup_logging
 
 
 def _base_config(args: argparse.Namespace) -> ServiceConfig:
@@ -149,15 +149,17 @@ def _q_list(text: str) -> list[int]:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    if args.live_run:
+        return _eval_live_run(args)
 
     from pydantic import ValidationError
 
     from deploy.evaluate import EvalError, EvalSettings, check_out, evaluate
     from deploy.report import ReportError, table_markdown, write_report
-    from shared.config import explain
-    from shared.cpf import CpfConfig
-    from shared.robust import RobustConfig
-    from shared.runlog import RunLogError
+    from shared.estimators.cpf import CpfConfig
+    from shared.estimators.robust import RobustConfig
+    from shared.protocol.config import explain
+    from shared.protocol.runlog import RunLogError
     from sim_feeder.scenario import ScenarioError, load_scenario
 
     replay = None
@@ -188,6 +190,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         round_every_s=args.round_every,
         budget_s=args.budget,
+        workers=args.workers,
+        round_latency_s=args.round_latency,
+        fix_latency_s=args.fix_latency,
         R=args.risk,
         particles=args.particles,
         jobs=args.jobs,
@@ -260,7 +265,7 @@ def _replay_settings(args: argparse.Namespace, evaluating: bool = True):  # -> R
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from shared.rinex import RinexError
+    from shared.gnss.rinex import RinexError
     from sim_feeder.feeder import SimFeeder, record_offline
     from sim_feeder.receiver import ReplayError, build_replay
 
@@ -325,7 +330,7 @@ def _replay_options(p: argparse.ArgumentParser) -> None:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from deploy.report import ReportError, table_markdown, write_report
-    from shared.runlog import RunLogError
+    from shared.protocol.runlog import RunLogError
 
     try:
         summary = write_report(args.run_dir, alert_limit=args.alert_limit, figures=not args.no_figures)
@@ -447,6 +452,35 @@ def _positive(text: str) -> float:
     return x
 
 
+def _eval_live_run(args: argparse.Namespace) -> int:
+    """``setloc eval --live-run DIR``: the recorded live run through the pipeline, compared, reported."""
+    from deploy.evaluate import check_out
+    from deploy.relive import AGREEMENT, replay_live
+    from deploy.report import ReportError, table_markdown, write_report
+    from shared.protocol.runlog import RunLogError
+
+    out = Path(args.out)
+    try:
+        check_out(out)
+        figures = replay_live(Path(args.live_run), out, args.round_latency)
+        summary = write_report(out, alert_limit=args.alert_limit)
+    except (FileExistsError, RunLogError, ReportError) as err:
+        print(f"setloc eval: {err}", file=sys.stderr)
+        return 2
+    print(
+        f"{figures['live_rounds']} live rounds, {figures['matched']} replayed from the same newest fix,"
+        f" {figures['same_buffer']} with the same fixes in the horizon ({figures['same_buffer_share']:.1%})"
+    )
+    print(table_markdown(summary))
+    print(f"agreement: {out / AGREEMENT}; report: {out / 'report.md'}")
+    return 0
+
+
+def _non_negative(text: str) -> float:
+    x = 0.0 if text.strip() == "0" else None
+    return x if x is not None else _positive(text)
+
+
 def _count(text: str) -> int:
     try:
         n = int(text)
@@ -560,9 +594,35 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--cpf", action="store_true", help="also run the constrained particle filter")
     ev.add_argument("--out", required=True, help="run folder to write")
     ev.add_argument(
+        "--live-run",
+        metavar="DIR",
+        help="replay a recorded live run (setloc up --record) through the pipeline and compare its rounds",
+    )
+    ev.add_argument(
         "--duration", type=_positive, help="cut the scenario (the recording) after this many seconds of data"
     )
-    ev.add_argument("--round-every", type=_positive, default=2.0, help="data seconds between robust rounds")
+    ev.add_argument(
+        "--round-every",
+        type=_non_negative,
+        default=0.0,
+        help="data seconds between robust rounds (default 0: a round per fix, as live)",
+    )
+    ev.add_argument(
+        "--workers",
+        type=_count,
+        default=0,
+        help="solve the rounds on this many SIVIA worker processes over the bus (default 0: in-process)",
+    )
+    ev.add_argument(
+        "--round-latency",
+        type=_non_negative,
+        help="stated delay (s) from a round's start to its result at the predictor (default: measured)",
+    )
+    ev.add_argument(
+        "--fix-latency",
+        type=_non_negative,
+        help="stated delay (s) from an epoch to its fix at the horizon (default: measured)",
+    )
     ev.add_argument("--budget", type=_positive, default=0.4, help="compute budget of a robust round (s)")
     ev.add_argument("--risk", type=float, default=1e-3, help="target pose risk R")
     ev.add_argument("--particles", type=int, default=3000, help="CPF particles")

@@ -1,25 +1,33 @@
 """``setloc eval``: the estimators offline on a scenario, as fast as they go, into a run folder.
 
-Each estimator — the set-membership horizon filter (positioner → robust rounds → predictor) for
-every ``q`` asked, and the constrained particle filter — runs in its own process over the same
-simulated data and writes its messages to ``<out>/<estimator>.msgpack`` (the run-log format of the
-recorder); the truth goes to ``truth.msgpack``, the settings to ``run.json``. No deadline is tied to
-real time: every round runs to its budget, none is skipped, and its result reaches the predictor at
-its own data time. Then :mod:`deploy.report` writes the report.
+Each estimator — the set-membership horizon filter for every ``q`` asked, and the constrained
+particle filter — runs in its own process over the same data and writes its messages to
+``<out>/<estimator>.msgpack`` (the run-log format of the recorder); the truth goes to
+``truth.msgpack``, the settings to ``run.json``. The SMHF is
+:class:`~shared.estimators.pipeline.SmhfPipeline`, the live wiring and schedule on a simulated
+clock: a round per fix (or per ``round_every_s``) with the live deadline, fixes and rounds reaching
+the next stage after their measured (or a stated) latency. Rounds are solved in the estimator's
+process, or with ``workers`` > 0 by that many SIVIA worker processes over a private router, as the
+live pool does. Then :mod:`deploy.report` writes the report.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import os
+import socket
+import subprocess
+import sys
 import time
 import traceback
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from shared.runlog import RUN_INFO, write_info
+from shared.protocol.runlog import RUN_INFO, write_info
 
 DEFAULT_VEHICLE = "car1"
 
@@ -33,8 +41,11 @@ class EvalSettings:
     qs: list[int] = field(default_factory=lambda: [0, 1])
     cpf: bool = True
     duration_s: float | None = None
-    round_every_s: float = 2.0
+    round_every_s: float = 0.0  # 0: a round per fix, as live
     budget_s: float = 0.4
+    fix_latency_s: float | None = None  # None: the positioner's measured compute time
+    round_latency_s: float | None = None  # None: the round's measured compute time
+    workers: int = 0  # SIVIA worker processes over the bus (0: rounds solved in-process)
     R: float = 1e-3
     o: int = 10
     particles: int = 3000
@@ -74,15 +85,13 @@ def _run_variant(
     try:
         import numba
 
-        from shared import keys
-        from shared.cpf import CpfConfig
-        from shared.positioner import PositionerConfig
-        from shared.risk import position_risk_for
-        from shared.robust import RobustConfig
-        from shared.runlog import RunWriter
-        from sim_feeder.offline import cpf_stream, smhf_stream
+        from shared.estimators.cpf import CpfConfig
+        from shared.estimators.pipeline import cpf_stream
+        from shared.protocol import keys
+        from shared.protocol.runlog import RunWriter
 
         numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+        pool = _Pool(settings)
         run = run if run is not None else _simulate(settings)
         first = _first_t(run)
 
@@ -97,24 +106,104 @@ def _run_variant(
             stream = cpf_stream(run, cpf_cfg, progress=progress)
         else:
             q = int(name.removeprefix("smhf_q"))
-            cfg = RobustConfig(R=settings.R, o=settings.o, q=q, budget_s=settings.budget_s)
-            stream = smhf_stream(
-                run,
-                PositionerConfig(
-                    risk=position_risk_for(settings.R, settings.o, q), cn0_mask=settings.cn0_mask
-                ),
-                cfg,
-                round_every_s=settings.round_every_s,
-                budget_s=settings.budget_s,
-                progress=progress,
-            )
+            stream = _smhf(run, settings, q, progress, pool)
         with RunWriter(settings.out / f"{name}.msgpack") as w:
             for stream_name, msg in stream:
                 w.write(keys.stream(settings.vehicle, stream_name), msg)
+        pool.close()
         reached.value = float("inf")
     except BaseException:
         errors.put((name, traceback.format_exc()))
         raise SystemExit(1) from None
+
+
+class _Pool:
+    """The bus and the worker pool of one estimator process, opened on first use."""
+
+    def __init__(self, settings: EvalSettings) -> None:
+        self.settings, self.bus, self.pool = settings, None, None
+
+    def solver(self, run, local):
+        """The worker pool (the map served on the bus for its workers), or None: in-process rounds."""
+        if not self.settings.workers:
+            return None
+        from shared.protocol import keys
+        from shared.transport.bus import Bus, BusConfig
+        from shared.transport.pool import WorkerPool
+
+        self.bus = Bus(BusConfig.model_validate({"connect": [os.environ["SETLOC_BUS__CONNECT"]]}))
+        data = run.map_data()
+        self.bus.queryable(keys.map_key(data.map_id), lambda _req: data)
+        self.pool = WorkerPool(self.bus, self.settings.vehicle, local)
+        deadline = time.monotonic() + 60.0
+        while len(self.pool.workers) < self.settings.workers:
+            if time.monotonic() > deadline:
+                raise EvalError(f"only {len(self.pool.workers)} of {self.settings.workers} workers came up")
+            time.sleep(0.1)
+        return self.pool
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+        if self.bus is not None:
+            self.bus.close()
+
+
+def _smhf(run, settings: EvalSettings, q: int, progress, pool: _Pool):
+    """The set-membership horizon filter for ``q``: the live pipeline over the run."""
+    from shared.estimators.pipeline import Latency, SmhfPipeline
+    from shared.estimators.positioner import PositionerConfig
+    from shared.estimators.robust import RobustConfig
+    from shared.integrity.risk import position_risk_for
+
+    cfg = RobustConfig(
+        R=settings.R, o=settings.o, q=q, budget_s=settings.budget_s, round_every_s=settings.round_every_s
+    )
+    pipe = SmhfPipeline(
+        run.drivable_map(),
+        run.odometry_bounds(),
+        cfg,
+        PositionerConfig(risk=position_risk_for(settings.R, settings.o, q), cn0_mask=settings.cn0_mask),
+        latency=Latency(settings.fix_latency_s, settings.round_latency_s),
+    )
+    pipe.warm_up()
+    pipe.solver = pool.solver(run, pipe.horizon.core.local_solver())
+    return pipe.stream(run.events(), progress=progress)
+
+
+@contextlib.contextmanager
+def worker_pool(n: int) -> Iterator[None]:
+    """``n`` SIVIA worker processes and a private router on a free loopback port, for the duration;
+    the estimator processes find them through ``SETLOC_BUS__CONNECT``."""
+    if n <= 0:
+        yield
+        return
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+    env = {**os.environ, "SETLOC_BUS__CONNECT": endpoint}
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env}
+    procs = [subprocess.Popen([sys.executable, "-m", "deploy.cli", "router"], **quiet)]
+    procs += [
+        subprocess.Popen([sys.executable, "-m", "services.sivia_worker", "--instance", f"eval{i}"], **quiet)
+        for i in range(n)
+    ]
+    old = os.environ.get("SETLOC_BUS__CONNECT")
+    os.environ["SETLOC_BUS__CONNECT"] = endpoint
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("SETLOC_BUS__CONNECT", None)
+        else:
+            os.environ["SETLOC_BUS__CONNECT"] = old
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
 
 
 def _first_t(run) -> float:
@@ -127,8 +216,8 @@ def _static_fixes(run, settings: EvalSettings, q: int, progress):
     reference position ± 50 m, ``q`` pseudoranges tolerated; one ``fix`` per epoch."""
     import numpy as np
 
-    from shared.positioner import Positioner, PositionerConfig
-    from shared.risk import position_risk_for
+    from shared.estimators.positioner import Positioner, PositionerConfig
+    from shared.integrity.risk import position_risk_for
 
     cfg = PositionerConfig(
         risk=position_risk_for(settings.R, settings.o, 1), q=q, eps=(2.0, 2.0, 2.0, 4.0), max_boxes=20000
@@ -163,11 +252,10 @@ def check_out(out: Path) -> None:
 
 def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
     """Run every variant (in parallel, ``jobs`` at a time), write the truth and run.json; the folder."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from shared import keys
-    from shared.cpf import CpfConfig
-    from shared.runlog import RunWriter
+    from shared.estimators.cpf import CpfConfig
+    from shared.protocol import keys
+    from shared.protocol.runlog import RunWriter
 
     out = settings.out
     check_out(out)
@@ -199,6 +287,9 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
             "o": settings.o,
             "q": settings.qs,
             "round_every_s": settings.round_every_s,
+            "fix_latency_s": settings.fix_latency_s,
+            "round_latency_s": settings.round_latency_s,
+            "workers": settings.workers,
             "cn0_mask": settings.cn0_mask,
             "budget_s": settings.budget_s,
             "cpf_particles": settings.particles if settings.cpf else None,
@@ -206,6 +297,17 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
             "numba_threads_per_job": threads,
         },
     )
+    with worker_pool(settings.workers):
+        _run_all(settings, run, variants, jobs, threads, span, show_progress)
+    return out
+
+
+def _run_all(
+    settings: EvalSettings, run, variants: list[str], jobs: int, threads: int, span: float, show: bool
+) -> None:
+    """Every variant in its own process, ``jobs`` at a time, with progress bars."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
     ctx = mp.get_context("spawn")
     errors = ctx.Queue()
     reached = {v: ctx.Value("d", 0.0) for v in variants}
@@ -217,7 +319,7 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
         BarColumn(),
         TextColumn("{task.fields[state]}"),
         TimeElapsedColumn(),
-        disable=not show_progress,
+        disable=not show,
     ) as bar:
         tasks = {v: bar.add_task(v, total=span, state="waiting") for v in variants}
         while pending or running:
@@ -254,4 +356,3 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
     if failed:
         detail = "\n".join(f"--- {n}:\n{tb}" for n, tb in failed)
         raise EvalError(f"{len(failed)} estimator(s) failed:\n{detail}")
-    return out

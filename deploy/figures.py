@@ -14,8 +14,8 @@ import numpy as np
 from matplotlib.collections import PatchCollection, PolyCollection
 from matplotlib.patches import Rectangle
 
-from shared.metrics import Series
-from shared.runlog import RunLog
+from shared.integrity.metrics import Series
+from shared.protocol.runlog import RunLog
 
 COLORS = {"smhf_q0": "tab:blue", "smhf_q1": "tab:purple", "cpf": "tab:green"}
 

@@ -45,9 +45,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from shared import keys
-from shared.bus import Bus, BusConfig, stop_event
-from shared.config import explain, load_config
+from shared.protocol import keys
+from shared.protocol.config import explain, load_config
+from shared.transport.bus import Bus, BusConfig, stop_event
 
 STACKS_DIR = Path(__file__).with_name("stacks")
 
@@ -289,7 +289,7 @@ class Launcher:
         stop = stop or stop_event()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if self.record:
-            from shared.runlog import write_info
+            from shared.protocol.runlog import write_info
 
             for vehicle in self.fleet:
                 write_info(
@@ -392,7 +392,7 @@ def up(
     vehicles: list[str] | None = None,
 ) -> int:
     """Entry point of ``setloc up`` (``vehicles``: a fleet on one stack)."""
-    from shared.service import ServiceConfig
+    from shared.transport.service import ServiceConfig
 
     base = load_config(ServiceConfig)  # vehicle and bus settings from the environment
     vehicle = vehicles[0] if vehicles else vehicle or base.vehicle

@@ -1,6 +1,6 @@
 """``setloc report RUN_DIR``: Table I, the integrity figures and the paper's plots of a recorded run.
 
-Reads every run log of the folder (:mod:`shared.runlog`), groups the poses by estimator — ``pose``
+Reads every run log of the folder (:mod:`shared.protocol.runlog`), groups the poses by estimator — ``pose``
 by the ``q`` its messages carry (``smhf_q0``, ``smhf_q1``), ``cpf/pose`` as ``cpf`` — and compares
 each with the ``truth`` stream at the same data times. Writes ``summary.json``, ``report.md`` and the
 figures (PNG) into the folder.
@@ -16,12 +16,12 @@ from typing import Any
 
 import numpy as np
 
-from shared.cpf import CpfConfig
-from shared.messages import Fix, Odometry, PoseDomain, Truth
-from shared.metrics import Series, series, table_one
-from shared.risk import misses_allowed
-from shared.robust import RobustConfig
-from shared.runlog import RunLog, read_run
+from shared.estimators.cpf import CpfConfig
+from shared.estimators.robust import RobustConfig
+from shared.integrity.metrics import Series, series, table_one
+from shared.integrity.risk import misses_allowed
+from shared.protocol.messages import Fix, Odometry, PoseDomain, Truth
+from shared.protocol.runlog import RunLog, read_run
 
 Array = np.ndarray
 ORDER = ("smhf_q0", "smhf_q1", "smhf_q2", "smhf_q3", "cpf")
@@ -65,20 +65,27 @@ def truth_at(t_truth: Array, truth: Array, t: Array) -> Array:
     )
 
 
+def _q_of_log(origin: str) -> int | None:
+    """The q of an evaluation's SMHF log (``smhf_q1.msgpack``), None for any other log."""
+    q = origin.removeprefix("smhf_q")
+    return int(q) if q != origin and q.isdigit() else None
+
+
 def estimators(run: RunLog) -> dict[str, Estimator]:
     """Poses, robust rounds and fixes of each estimator of the run."""
     by_q: dict[int | None, Estimator] = {}
     cpf = Estimator("cpf")
-    for tw, m in run.stream("pose"):
-        assert isinstance(m, PoseDomain)
-        by_q.setdefault(m.q, Estimator(f"smhf_q{m.q}")).poses.append((tw, m))
-    for tw, m in run.stream("pose/robust"):
-        assert isinstance(m, PoseDomain)
-        by_q.setdefault(m.q, Estimator(f"smhf_q{m.q}")).robust.append((tw, m))
+    for stream in ("pose", "pose/robust"):
+        for tw, m, origin in run.stream_with_origin(stream):
+            assert isinstance(m, PoseDomain)
+            # a predictor says q only once it has a robust estimate: an evaluation's log says it
+            q = m.q if m.q is not None else _q_of_log(origin)
+            est = by_q.setdefault(q, Estimator(f"smhf_q{q}"))
+            (est.poses if stream == "pose" else est.robust).append((tw, m))
     for tw, m in run.stream("cpf/pose"):
         assert isinstance(m, PoseDomain)
         cpf.poses.append((tw, m))
-    # a live predictor says q only once it has a robust estimate: its first poses join their run
+    # a live predictor's first poses (before its first robust estimate) join the run's only q
     if None in by_q:
         loose = by_q.pop(None)
         if len(by_q) == 1:

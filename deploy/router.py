@@ -12,8 +12,8 @@ from __future__ import annotations
 import logging
 import threading
 
-from shared import keys
-from shared.bus import Bus, BusConfig
+from shared.protocol import keys
+from shared.transport.bus import Bus, BusConfig
 
 
 def router_config(

@@ -14,9 +14,9 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from shared import keys
-from shared.bus import Bus
-from shared.messages import Fix, Integrity, Odometry, PoseDomain
+from shared.protocol import keys
+from shared.protocol.messages import Fix, Integrity, Odometry, PoseDomain
+from shared.transport.bus import Bus
 
 STREAMS = {
     "odom": Odometry,

@@ -14,13 +14,13 @@ import time
 
 from pydantic import Field
 
-from shared import keys
-from shared.bus import Publisher, Request
-from shared.messages import MapData, Message
-from shared.service import Service, ServiceConfig
+from shared.protocol import keys
+from shared.protocol.messages import MapData, Message
+from shared.transport.bus import Publisher, Request
+from shared.transport.service import Service, ServiceConfig
 from sim_feeder.generate import SimRun, simulate
 from sim_feeder.receiver import ReceiverSource, build_replay
-from sim_feeder.record import Recorder, read_recording
+from sim_feeder.record import McapRecorder, read_recording
 from sim_feeder.scenario import load_scenario
 
 
@@ -57,7 +57,7 @@ def histogram_text(run: SimRun) -> str:
 
 def record_offline(run: SimRun, path: str, vehicle: str) -> int:
     """Write a whole run to an MCAP recording as fast as it goes (log time = data time); message count."""
-    with Recorder(path) as rec:
+    with McapRecorder(path) as rec:
         for t, stream, msg in run.events():
             rec.write(keys.stream(vehicle, stream), msg, round(t * 1e9))
         return rec.count
@@ -113,7 +113,7 @@ class SimFeeder(Service):
         # every publisher up front, so that routes are up before the first message (else it is lost)
         for _, key, msg in self.events:
             self._publisher(key, msg)
-        self.recorder = Recorder(cfg.record) if cfg.record else None
+        self.recorder = McapRecorder(cfg.record) if cfg.record else None
         self.published = 0
 
     def _answer_map(self, _req: Request) -> MapData | None:

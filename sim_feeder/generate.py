@@ -7,11 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.drivable import DrivableMap
-from shared.messages import GnssEpoch, MapData, Message, Odometry, Truth
+from shared.map.drivable import DrivableMap
+from shared.protocol.messages import GnssEpoch, MapData, Message, Odometry, Truth
 from sim_feeder.city import City, build_city
-from sim_feeder.route import Truth as TruthTrack
-from sim_feeder.route import drive
+from sim_feeder.route import TruthTrack, drive
 from sim_feeder.scenario import Scenario
 from sim_feeder.sensors import GnssDiagnostics, sats_in_use, simulate_gnss, simulate_odometry, truth_messages
 

@@ -29,12 +29,12 @@ import trimesh
 from pydantic import BaseModel, ConfigDict
 from pydantic import Field as PydField
 
-from shared.drivable import DrivableMap
-from shared.geodesy import LocalFrame, geodetic_to_ecef
-from shared.messages import GnssEpoch, MapData, Message, Odometry, Truth
-from shared.pseudorange import PseudorangeConfig, correct, single_point, to_message
-from shared.rinex import load_navigation, load_observations
-from sim_feeder.route import Truth as TruthTrack
+from shared.gnss.geodesy import LocalFrame, geodetic_to_ecef
+from shared.gnss.pseudorange import PseudorangeConfig, correct, single_point, to_message
+from shared.gnss.rinex import load_navigation, load_observations
+from shared.map.drivable import DrivableMap
+from shared.protocol.messages import GnssEpoch, MapData, Message, Odometry, Truth
+from sim_feeder.route import TruthTrack
 from sim_feeder.scenario import OdometryConfig
 from sim_feeder.sensors import odometry_along, truth_messages
 

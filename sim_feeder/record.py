@@ -15,14 +15,14 @@ from typing import BinaryIO
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from shared.messages import MESSAGE_TYPES, Message, MessageError, decode_json, encode_json
+from shared.protocol.messages import MESSAGE_TYPES, Message, MessageError, decode_json, encode_json
 
 
 class RecordingError(ValueError):
     """A recording that cannot be read (missing, not MCAP, unknown schema, invalid message)."""
 
 
-class Recorder:
+class McapRecorder:
     """Writes messages to an MCAP file, registering one schema per message type and one channel per key."""
 
     def __init__(self, path: str | Path, profile: str = "setloc") -> None:
@@ -62,7 +62,7 @@ class Recorder:
         self._w.finish()
         self._fh.close()
 
-    def __enter__(self) -> Recorder:
+    def __enter__(self) -> McapRecorder:
         return self
 
     def __exit__(self, *exc: object) -> None:

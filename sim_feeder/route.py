@@ -90,7 +90,7 @@ def build_path(corners: np.ndarray, radius: float) -> tuple[Path, np.ndarray]:
 
 
 @dataclass
-class Truth:
+class TruthTrack:
     """True trajectory at the odometry rate; ``v[k]``, ``w[k]`` drive sample k to sample k + 1 (Eq. 1)."""
 
     t: np.ndarray
@@ -103,7 +103,7 @@ class Truth:
     lap_length: float
 
 
-def drive(scn: Scenario, height=None) -> Truth:
+def drive(scn: Scenario, height=None) -> TruthTrack:
     """Simulate the driver along the scenario's loop; ``height(e, n)`` gives the antenna height."""
     rc, cc = scn.route, scn.city
     corners = np.array([[cc.grid_e[i], cc.grid_n[j]] for i, j in rc.loop], dtype=float)
@@ -180,4 +180,4 @@ def drive(scn: Scenario, height=None) -> Truth:
         t += ts
     arr = {k: np.array(v_) for k, v_ in out.items()}
     u = height(arr["e"], arr["n"]) if height is not None else np.zeros_like(arr["e"])
-    return Truth(arr["t"], arr["e"], arr["n"], u, arr["psi"], arr["v"], arr["w"], lap)
+    return TruthTrack(arr["t"], arr["e"], arr["n"], u, arr["psi"], arr["v"], arr["w"], lap)

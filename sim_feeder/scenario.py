@@ -13,7 +13,7 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from shared.config import explain, merge_tree
+from shared.protocol.config import explain, merge_tree
 
 SCENARIOS_DIR = Path(__file__).with_name("scenarios")
 

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.messages import GnssEpoch, Odometry, Satellite, Truth
+from shared.protocol.messages import GnssEpoch, Odometry, Satellite, Truth
 from sim_feeder.city import City
 from sim_feeder.constellation import Constellation
-from sim_feeder.route import Truth as TruthTrack
+from sim_feeder.route import TruthTrack
 from sim_feeder.scenario import OdometryConfig, Scenario
 
 CN0_MASK = 35.0  # dB-Hz, the paper's receiver mask

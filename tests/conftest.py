@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from shared.bus import Bus, BusConfig
+from shared.transport.bus import Bus, BusConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
@@ -120,8 +120,8 @@ def wait_for() -> Callable[..., bool]:
 def offline_run() -> Callable[[str], tuple]:
     """``offline_run(name)``: a simulated scenario and the positioner's fix for each epoch, cached for
     the session (the positioner over paris-loop takes a while)."""
+    from shared.estimators.pipeline import positioner_fixes
     from sim_feeder.generate import simulate
-    from sim_feeder.offline import positioner_fixes
     from sim_feeder.scenario import load_scenario
 
     cache: dict[str, tuple] = {}

@@ -15,9 +15,8 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from shared import keys
-from shared.bus import Bus, BusError
-from shared.messages import (
+from shared.protocol import keys
+from shared.protocol.messages import (
     MAX_BOXES,
     GnssEpoch,
     MessageError,
@@ -27,6 +26,7 @@ from shared.messages import (
     SiviaResult,
     encode,
 )
+from shared.transport.bus import Bus, BusError
 from tests.samples import boxes, samples
 
 
@@ -155,7 +155,7 @@ def test_queryable_json_and_rejections(bus: Bus, router) -> None:
 
     def answer(req):
         if req.params.get("t") == "bad":
-            from shared.bus import QueryRejected
+            from shared.transport.bus import QueryRejected
 
             raise QueryRejected("t is not a number")
         return pose

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 
-from shared import keys
-from shared.bus import Bus
-from shared.messages import PoseDomain
+from shared.protocol import keys
+from shared.protocol.messages import PoseDomain
+from shared.transport.bus import Bus
 from tests.conftest import setloc_cli
 from tests.samples import samples
 

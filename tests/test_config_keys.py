@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from shared import keys
-from shared.config import ConfigError, load_config, parse_value
-from shared.messages import PoseDomain, ServiceStatus
-from shared.service import ServiceConfig
+from shared.protocol import keys
+from shared.protocol.config import ConfigError, load_config, parse_value
+from shared.protocol.messages import PoseDomain, ServiceStatus
+from shared.transport.service import ServiceConfig
 
 
 def test_precedence_file_env_set(tmp_path: Path) -> None:

@@ -9,8 +9,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared import interval as iv
-from shared.contractors import (
+from shared.gnss.pseudorange_kernel import PseudorangeKernel
+from shared.intervals import interval as iv
+from shared.intervals.contractors import (
     Chain,
     Fixpoint,
     Linear,
@@ -21,7 +22,6 @@ from shared.contractors import (
     qinter_exact,
     qinter_fast,
 )
-from shared.kernels import PseudorangeKernel
 
 mpmath.mp.dps = 50
 seeds = st.integers(0, 2**32 - 1)

@@ -9,9 +9,15 @@ import numpy as np
 import pytest
 import trimesh
 
-from shared.cpf import ConstrainedParticleFilter, CpfConfig, MapAltitude, RoadLikelihood, gps_least_squares
-from shared.drivable import DrivableMap
-from sim_feeder.offline import cpf_stream
+from shared.estimators.cpf import (
+    ConstrainedParticleFilter,
+    CpfConfig,
+    MapAltitude,
+    RoadLikelihood,
+    gps_least_squares,
+)
+from shared.estimators.pipeline import cpf_stream
+from shared.map.drivable import DrivableMap
 
 
 def strip_map(height: float = 2.0) -> DrivableMap:
@@ -76,7 +82,7 @@ def test_cpf_restarts_when_every_particle_dies():
     cpf = ConstrainedParticleFilter(
         {"dv_rel": 0.01, "dv_abs": 0.03, "dw": 0.004}, dmap, CpfConfig(particles=200)
     )
-    from shared.messages import Odometry
+    from shared.protocol.messages import Odometry
 
     cpf._start(0.0, np.array([50.0, 5.0]), np.eye(2), frozenset({"G01"}))
     assert cpf.on_odometry(Odometry(t=0.0, speed=0.0, yaw_rate=0.0)).mode == "robust"

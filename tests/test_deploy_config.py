@@ -13,9 +13,9 @@ from pydantic import ValidationError
 
 from deploy.certs import make_certs
 from deploy.router import router_config
-from shared.bus import BusConfig, BusError, zenoh_config
-from shared.config import ConfigError, load_config
-from shared.service import ServiceConfig
+from shared.protocol.config import ConfigError, load_config
+from shared.transport.bus import BusConfig, BusError, zenoh_config
+from shared.transport.service import ServiceConfig
 from tests.conftest import ROOT, setloc_cli
 
 ZENOH = ROOT / "deploy" / "zenoh"
@@ -109,11 +109,11 @@ def test_tls_files_follow_the_role_and_missing_ones_are_named(tmp_path: Path) ->
 
 def test_a_service_shows_its_roles_certificate() -> None:
     from services.horizon.service import HorizonService
-    from services.recorder.service import Recorder
+    from services.recorder.service import RecorderService
     from services.sivia_worker.service import SiviaWorker
     from sim_feeder.feeder import SimFeeder
 
-    roles = {c.name: c.role for c in (HorizonService, SiviaWorker, SimFeeder, Recorder)}
+    roles = {c.name: c.role for c in (HorizonService, SiviaWorker, SimFeeder, RecorderService)}
     assert roles == {
         "horizon": "estimator",
         "sivia_worker": "worker",

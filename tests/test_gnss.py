@@ -8,10 +8,10 @@ import itertools
 import numpy as np
 import pytest
 
-from shared.ephemeris import is_beidou_geo
-from shared.geodesy import LocalFrame, ecef_to_geodetic, geodetic_to_ecef
-from shared.pseudorange import correct, single_point
-from shared.rinex import RinexError, load_navigation, load_observations
+from shared.gnss.ephemeris import is_beidou_geo
+from shared.gnss.geodesy import LocalFrame, ecef_to_geodetic, geodetic_to_ecef
+from shared.gnss.pseudorange import correct, single_point
+from shared.gnss.rinex import RinexError, load_navigation, load_observations
 from tests.conftest import SHARED_DATA
 
 GNSS = SHARED_DATA / "gnss"
@@ -122,8 +122,8 @@ def test_missing_and_bad_rinex(tmp_path):
 
 
 def _station_fixes(obs, nav, frame, region, cfg, every=1):
-    from shared.positioner import Positioner
-    from shared.pseudorange import to_message
+    from shared.estimators.positioner import Positioner
+    from shared.gnss.pseudorange import to_message
 
     pos = Positioner(None, cfg, region=region)
     pos.warm_up()
@@ -139,8 +139,8 @@ def _station_fixes(obs, nav, frame, region, cfg, every=1):
 def test_positioner_without_a_map_at_a_geonet_station(station):
     """The 4D problem (e, n, u, b) with ≥ 4 satellites at the default position risk r: the share of
     epochs whose box misses the reference (known to ±3 m) stays within r and its binomial margin."""
-    from shared.positioner import PositionerConfig
-    from shared.risk import misses_allowed
+    from shared.estimators.positioner import PositionerConfig
+    from shared.integrity.risk import misses_allowed
 
     d = GNSS / "rtklib-gsi"
     nav = load_navigation(d / f"{station}0920.05n")
@@ -167,7 +167,7 @@ def test_hong_kong_static_point_least_squares_positioner_and_q_relaxed():
     """A deep urban canyon with reflected signals: plain least squares is tens of metres off; the
     positioner (q = 0) flags most epochs inconsistent and misses the point in others; relaxing q
     pseudoranges keeps the point inside far more often, at the price of larger boxes."""
-    from shared.positioner import PositionerConfig
+    from shared.estimators.positioner import PositionerConfig
 
     d = GNSS / "hk-tst-static"
     nav = load_navigation(d / "hksc155d.20n", d / "hksc155d.20b")

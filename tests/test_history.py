@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.history import OdometryBuffer, PositionBuffer
+from shared.estimators.history import OdometryBuffer, PositionBuffer
 
 
 def box(e: float, n: float, h: float = 1.0) -> np.ndarray:

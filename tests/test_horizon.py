@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared import interval as iv
-from shared.horizon import HorizonContractor
-from shared.sivia import DimensionFirst, LargestFirst, sivia
+from shared.estimators.horizon_contractor import HorizonContractor
+from shared.intervals import interval as iv
+from shared.intervals.sivia import DimensionFirst, LargestFirst, sivia
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import load_scenario
 
@@ -98,9 +98,9 @@ def test_bad_input():
 
 
 def test_robust_estimator_core_end_to_end_on_clean_fixes(run):
-    from shared.drivable import DrivableMap
-    from shared.messages import Fix
-    from shared.robust import RobustConfig, RobustEstimator
+    from shared.estimators.robust import RobustConfig, RobustEstimator
+    from shared.map.drivable import DrivableMap
+    from shared.protocol.messages import Fix
 
     dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
     cfg = RobustConfig(q=1)

@@ -8,11 +8,11 @@ import time
 
 import numpy as np
 
-from shared import keys
-from shared.bus import Bus
-from shared.messages import Fix, Odometry, PoseDomain, ServiceStatus
-from shared.robust import RobustConfig
-from sim_feeder.offline import pose_contains
+from shared.estimators.robust import RobustConfig
+from shared.intervals.interval import pose_contains
+from shared.protocol import keys
+from shared.protocol.messages import Fix, Odometry, PoseDomain, ServiceStatus
+from shared.transport.bus import Bus
 from tests.test_pool import serve_map, start_workers
 from tests.test_robust import clean_fixes
 

@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared import interval as iv
+from shared.intervals import interval as iv
 
 mpmath.mp.dps = 60
 N = 64  # intervals per example

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared.messages import (
+from shared.protocol.messages import (
     MAX_BOXES,
     MESSAGE_TYPES,
     GnssEpoch,

@@ -9,14 +9,14 @@ import time
 import numpy as np
 import pytest
 
-from shared import interval as iv
-from shared import keys
-from shared.bus import Bus, BusError
-from shared.drivable import DrivableMap
-from shared.messages import ServiceStatus, SiviaResult
-from shared.pool import WorkerPool
-from shared.road import RoadContractor
-from shared.robust import HorizonProblem, LocalSolver
+from shared.estimators.robust import HorizonProblem, LocalSolver
+from shared.intervals import interval as iv
+from shared.map.drivable import DrivableMap
+from shared.map.road import RoadContractor
+from shared.protocol import keys
+from shared.protocol.messages import ServiceStatus, SiviaResult
+from shared.transport.bus import Bus, BusError
+from shared.transport.pool import WorkerPool
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import load_scenario
 from tests.test_horizon import setup_round, x0_around

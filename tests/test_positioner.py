@@ -12,11 +12,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from shared import keys
-from shared.bus import Bus
-from shared.drivable import DrivableMap
-from shared.messages import Fix, GnssEpoch, PoseDomain, ServiceStatus, encode
-from shared.positioner import Positioner, PositionerConfig
+from shared.estimators.positioner import Positioner, PositionerConfig
+from shared.map.drivable import DrivableMap
+from shared.protocol import keys
+from shared.protocol.messages import Fix, GnssEpoch, PoseDomain, ServiceStatus, encode
+from shared.transport.bus import Bus
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import load_scenario
 

@@ -8,19 +8,17 @@ import json
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
 
-from shared import interval as iv
-from shared import keys
-from shared.drivable import DrivableMap
-from shared.interval import merge_boxes
-from shared.messages import Odometry, PoseDomain
-from shared.predictor import Predictor, PredictorConfig, protection_levels
-from shared.robust import RobustConfig, RobustEstimator
-from sim_feeder.offline import pose_contains
+from shared.estimators.predictor import Predictor, PredictorConfig, protection_levels
+from shared.estimators.robust import RobustConfig, RobustEstimator
+from shared.intervals import interval as iv
+from shared.intervals.interval import merge_boxes, pose_contains
+from shared.map.drivable import DrivableMap
+from shared.protocol import keys
+from shared.protocol.messages import Odometry, PoseDomain
 from tests.conftest import ROOT
 from tests.test_robust import clean_fixes
 
@@ -51,10 +49,8 @@ def truth_at(run, k):
 
 
 def test_every_sample_gets_a_valid_domain_and_the_modes_follow(robust_stream):
-    run, _dm, est, arrivals = robust_stream
-    pred = Predictor(
-        run.scenario.odometry.bounds(), est.road, est.raster, PredictorConfig(degraded_after_s=2.0)
-    )
+    run, dm, _est, arrivals = robust_stream
+    pred = Predictor(run.scenario.odometry.bounds(), dm, PredictorConfig(degraded_after_s=2.0))
     pred.warm_up()
     by_k = dict(arrivals)
     last_k = arrivals[len(arrivals) // 2][0]  # the robust estimates stop halfway
@@ -78,8 +74,8 @@ def test_every_sample_gets_a_valid_domain_and_the_modes_follow(robust_stream):
 
 
 def test_older_robust_estimates_are_not_taken(robust_stream):
-    run, _dm, est, arrivals = robust_stream
-    pred = Predictor(run.scenario.odometry.bounds(), est.road, est.raster)
+    run, dm, _est, arrivals = robust_stream
+    pred = Predictor(run.scenario.odometry.bounds(), dm)
     k0, first = arrivals[3]
     for odo in run.odometry[: k0 + 1]:
         pred.on_odometry(odo)
@@ -113,11 +109,16 @@ def test_predictor_service_ring_buffer_json_and_cli(bus, router, procs, robust_s
     proc = procs.start("-m", "services.predictor", "--vehicle", "car8", "--set", 'scenario="paris-short"')
     assert bus.wait_alive(keys.alive("car8", "predictor", "0"), timeout=90), procs.stop(proc)
     poses: list[PoseDomain] = []
-    lock = threading.Lock()
+    arrived = threading.Condition()
 
     def on_pose(p, _k):
-        with lock:
+        with arrived:
             poses.append(p)
+            arrived.notify_all()
+
+    def wait_poses(count: int, timeout: float = 10.0) -> bool:
+        with arrived:
+            return arrived.wait_for(lambda: len(poses) >= count, timeout)
 
     bus.subscribe(keys.stream("car8", "pose"), PoseDomain, on_pose)
     odo_pub = bus.publisher(keys.stream("car8", "odom"), Odometry, block=True)
@@ -125,22 +126,30 @@ def test_predictor_service_ring_buffer_json_and_cli(bus, router, procs, robust_s
     assert odo_pub.wait_matching(10) and rob_pub.wait_matching(10)
     by_k = dict(arrivals)
     n = 500
+    # Each sample is answered before the next one is sent (as at the live 20 Hz), and a robust estimate
+    # is sent once the sample it arrives at has been answered. Zenoh runs each subscriber's callback on
+    # its own thread: odom and pose/robust are not taken in the order they were sent, so with samples
+    # still queued a robust estimate could overtake them and be taken as newer than the state.
     for k, odo in enumerate(run.odometry[:n]):
         odo_pub.put(odo)
+        assert wait_poses(k + 1), f"{len(poses)} poses for {k + 1} samples: " + procs.stop(proc)
         if k in by_k:
             rob_pub.put(by_k[k])
-        time.sleep(0.004)
-    got = wait_for(lambda: len(poses) >= n, timeout=30)
-    assert got, f"{len(poses)} poses for {n} samples: " + procs.stop(proc)
-    with lock:
-        assert [p.t for p in poses[:n]] == [o.t for o in run.odometry[:n]]
-        for p in poses[:n]:
+    with arrived:
+        assert [p.t for p in poses] == [o.t for o in run.odometry[:n]]
+        for p in poses:
             if p.mode != "initializing":
                 k = round(p.t * 20)
                 assert pose_contains(p.boxes, truth_at(run, k)), f"truth outside at {p.t}"
         assert any(p.mode != "initializing" for p in poses)
-    [(_, latest)] = bus.get(keys.stream("car8", "pose"), PoseDomain, timeout=5)
-    assert latest.t == run.odometry[n - 1].t
+
+    def latest() -> PoseDomain:
+        [(_, pose)] = bus.get(keys.stream("car8", "pose"), PoseDomain, timeout=5)
+        return pose
+
+    # the service publishes a pose, then files it in its ring buffer: the last one is filed shortly
+    assert wait_for(lambda: latest().t == run.odometry[n - 1].t, timeout=10), latest().t
+    latest_pose = latest()
     t_mid = run.odometry[300].t + 0.01
     [(_, at)] = bus.get(f"{keys.stream('car8', 'pose')}?t={t_mid}", PoseDomain, timeout=5)
     assert at.t == run.odometry[300].t
@@ -151,7 +160,7 @@ def test_predictor_service_ring_buffer_json_and_cli(bus, router, procs, robust_s
         r.ok.payload.to_bytes()
         for r in bus.session.get(f"{keys.stream('car8', 'pose')}?format=json", timeout=5)
     ]
-    assert json.loads(raw[0])["t"] == latest.t and js.t == latest.t
+    assert json.loads(raw[0])["t"] == latest_pose.t and js.t == latest_pose.t
     cli = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "pose", "--vehicle", "car8", "--at", str(t_mid), "--json"],
         cwd=ROOT,
@@ -173,7 +182,7 @@ def test_predictor_service_ring_buffer_json_and_cli(bus, router, procs, robust_s
 
 
 def test_compiled_summary_matches_the_reference():
-    from shared.predictor import summary
+    from shared.estimators.predictor import summary
 
     rng = np.random.default_rng(3)
     c = rng.uniform(-20, 20, (50, 3))

@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared import interval as iv
-from shared.drivable import DrivableMap
-from shared.horizon import HorizonContractor
-from shared.raster import RoadRaster
-from shared.road import RoadContractor
+from shared.estimators.horizon_contractor import HorizonContractor
+from shared.intervals import interval as iv
+from shared.map.drivable import DrivableMap
+from shared.map.raster import RoadRaster
+from shared.map.road import RoadContractor
 from sim_feeder.city import build_city
 from sim_feeder.scenario import load_scenario
 

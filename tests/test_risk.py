@@ -8,7 +8,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from shared.risk import pose_risk, position_risk_for, pseudorange_alpha, pseudorange_risk
+from shared.integrity.risk import pose_risk, position_risk_for, pseudorange_alpha, pseudorange_risk
 
 
 def test_paper_figures():
@@ -78,7 +78,7 @@ def test_bad_input():
 
 
 def test_misses_allowed_is_a_one_sided_binomial_test():
-    from shared.risk import misses_allowed
+    from shared.integrity.risk import misses_allowed
 
     # 100 rounds at R = 1e-3: one miss is explained (Pr(X ≥ 1) ≈ 9.5 %), two are not (≈ 0.47 %)
     assert misses_allowed(100, 1e-3) == 1

@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared import interval as iv
-from shared.drivable import DrivableMap, MapError
-from shared.road import RoadContractor, facet_contract, road_contract_numpy, road_contract_reference
+from shared.intervals import interval as iv
+from shared.map.drivable import DrivableMap, MapError
+from shared.map.road import RoadContractor, facet_contract, road_contract_numpy, road_contract_reference
 
 seeds = st.integers(0, 2**32 - 1)
 

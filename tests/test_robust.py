@@ -10,10 +10,11 @@ import time
 import numpy as np
 import pytest
 
-from shared.messages import Fix
-from shared.risk import misses_allowed
-from shared.robust import RobustConfig, RobustEstimator, _wrap_heading
-from sim_feeder.offline import pose_contains, robust_rounds
+from shared.estimators.pipeline import robust_rounds
+from shared.estimators.robust import RobustConfig, RobustEstimator, _wrap_heading
+from shared.integrity.risk import misses_allowed
+from shared.intervals.interval import pose_contains
+from shared.protocol.messages import Fix
 
 
 def summary(records) -> dict:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import shapely
 
-from shared.messages import encode
+from shared.protocol.messages import encode
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import ScenarioError, load_scenario
 

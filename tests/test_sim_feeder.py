@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from shared import keys
-from shared.bus import Bus
-from shared.messages import MapData, encode
+from shared.protocol import keys
+from shared.protocol.messages import MapData, encode
+from shared.transport.bus import Bus
 from sim_feeder.generate import simulate
 from sim_feeder.record import RecordingError, read_recording
 from sim_feeder.scenario import load_scenario

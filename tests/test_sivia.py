@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from bench.lib import gps_problem as gp
-from shared import interval as iv
-from shared.contractors import Chain, Linear, Pseudorange
-from shared.kernels import PseudorangeKernel
-from shared.sivia import DimensionFirst, LargestFirst, sivia
+from shared.gnss.pseudorange_kernel import PseudorangeKernel
+from shared.intervals import interval as iv
+from shared.intervals.contractors import Chain, Linear, Pseudorange
+from shared.intervals.sivia import DimensionFirst, LargestFirst, sivia
 
 
 def covered(boxes: np.ndarray, pts: np.ndarray) -> np.ndarray:

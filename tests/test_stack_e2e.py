@@ -13,10 +13,11 @@ import time
 
 import numpy as np
 
-from shared import keys
-from shared.interval import pose_contains
-from shared.messages import Integrity, Odometry, PoseDomain, Truth
-from shared.runlog import write_info
+from shared.intervals.interval import pose_contains
+from shared.protocol import keys
+from shared.protocol.messages import Integrity, Odometry, PoseDomain, Truth
+from shared.protocol.runlog import write_info
+from tests.conftest import setloc_cli
 
 V = "car9"
 
@@ -154,6 +155,21 @@ def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_fo
     assert smhf["latency_ms"]["p50"] > 0 and smhf["latency_ms"]["n"] >= after_init
     assert smhf["deadline_misses"] is not None
     assert cpf["epochs"] > 0.5 * n_odo and cpf["latency_ms"]["p99"] > 0
+
+    # the same run replayed through the pipeline (setloc eval --live-run): the live rounds' inputs
+    # (the same fixes in the same horizons) and their misses within the binomial bound
+    replay = tmp_path / "replay"
+    out = setloc_cli("eval", "--live-run", str(rec_dir), "--out", str(replay), timeout=300)
+    assert out.returncode == 0, out.stderr
+    print(out.stdout)
+    agree = json.loads((replay / "agreement.json").read_text())
+    assert agree["live_rounds"] > 50 and agree["matched_share"] >= 0.95, agree
+    # 100 % in the runs seen; not asserted exactly: whether a deadline-cut round names an outlier can
+    # depend on how far it got, and an outlier leaves the buffer
+    assert agree["same_buffer_share"] >= 0.95, agree
+    replayed = json.loads((replay / "summary.json").read_text())["smhf_q1"]
+    assert replayed["availability"] == 1.0
+    assert replayed["misses"] <= replayed["misses_allowed_at_risk"]
 
 
 def hull_area(p: PoseDomain) -> float:

@@ -9,11 +9,11 @@ from __future__ import annotations
 import threading
 import time
 
-from shared import keys
-from shared.cpf import ConstrainedParticleFilter, CpfConfig
-from shared.map_source import MapSource, load_map
-from shared.messages import GnssEpoch, Odometry, PoseDomain
-from shared.service import Service, ServiceConfig
+from shared.estimators.cpf import ConstrainedParticleFilter, CpfConfig
+from shared.protocol import keys
+from shared.protocol.messages import GnssEpoch, Odometry, PoseDomain
+from shared.transport.map_source import MapSource, load_map
+from shared.transport.service import Service, ServiceConfig
 
 
 class CpfServiceConfig(ServiceConfig, MapSource):

@@ -1,9 +1,10 @@
 """The horizon process: subscribes to ``fix`` and ``odom``, publishes ``pose/robust`` once per fix.
 
-Each incoming fix (one per GNSS epoch) is offered to the position buffer and starts a round at the
+The schedule is :class:`shared.estimators.pipeline.HorizonStage`'s, the one ``setloc eval`` runs:
+each incoming fix (one per GNSS epoch) is offered to the position buffer and starts a round at the
 time of the latest odometry sample, with a deadline of ``robust.budget_s`` (keep it below the GNSS
 period). Rounds run on the SIVIA worker pool when workers are alive (``use_pool``), in this process
-otherwise; a worker that gave no reply is suspended until it answers again (``shared.pool``).
+otherwise; a worker that gave no reply is suspended until it answers again (``shared.transport.pool``).
 Fixes that arrive while a round runs wait; only the newest round is worth running, so older
 pending fixes are buffered without a round of their own (counted). A fix whose position risk
 differs from the one the configuration implies (R, o, q) raises an alarm: it is counted, logged
@@ -15,12 +16,13 @@ from __future__ import annotations
 import collections
 import threading
 
-from shared import keys
-from shared.map_source import MapSource, load_map
-from shared.messages import Fix, Odometry, PoseDomain, ServiceStatus
-from shared.pool import WorkerPool
-from shared.robust import RobustConfig, RobustEstimator
-from shared.service import Service, ServiceConfig
+from shared.estimators.pipeline import HorizonStage
+from shared.estimators.robust import RobustConfig
+from shared.protocol import keys
+from shared.protocol.messages import Fix, Odometry, PoseDomain, ServiceStatus
+from shared.transport.map_source import MapSource, load_map
+from shared.transport.pool import WorkerPool
+from shared.transport.service import Service, ServiceConfig
 
 
 class HorizonServiceConfig(ServiceConfig, MapSource):
@@ -40,7 +42,8 @@ class HorizonService(Service):
         cfg: HorizonServiceConfig = self.config  # type: ignore[assignment]
         bounds = cfg.odometry_bounds()
         self.drivable = load_map(self.bus, cfg)
-        self.core = RobustEstimator(bounds, self.drivable, cfg.robust)
+        self.stage = HorizonStage(bounds, self.drivable, cfg.robust, self.counters, self.log)
+        self.core = self.stage.core
         self.worker_pool = (
             WorkerPool(
                 self.bus, cfg.vehicle, self.core.local_solver(), chunks_per_worker=cfg.chunks_per_worker
@@ -93,56 +96,23 @@ class HorizonService(Service):
         self.fix_in.append(fix)
         self.wake.set()
 
-    def _drain(self) -> list[Fix]:
-        while self.odo_in:
-            if not self.core.on_odometry(self.odo_in.popleft()):
-                self.counters.inc("odometry_out_of_order")
-        fixes = []
-        while self.fix_in:
-            fixes.append(self.fix_in.popleft())
-        return fixes
-
     def _work(self) -> None:
         while not self.stop.is_set():
             if not self.wake.wait(0.2):
                 continue
             self.wake.clear()
-            fixes = self._drain()
-            if not fixes:
+            while self.odo_in:
+                self.stage.on_odometry(self.odo_in.popleft())
+            fixes = []
+            while self.fix_in:
+                fixes.append(self.fix_in.popleft())
+            if not self.stage.offer(fixes):
                 continue
-            mismatches = self.core.risk_mismatches
-            for fix in fixes:
-                self.counters.inc(f"fix_{self.core.on_fix(fix)}")
-            if self.core.risk_mismatches > mismatches:
-                self.counters.inc("alarm_risk_mismatch", self.core.risk_mismatches - mismatches)
-                self.log.warning(
-                    "fix risk %.3g differs from the configured position risk r = %.3g (R, o, q)",
-                    fixes[-1].risk,
-                    self.core.r,
-                )
-            if len(fixes) > 1:
-                self.counters.inc("rounds_skipped", len(fixes) - 1)
             try:
-                pose = self.core.estimate(solver=self.worker_pool)
+                pose = self.stage.round(self.worker_pool)
             except Exception:
                 self.log.exception("round at t=%.3f failed", fixes[-1].t)
                 self.counters.inc("errors")
                 continue
-            if pose is None:
-                self.counters.inc("rounds_waiting_history")
-                continue
-            self.pub.put(pose)
-            self.counters.inc("out")
-            self.counters.timing("round", pose.compute_ms / 1e3)
-            if pose.timed_out:
-                self.counters.inc("rounds_timed_out")
-            if pose.compute_ms > self.config.robust.budget_s * 1e3:
-                self.counters.inc("rounds_over_budget")  # the next rounds keep more time back
-            if not pose.boxes.shape[0]:
-                self.counters.inc("rounds_empty")
-            if pose.workers_lost:
-                self.counters.inc("workers_lost", pose.workers_lost)
-            if pose.outlier_t:
-                self.counters.inc("outliers", len(pose.outlier_t))
-            if pose.dropped_t:
-                self.counters.inc("fixes_dropped", len(pose.dropped_t))
+            if pose is not None:
+                self.pub.put(pose)

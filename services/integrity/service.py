@@ -9,9 +9,8 @@ was cut by its deadline), ``workers_lost``, ``positioner_inconsistent`` (share o
 over the last ``fix_window`` above ``inconsistent_rate``), ``gone:<service>/<instance>`` (a
 liveliness token of the vehicle or of the pool vanished). In simulation (a ``truth`` stream) it adds
 the true horizontal error, whether the truth is inside the domain, and the running counts of the
-Stanford-diagram regions with HPE the true error, HPL the protection level and AL the alert limit:
-unavailable (HPL > AL), nominal (HPE ≤ HPL ≤ AL), misleading (HPL < HPE ≤ AL), hazardously
-misleading (HPL ≤ AL < HPE).
+Stanford-diagram regions and of misleading information, by the rules of
+:mod:`shared.integrity.monitor` (the report applies the same ones).
 """
 
 from __future__ import annotations
@@ -25,11 +24,12 @@ import time
 import numpy as np
 from pydantic import Field
 
-from shared import keys
-from shared.bus import QueryRejected, Request
-from shared.interval import pose_contains
-from shared.messages import Fix, Integrity, Odometry, PoseDomain, Truth
-from shared.service import Service, ServiceConfig
+from shared.integrity.monitor import REGIONS, available, horizontal_pl, stanford_region
+from shared.intervals.interval import pose_contains
+from shared.protocol import keys
+from shared.protocol.messages import Fix, Integrity, Odometry, PoseDomain, Truth
+from shared.transport.bus import QueryRejected, Request
+from shared.transport.service import Service, ServiceConfig
 
 
 class IntegrityConfig(ServiceConfig):
@@ -38,17 +38,6 @@ class IntegrityConfig(ServiceConfig):
     odometry_period_s: float = Field(0.05, gt=0.0)  # until measured from the odometry stream
     fix_window: int = Field(40, ge=1)
     inconsistent_rate: float = Field(0.25, ge=0.0, le=1.0)
-
-
-REGIONS = ("nominal", "misleading", "hazardously_misleading", "unavailable")
-
-
-def stanford_region(hpe: float, hpl: float, al: float) -> str:
-    if hpl > al:
-        return "unavailable"
-    if hpe <= hpl:
-        return "nominal"
-    return "misleading" if hpe <= al else "hazardously_misleading"
 
 
 class IntegrityService(Service):
@@ -68,6 +57,7 @@ class IntegrityService(Service):
             poses=0,
             truth_inside=0,
             truth_outside=0,
+            misleading_information=0,
             stale_pose=0,
             deadline_misses=0,
             workers_lost=0,
@@ -155,14 +145,13 @@ class IntegrityService(Service):
         with self.lock:
             self.last_pose, self.last_pose_at = pose, time.monotonic()
             self.counts["poses"] += 1
-            hpl = pose.pl.horizontal if pose.pl is not None else math.inf
-            available = pose.mode != "initializing" and hpl <= cfg.alert_limit_m
+            hpl = horizontal_pl(pose)
             msg = Integrity(
                 t=pose.t,
                 R=pose.R,
                 pl=pose.pl,
                 alert_limit=cfg.alert_limit_m,
-                available=available,
+                available=available(pose, cfg.alert_limit_m),
                 stale=False,
                 alarms=self._alarms(pose, False),
             )
@@ -173,6 +162,7 @@ class IntegrityService(Service):
                 msg.true_error, msg.truth_inside = err, inside
                 self.counts["truth_inside" if inside else "truth_outside"] += 1
                 self.counts[stanford_region(err, hpl, cfg.alert_limit_m)] += 1
+                self.counts["misleading_information"] += int(err > hpl)
             msg.counters = dict(self.counts)
             self.latest = msg
         self.pub.put(msg)

@@ -13,11 +13,11 @@ import queue
 import threading
 import time
 
-from shared import keys
-from shared.map_source import MapSource, load_map
-from shared.messages import Fix, GnssEpoch, PoseDomain
-from shared.positioner import Positioner, PositionerConfig
-from shared.service import Service, ServiceConfig
+from shared.estimators.positioner import Positioner, PositionerConfig
+from shared.protocol import keys
+from shared.protocol.messages import Fix, GnssEpoch, PoseDomain
+from shared.transport.map_source import MapSource, load_map
+from shared.transport.service import Service, ServiceConfig
 
 
 class PositionerServiceConfig(ServiceConfig, MapSource):

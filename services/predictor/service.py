@@ -17,20 +17,17 @@ import time
 
 from pydantic import Field
 
-from shared import keys
-from shared.bus import QueryRejected, Request
-from shared.map_source import MapSource, load_map
-from shared.messages import Odometry, PoseDomain
-from shared.predictor import Predictor, PredictorConfig
-from shared.raster import RoadRaster
-from shared.road import RoadContractor
-from shared.service import Service, ServiceConfig
+from shared.estimators.predictor import Predictor, PredictorConfig
+from shared.protocol import keys
+from shared.protocol.messages import Odometry, PoseDomain
+from shared.transport.bus import QueryRejected, Request
+from shared.transport.map_source import MapSource, load_map
+from shared.transport.service import Service, ServiceConfig
 
 
 class PredictorServiceConfig(ServiceConfig, MapSource):
     predictor: PredictorConfig = PredictorConfig()
     ring_s: float = Field(300.0, gt=0.0)
-    raster_cell: float | None = Field(0.25, gt=0.0)
     #: answer raw pings on setloc/<veh>/probe/ping with the same bytes on setloc/<veh>/probe/pong, so
     #: that a bench can compare the bus's own latency between the same processes
     probe: bool = False
@@ -46,10 +43,7 @@ class PredictorService(Service):
     def setup(self) -> None:
         cfg: PredictorServiceConfig = self.config  # type: ignore[assignment]
         bounds = cfg.odometry_bounds()
-        dmap = load_map(self.bus, cfg)
-        road = RoadContractor(dmap, dims=(0, 1), planar=True)
-        raster = RoadRaster.from_map(dmap, cfg.raster_cell) if cfg.raster_cell else None
-        self.core = Predictor(bounds, road, raster, cfg.predictor)
+        self.core = Predictor(bounds, load_map(self.bus, cfg), cfg.predictor)
         self.ring: collections.deque[PoseDomain] = collections.deque()
         self.ring_t: collections.deque[float] = collections.deque()
         self.ring_lock = threading.Lock()

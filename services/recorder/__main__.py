@@ -1,5 +1,5 @@
 import sys
 
-from services.recorder.service import Recorder
+from services.recorder.service import RecorderService
 
-sys.exit(Recorder.main())
+sys.exit(RecorderService.main())

@@ -12,10 +12,10 @@ import threading
 import time
 from pathlib import Path
 
-from shared import keys
-from shared.messages import Message, encode
-from shared.runlog import RunWriter
-from shared.service import Service, ServiceConfig
+from shared.protocol import keys
+from shared.protocol.messages import Message, encode
+from shared.protocol.runlog import RunWriter
+from shared.transport.service import Service, ServiceConfig
 
 
 class RecorderConfig(ServiceConfig):
@@ -23,7 +23,7 @@ class RecorderConfig(ServiceConfig):
     flush_period_s: float = 1.0
 
 
-class Recorder(Service):
+class RecorderService(Service):
     """Records every valid message of one vehicle into a run folder."""
 
     name = "recorder"

@@ -1,9 +1,9 @@
 """The SIVIA pool worker: a queryable ``setloc/*/sivia/job/<worker>`` and a liveliness token
 ``setloc/pool/alive/sivia_worker/<worker>``.
 
-Each job is a chunk of a horizon round (:class:`~shared.messages.SiviaJob`): the worker rebuilds the
+Each job is a chunk of a horizon round (:class:`~shared.protocol.messages.SiviaJob`): the worker rebuilds the
 round's horizon contractor (Alg. 5–6) from the job, runs SIVIA on the chunk within the job's budget
-and replies with every box, pending ones included (:class:`~shared.messages.SiviaResult`). The map
+and replies with every box, pending ones included (:class:`~shared.protocol.messages.SiviaResult`). The map
 of a job is fetched by id (``setloc/map/<id>``) on a thread of its own the first time it is seen,
 with its road contractor and raster, and kept; until it is ready, and for a job that waited past
 its deadline, the chunk goes back whole at once (``status``), so a worker never falls behind its
@@ -21,15 +21,16 @@ import numba
 import numpy as np
 from pydantic import Field
 
-from shared import keys
-from shared.bus import QueryRejected, Request
-from shared.drivable import DrivableMap, MapError
-from shared.map_source import fetch_map
-from shared.messages import MAX_BOXES, SiviaJob, SiviaResult, decode, encode
-from shared.raster import RoadRaster
-from shared.road import RoadContractor
-from shared.robust import HorizonProblem
-from shared.service import Service, ServiceConfig
+from shared.estimators.robust import HorizonProblem
+from shared.map.drivable import DrivableMap, MapError
+from shared.map.pose_road import pose_road
+from shared.map.raster import RoadRaster
+from shared.map.road import RoadContractor
+from shared.protocol import keys
+from shared.protocol.messages import MAX_BOXES, SiviaJob, SiviaResult, decode, encode
+from shared.transport.bus import QueryRejected, Request
+from shared.transport.map_source import fetch_map
+from shared.transport.service import Service, ServiceConfig
 
 
 class SiviaWorkerConfig(ServiceConfig):
@@ -60,14 +61,13 @@ class SiviaWorker(Service):
     def warm_up(self) -> None:
         """Run one whole job (through the codec, on a one-facet map) before going alive, so that no
         real job pays for a compilation."""
-        from shared.horizon import warm_up
+        from shared.estimators.horizon_contractor import warm_up
 
         warm_up()
         tiny = DrivableMap(
             "warm-up", np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 0.0]]), np.array([[0, 1, 2]])
         )
-        road = RoadContractor(tiny, dims=(0, 1), planar=True)
-        raster = RoadRaster.from_map(tiny, 1.0)
+        road, raster = pose_road(tiny, 1.0)
         odo = np.column_stack([np.arange(21) * 0.05, np.ones(21), np.zeros(21)])
         fixes = np.array([[[0.0, 3.0], [0.0, 3.0]], [[0.5, 3.5], [0.0, 3.0]]])
         problem = HorizonProblem(
@@ -113,9 +113,8 @@ class SiviaWorker(Service):
         t0 = time.perf_counter()
         try:
             dmap = fetch_map(self.bus, map_id, cfg.map_timeout_s)
-            road = RoadContractor(dmap, dims=(0, 1), planar=True)
+            road, raster = pose_road(dmap, cell)
             road.warm_up()
-            raster = RoadRaster.from_map(dmap, cell) if cell else None
         except (MapError, ValueError) as err:
             self.counters.inc("map_errors")
             self.log.error("map %s: %s", map_id, err)

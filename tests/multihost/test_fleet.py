@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from shared.runlog import read_run
-from sim_feeder.offline import pose_contains
+from shared.intervals.interval import pose_contains
+from shared.protocol.runlog import read_run
 from tests.conftest import ROOT, free_port
 from tests.multihost.conftest import clean_env
 

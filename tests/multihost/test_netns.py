@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from deploy.netns import Lab
-from shared import keys
-from shared.runlog import read_run
-from sim_feeder.offline import pose_contains
+from shared.intervals.interval import pose_contains
+from shared.protocol import keys
+from shared.protocol.runlog import read_run
 from tests.multihost.conftest import ZENOH, HostProc, clean_env, stop_all
 
 pytestmark = [pytest.mark.multihost, pytest.mark.usefixtures("netns")]

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from deploy.certs import make_certs
-from shared import keys
-from shared.bus import Bus, BusConfig, BusError
-from shared.messages import Odometry, PoseDomain, SiviaResult
+from shared.protocol import keys
+from shared.protocol.messages import Odometry, PoseDomain, SiviaResult
+from shared.transport.bus import Bus, BusConfig, BusError
 from tests.conftest import free_port
 from tests.multihost.conftest import ZENOH
 
@@ -150,7 +150,7 @@ def test_tls_and_access_control_on_the_pipeline(tmp_path, procs, wait_for):
 
 def sivia_job():
     """A small valid job (the worker's own warm-up problem, on the scenario's map id)."""
-    from shared.robust import HorizonProblem
+    from shared.estimators.robust import HorizonProblem
 
     odo = np.column_stack([np.arange(21) * 0.05, np.ones(21), np.zeros(21)])
     problem = HorizonProblem(

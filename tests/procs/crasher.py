@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from shared.service import Service, ServiceConfig
+from shared.transport.service import Service, ServiceConfig
 
 
 class CrasherConfig(ServiceConfig):

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import sys
 
-from shared import keys
-from shared.bus import Request
-from shared.messages import SiviaJob, SiviaResult
-from shared.service import Service, ServiceConfig
+from shared.protocol import keys
+from shared.protocol.messages import SiviaJob, SiviaResult
+from shared.transport.bus import Request
+from shared.transport.service import Service, ServiceConfig
 
 
 class EchoConfig(ServiceConfig):

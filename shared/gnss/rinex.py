@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.ephemeris import BDT_OFFSET, Ephemeris, ephemeris_from_georinex, gps_seconds
+from shared.gnss.ephemeris import BDT_OFFSET, Ephemeris, ephemeris_from_georinex, gps_seconds
 
 Array = np.ndarray
 

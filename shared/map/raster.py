@@ -1,6 +1,6 @@
 """A raster road contractor: the drivable footprint on a grid, contracted through an integral image.
 
-The exact planar road contractor (:mod:`shared.road`, Alg. 3) clips every candidate facet against the
+The exact planar road contractor (:mod:`shared.map.road`, Alg. 3) clips every candidate facet against the
 box; inside the horizon contractor (Alg. 6, lines 4 and 11) it would run after every propagation
 step, for every box, which is most of a round's cost. This one answers in a few integral-image
 look-ups instead, and it is still guaranteed:
@@ -23,9 +23,9 @@ import math
 import numba
 import numpy as np
 
-from shared import interval as iv
-from shared.drivable import DrivableMap
-from shared.kernels import dn, kernel_array, up
+from shared.intervals import interval as iv
+from shared.intervals.compiled import dn, kernel_array, up
+from shared.map.drivable import DrivableMap
 
 Array = np.ndarray
 

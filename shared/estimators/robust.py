@@ -20,7 +20,7 @@ configuration is by target ``R``, ``o`` and ``q``, from which the position risk 
 compared with the ``r`` each fix carries.
 
 A round is a :class:`HorizonProblem`: the data a SIVIA needs, so that a pool worker can rebuild it
-from a :class:`~shared.messages.SiviaJob` and solve a chunk of the initial domain.
+from a :class:`~shared.protocol.messages.SiviaJob` and solve a chunk of the initial domain.
 """
 
 from __future__ import annotations
@@ -34,16 +34,17 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared import interval as iv
-from shared.contractors import Chain, Contractor
-from shared.drivable import DrivableMap
-from shared.history import OdometryBuffer, PositionBuffer
-from shared.horizon import HorizonContractor, propagate
-from shared.messages import Fix, Odometry, PoseDomain, SiviaJob
-from shared.raster import RoadRaster
-from shared.risk import pose_risk, position_risk_for
-from shared.road import RoadContractor
-from shared.sivia import DimensionFirst, LargestFirst, Subpaving, sivia
+from shared.estimators.history import OdometryBuffer, PositionBuffer
+from shared.estimators.horizon_contractor import HorizonContractor, propagate
+from shared.integrity.risk import pose_risk, position_risk_for
+from shared.intervals import interval as iv
+from shared.intervals.contractors import Chain, Contractor
+from shared.intervals.sivia import DimensionFirst, LargestFirst, Subpaving, sivia
+from shared.map.drivable import DrivableMap
+from shared.map.pose_road import pose_road
+from shared.map.raster import RoadRaster
+from shared.map.road import RoadContractor
+from shared.protocol.messages import Fix, Odometry, PoseDomain, SiviaJob
 
 Array = np.ndarray
 
@@ -63,6 +64,9 @@ class RobustConfig(BaseModel):
     raster_cell: float | None = Field(0.25, gt=0.0)  # road raster inside the passes (None: off)
     min_fixes: int = Field(3, ge=1)  # no domain from fewer buffered fixes (nor from ≤ q)
     prior: bool = True  # use the previous domain, propagated, as the prior
+    #: the round schedule: a round at the first fix at least this long after the last round's fix
+    #: (0: a round per fix, the live default; longer spacings make long offline evaluations cheaper)
+    round_every_s: float = Field(0.0, ge=0.0)
     drop_outliers: bool = True
 
     @property
@@ -212,9 +216,7 @@ class RobustEstimator:
         self.positions = PositionBuffer(self.config.o, self.config.density)
         self.odometry = OdometryBuffer()
         self.map_id = drivable.map_id if drivable is not None else None
-        self.road = RoadContractor(drivable, dims=(0, 1), planar=True) if drivable is not None else None
-        cell = self.config.raster_cell
-        self.raster = RoadRaster.from_map(drivable, cell) if drivable is not None and cell else None
+        self.road, self.raster = pose_road(drivable, self.config.raster_cell) if drivable else (None, None)
         self.r = self.config.r  # position risk of the fixes, from R, o and q (Eq. 12 inverted)
         self.risk_mismatches = 0
         self.last: PoseDomain | None = None  # the last non-empty robust domain
@@ -234,7 +236,7 @@ class RobustEstimator:
 
     def warm_up(self) -> None:
         """Compile the kernels before the first round (so that no round pays for a compilation)."""
-        from shared.horizon import warm_up
+        from shared.estimators.horizon_contractor import warm_up
 
         warm_up()
         if self.road is not None:
@@ -417,6 +419,7 @@ class RobustEstimator:
             self.reserve_s *= 0.99
         pose.workers_used, pose.workers_lost = used, lost
         pose.outlier_t, pose.dropped_t = outliers, dropped
+        pose.fix_t = [float(t) for t in p.fix_t] if p is not None else []
         if boxes.shape[0]:
             self.last = pose
         return pose

@@ -31,9 +31,9 @@ import numba
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.drivable import DrivableMap
-from shared.messages import GnssEpoch, Odometry, PoseDomain, ProtectionLevels
-from shared.raster import rasterize
+from shared.map.drivable import DrivableMap
+from shared.map.raster import rasterize
+from shared.protocol.messages import GnssEpoch, Odometry, PoseDomain, ProtectionLevels
 
 Array = np.ndarray
 

@@ -1,21 +1,45 @@
-"""Where a process gets its drivable map (a mesh file, the bus ``setloc/map/<id>``, or a scenario)
-and its odometry error bounds (stated, or the scenario's)."""
+"""Where a process gets its drivable map (a mesh file, the bus ``setloc/map/<id>``, or a named scenario)
+and its odometry error bounds (stated, or the scenario's).
+
+A scenario is resolved by the *scenario provider* registered under the ``setloc.scenarios`` entry-point
+group (the simulator registers ``sim_feeder.provider``): this layer knows the provider's two functions,
+``drivable_map(name)`` and ``odometry_bounds(name)``, and nothing of the simulator behind them.
+"""
 
 from __future__ import annotations
 
 import time
+from functools import cache
+from importlib.metadata import entry_points
+from typing import Protocol
 
 from pydantic import BaseModel, Field
 
-from shared import keys
-from shared.bus import Bus, BusError
-from shared.drivable import DrivableMap, MapError
-from shared.messages import MapData
+from shared.map.drivable import DrivableMap, MapError
+from shared.protocol import keys
+from shared.protocol.messages import MapData
+from shared.transport.bus import Bus, BusError
+
+PROVIDER_GROUP = "setloc.scenarios"
+
+
+class ScenarioProvider(Protocol):
+    def drivable_map(self, name: str) -> DrivableMap: ...
+    def odometry_bounds(self, name: str) -> dict[str, float]: ...
+
+
+@cache
+def scenario_provider() -> ScenarioProvider:
+    """The installed scenario provider (the first one registered under ``setloc.scenarios``)."""
+    found = sorted(entry_points(group=PROVIDER_GROUP), key=lambda ep: ep.name)
+    if not found:
+        raise MapError(f"no scenario provider is installed (entry-point group {PROVIDER_GROUP!r})")
+    return found[0].load()
 
 
 class MapSource(BaseModel):
     """``map_file`` (PLY/OBJ/GLB in the local ENU frame) wins over ``map_id`` (fetched once from the
-    bus) which wins over ``scenario`` (the simulator's city, built locally)."""
+    bus) which wins over ``scenario`` (a named scenario's map, built locally by the provider)."""
 
     map_file: str | None = None
     map_id: str | None = None
@@ -30,9 +54,7 @@ class MapSource(BaseModel):
         if bounds is None:
             if not self.scenario:
                 raise ValueError("set the odometry bounds (bounds.dv_rel, .dv_abs, .dw) or a scenario")
-            from sim_feeder.scenario import load_scenario
-
-            bounds = load_scenario(self.scenario).odometry.bounds()
+            bounds = scenario_provider().odometry_bounds(self.scenario)
         missing = {"dv_rel", "dv_abs", "dw"} - set(bounds)
         if missing:
             raise ValueError(f"the odometry bounds lack {', '.join(sorted(missing))}")
@@ -59,10 +81,5 @@ def load_map(bus: Bus, src: MapSource) -> DrivableMap:
     if src.map_id:
         return fetch_map(bus, src.map_id, src.map_timeout_s)
     if src.scenario:
-        from sim_feeder.city import build_city
-        from sim_feeder.scenario import load_scenario
-
-        scn = load_scenario(src.scenario)
-        city = build_city(scn.city, scn.seed)
-        return DrivableMap.from_mesh(city.drivable, city.map_id)
+        return scenario_provider().drivable_map(src.scenario)
     raise MapError("no map: set map_file, map_id or scenario")

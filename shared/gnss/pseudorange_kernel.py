@@ -1,10 +1,6 @@
-"""Compiled (numba) versions of the hot contractors; the numpy code in ``shared.contractors`` is the
-reference they are tested against.
-
-Each kernel walks one box at a time with scalar interval arithmetic, rounding every bound outward
-exactly as :mod:`shared.interval` does (``r ∓ (|r|·2⁻⁵² + 2⁻¹⁰⁷⁴)``), and runs the boxes of a batch
-in parallel (``prange``). Kernels are compiled once and cached on disk (``cache=True``); call
-:func:`warm_up` before a service announces itself alive.
+"""The compiled (numba) pseudorange contractor (Eq. 2, Fig. 5) with linear constraints (the map's
+planes) in one pass; the numpy ``Pseudorange`` of :mod:`shared.intervals.contractors` is the reference
+it is tested against. Call :func:`warm_up` before a service announces itself alive.
 """
 
 from __future__ import annotations
@@ -14,33 +10,9 @@ from collections.abc import Sequence
 import numba
 import numpy as np
 
+from shared.intervals.compiled import EPS, dn, kernel_array, up
+
 Array = np.ndarray
-
-_EPS = 2.0**-52
-_TINY = 2.0**-1074
-
-
-_MAX = float(np.finfo(np.float64).max)
-
-
-def kernel_array(a: Array, dtype: type = float) -> Array:
-    """``a`` as a C-contiguous, writable array for a compiled kernel. Arrays decoded from a message
-    are read-only views, and numba compiles (seconds, cold) a separate version for those."""
-    return np.require(a, dtype=dtype, requirements=["C_CONTIGUOUS", "WRITEABLE"])
-
-
-@numba.njit(cache=True, inline="always")
-def dn(x: float) -> float:
-    """Outward rounding of a lower bound in compiled code (see ``shared.interval.down``)."""
-    r = x - (abs(x) * _EPS + _TINY)
-    return r if r == r else _MAX  # +inf (overflow) or NaN: see shared.interval.down
-
-
-@numba.njit(cache=True, inline="always")
-def up(x: float) -> float:
-    """Outward rounding of an upper bound in compiled code (see ``shared.interval.up``)."""
-    r = x + (abs(x) * _EPS + _TINY)
-    return r if r == r else -_MAX
 
 
 @numba.njit(cache=True, inline="always")
@@ -175,7 +147,7 @@ def pseudorange_linear_kernel(
                 inv = 1.0 / ai
                 p, q = tl[i] * inv, th[i] * inv
                 xl, xh = min(p, q), max(p, q)
-                xl, xh = dn(xl - abs(xl) * _EPS), up(xh + abs(xh) * _EPS)
+                xl, xh = dn(xl - abs(xl) * EPS), up(xh + abs(xh) * EPS)
                 x[i, 0], x[i, 1] = max(x[i, 0], xl), min(x[i, 1], xh)
                 if not (x[i, 0] <= x[i, 1]):
                     ok = False
@@ -189,7 +161,8 @@ def pseudorange_linear_kernel(
 class PseudorangeKernel:
     """Compiled contractor: pseudoranges (Eq. 2) then linear constraints (e.g. map planes), one pass.
 
-    Same constraints as ``Chain([Pseudorange(...), Linear(...), ...])`` of :mod:`shared.contractors`.
+    Same constraints as ``Chain([Pseudorange(...), Linear(...), ...])`` of
+    :mod:`shared.intervals.contractors`.
     """
 
     def __init__(

@@ -8,7 +8,16 @@ from __future__ import annotations
 
 import re
 
-from shared.messages import Fix, GnssEpoch, Integrity, Message, Odometry, PoseDomain, ServiceStatus, Truth
+from shared.protocol.messages import (
+    Fix,
+    GnssEpoch,
+    Integrity,
+    Message,
+    Odometry,
+    PoseDomain,
+    ServiceStatus,
+    Truth,
+)
 
 ROOT = "setloc"
 POOL = "pool"

@@ -1,4 +1,5 @@
-"""The SIVIA worker pool as seen from the horizon: a :data:`~shared.robust.Solver` over Zenoh (§VII-B).
+"""The SIVIA worker pool as seen from the horizon: a :data:`~shared.estimators.robust.Solver` over
+Zenoh (§VII-B).
 
 One round: a short in-process SIVIA splits the initial domain into a frontier of chunks (the boxes
 left after a few contractions, so that the chunks hold the work evenly); the chunks are grouped
@@ -30,11 +31,11 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from shared import interval as iv
-from shared import keys
-from shared.bus import Bus, BusError, QueryTimeout
-from shared.messages import MAX_BOXES, SiviaResult
-from shared.robust import HorizonProblem, LocalSolver, RoundResult
+from shared.estimators.robust import HorizonProblem, LocalSolver, RoundResult
+from shared.intervals import interval as iv
+from shared.protocol import keys
+from shared.protocol.messages import MAX_BOXES, SiviaResult
+from shared.transport.bus import Bus, BusError, QueryTimeout
 
 Array = np.ndarray
 log = logging.getLogger("setloc.pool")

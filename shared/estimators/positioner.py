@@ -4,7 +4,7 @@ The estimator is a small state machine with explicit inputs, driven by the posit
 ``setloc eval`` offline and by tests alike:
 
 - ``on_pose(pose)``: remembers the latest pose domain, the prior of the next epochs;
-- ``on_epoch(epoch, budget_s)``: returns a :class:`shared.messages.Fix`.
+- ``on_epoch(epoch, budget_s)``: returns a :class:`shared.protocol.messages.Fix`.
 
 For each epoch: satellites under the C/N0 mask are dropped; each pseudorange interval is
 ``ρ ± α·σ`` with α from Eq. (6) for the position risk ``r`` and the epoch's satellite count ``m``;
@@ -28,14 +28,14 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared import interval as iv
-from shared.contractors import Chain, Contractor, Fixpoint, QRelax
-from shared.drivable import DrivableMap
-from shared.kernels import PseudorangeKernel
-from shared.messages import Fix, GnssEpoch, PoseDomain
-from shared.risk import position_risk_for, pseudorange_alpha
-from shared.road import RoadContractor
-from shared.sivia import sivia
+from shared.gnss.pseudorange_kernel import PseudorangeKernel
+from shared.integrity.risk import position_risk_for, pseudorange_alpha
+from shared.intervals import interval as iv
+from shared.intervals.contractors import Chain, Contractor, Fixpoint, QRelax
+from shared.intervals.sivia import sivia
+from shared.map.drivable import DrivableMap
+from shared.map.road import RoadContractor
+from shared.protocol.messages import Fix, GnssEpoch, PoseDomain
 
 Array = np.ndarray
 
@@ -95,7 +95,7 @@ class Positioner:
         """Compile the kernels (numba caches them on disk) before the first real epoch."""
         if self.road is not None:
             self.road.warm_up()
-        from shared.kernels import warm_up
+        from shared.gnss.pseudorange_kernel import warm_up
 
         warm_up()
 

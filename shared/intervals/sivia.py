@@ -17,8 +17,8 @@ from typing import Literal
 
 import numpy as np
 
-from shared import interval as iv
-from shared.contractors import Contractor
+from shared.intervals import interval as iv
+from shared.intervals.contractors import Contractor
 
 Array = np.ndarray
 Bisector = Callable[[Array], Array]

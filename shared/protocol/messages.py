@@ -304,6 +304,8 @@ class PoseDomain(Message):
     # (the outliers the q-relaxation rejected) and of fixes dropped because more than q were wrong
     outlier_t: Annotated[list[float], Field(max_length=256)] = []
     dropped_t: Annotated[list[float], Field(max_length=256)] = []
+    # and the data times of the fixes the round's horizon held (its inputs, for replays to compare)
+    fix_t: Annotated[list[float], Field(max_length=256)] = []
     # Gaussian estimators (cpf/pose, §II-C): the covariance of (e, n, ψ), row-major 3×3; the boxes are
     # then the point ± k·σ per axis, with the k the risk R stands for
     cov: Vector | None = None

@@ -17,8 +17,8 @@ from typing import IO, Any
 
 import msgpack
 
-from shared import keys
-from shared.messages import Message, MessageError, decode, encode
+from shared.protocol import keys
+from shared.protocol.messages import Message, MessageError, decode, encode
 
 RUN_INFO = "run.json"
 
@@ -77,13 +77,12 @@ class RunLog:
     ) -> list[tuple[float, Message]]:
         """(t_wall, message) of one stream (e.g. ``"pose"``) of the run's vehicle, in log order; only
         from the log ``origin`` (a file stem) when given."""
-        veh = vehicle or self.info.get("vehicle", "car1")
-        key = keys.stream(veh, name)
-        return [
-            (tw, m)
-            for (tw, k, m), o in zip(self.records, self.origins, strict=True)
-            if k == key and (origin is None or o == origin)
-        ]
+        return [(tw, m) for tw, m, o in self.stream_with_origin(name, vehicle) if origin in (None, o)]
+
+    def stream_with_origin(self, name: str, vehicle: str | None = None) -> list[tuple[float, Message, str]]:
+        """(t_wall, message, log) of one stream of the run's vehicle, in log order."""
+        key = keys.stream(vehicle or self.info.get("vehicle", "car1"), name)
+        return [(tw, m, o) for (tw, k, m), o in zip(self.records, self.origins, strict=True) if k == key]
 
 
 def write_info(folder: str | Path, **info: Any) -> Path:

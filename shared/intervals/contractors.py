@@ -3,7 +3,7 @@
 A contractor maps boxes of shape ``(k, d, 2)`` to boxes of the same shape, each one a subset of its
 input that keeps every point satisfying the contractor's constraint (a contractor never removes a
 solution). A box that is proven to hold no solution comes back empty (``lo > hi`` in some
-component, see :mod:`shared.interval`). Road and map contractors of later stages implement the same
+component, see :mod:`shared.intervals.interval`). Road and map contractors of later stages implement the same
 interface: ``__call__(boxes) -> boxes``.
 """
 
@@ -14,7 +14,7 @@ from typing import Protocol
 
 import numpy as np
 
-from shared import interval as iv
+from shared.intervals import interval as iv
 
 Array = np.ndarray
 

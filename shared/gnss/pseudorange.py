@@ -17,10 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.ephemeris import C, EphemerisError, satellites_at_reception
-from shared.geodesy import LocalFrame, ecef_to_geodetic, enu_rotation
-from shared.messages import GnssEpoch, Satellite
-from shared.rinex import Navigation, ObservationEpoch
+from shared.gnss.ephemeris import C, EphemerisError, satellites_at_reception
+from shared.gnss.geodesy import LocalFrame, ecef_to_geodetic, enu_rotation
+from shared.gnss.rinex import Navigation, ObservationEpoch
+from shared.protocol.messages import GnssEpoch, Satellite
 
 Array = np.ndarray
 

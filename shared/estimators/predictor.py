@@ -24,12 +24,12 @@ import numba
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared import interval as iv
-from shared.horizon import _segment, macro_segments
-from shared.kernels import dn, kernel_array, up
-from shared.messages import Odometry, PoseDomain, PoseMode, ProtectionLevels
-from shared.raster import RoadRaster
-from shared.road import RoadContractor
+from shared.estimators.horizon_contractor import _segment, macro_segments
+from shared.intervals import interval as iv
+from shared.intervals.compiled import dn, kernel_array, up
+from shared.map.drivable import DrivableMap
+from shared.map.pose_road import pose_road
+from shared.protocol.messages import Odometry, PoseDomain, PoseMode, ProtectionLevels
 
 Array = np.ndarray
 
@@ -42,6 +42,7 @@ class PredictorConfig(BaseModel):
     robust_mode_s: float = Field(1.0, ge=0.0)  # "robust" while the robust estimate is this young
     odometry_buffer_s: float = Field(30.0, gt=0.0)  # how far back a robust estimate can be caught up
     road: bool = True  # contract with the road after every step
+    raster_cell: float | None = Field(0.25, gt=0.0)  # the road raster's cell (m); None: exact road only
     exact_road: bool = False  # also with the exact facet contractor after the raster (slower, tighter)
 
 
@@ -85,8 +86,9 @@ def protection_levels(boxes: Array, point: Array) -> ProtectionLevels:
 def _sample_segments(
     odo: Array, dv_rel: float, dv_abs: float, dw: float
 ) -> tuple[Array, Array]:  # pragma: no cover
-    """:func:`~shared.horizon.macro_segments` over each interval of ``odo`` (n, 3), the speed and yaw
-    rate widened by their bounds and rounded outward (as ``HorizonContractor`` does)."""
+    """:func:`~shared.estimators.horizon_contractor.macro_segments` over each interval of ``odo``
+    (n, 3), the speed and yaw rate widened by their bounds and rounded outward (as
+    ``HorizonContractor`` does)."""
     n = odo.shape[0] - 1
     vlo, vhi, wlo, whi = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     for i in range(n):
@@ -148,12 +150,12 @@ class Predictor:
     def __init__(
         self,
         bounds: dict[str, float],
-        road: RoadContractor | None = None,
-        raster: RoadRaster | None = None,
+        drivable: DrivableMap | None = None,
         config: PredictorConfig | None = None,
     ) -> None:
         self.config = config or PredictorConfig()
         self.bounds = dict(bounds)
+        road, raster = pose_road(drivable, self.config.raster_cell) if drivable else (None, None)
         on = self.config.road
         self.raster = raster if on else None
         # the exact contractor runs when asked, or when there is no raster to stand in for it

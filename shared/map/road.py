@@ -18,9 +18,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from shared import interval as iv
-from shared.drivable import DrivableMap
-from shared.kernels import dn, up
+from shared.intervals import interval as iv
+from shared.intervals.compiled import dn, up
+from shared.map.drivable import DrivableMap
 
 Array = np.ndarray
 MARGIN_REL = 2.0**-40

@@ -15,9 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.interval import pose_contains
-from shared.messages import PoseDomain
-from shared.risk import misses_allowed
+from shared.integrity.monitor import stanford_counts
+from shared.integrity.risk import misses_allowed
+from shared.intervals.interval import pose_contains
+from shared.protocol.messages import PoseDomain
 
 Array = np.ndarray
 
@@ -142,6 +143,7 @@ def table_one(s: Series, alert_limit: float) -> dict[str, float | int | None]:
     risk = float(np.max(a.R[ok])) if ok.any() else 1.0
     q = lambda x, p: float(np.percentile(x, p)) if x.size else None  # noqa: E731
     inconsistent = misses + unavailable  # an epoch without a domain holds nothing
+    regions = stanford_counts(hpe, a.hpl[ok], alert_limit)  # the live monitor's rules
     return {
         "epochs": n,
         "epochs_before_start": int(s.t.size - n),
@@ -160,6 +162,7 @@ def table_one(s: Series, alert_limit: float) -> dict[str, float | int | None]:
         "conf_radius_mean_m": float(np.mean(a.radius[ok])) if ok.any() else None,
         "conf_radius_p95_m": q(a.radius[ok], 95),
         "hpl_median_m": q(a.hpl[ok], 50),
-        "misleading_epochs": int(np.sum(ok & (a.hpe > a.hpl))),
-        "hazardous_epochs": int(np.sum(ok & (a.hpe > alert_limit) & (a.hpl <= alert_limit))),
+        "misleading_epochs": regions["misleading_information"],
+        "hazardous_epochs": regions["hazardously_misleading"],
+        "stanford": regions,
     }

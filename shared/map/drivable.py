@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from shared import interval as iv
-from shared.messages import MapData
+from shared.intervals import interval as iv
+from shared.protocol.messages import MapData
 
 Array = np.ndarray
 

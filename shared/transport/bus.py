@@ -1,6 +1,6 @@
 """The one module that knows Zenoh: sessions, typed publish/subscribe/query, liveliness, asyncio bridge.
 
-Every payload is encoded and validated here (``shared.messages``); an invalid message is counted per
+Every payload is encoded and validated here (``shared.protocol.messages``); an invalid message is counted per
 kind and logged at a limited rate, and the callback never sees it — a process never dies of a bad
 message. Exceptions raised by user callbacks are caught and counted too (Zenoh would only print them).
 
@@ -33,7 +33,7 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 import zenoh
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
-from shared.messages import Message, MessageError, decode, decode_json, encode, encode_json
+from shared.protocol.messages import Message, MessageError, decode, decode_json, encode, encode_json
 
 log = logging.getLogger("setloc.bus")
 

@@ -16,11 +16,11 @@ one heading change and one body-frame displacement computed once per round from 
 rotated by each box's heading interval; nodes sit every ``macro`` samples and at every fix time.
 ``macro = 1`` is the per-sample model of the paper.
 
-Every bound is rounded outward (as in :mod:`shared.interval`); sin and cos are enclosed with the
+Every bound is rounded outward (as in :mod:`shared.intervals.interval`); sin and cos are enclosed with the
 same extremum test and 16-ulp widening. The heading is intersected directly: every result derives
 from the one input heading interval through additive steps, so all of them lie in the same
 (unwrapped) branch and no (cos ψ, sin ψ) round trip is needed inside a box. The road contraction
-inside the passes (Alg. 6, lines 4 and 11) uses the road raster (:mod:`shared.raster`) when one
+inside the passes (Alg. 6, lines 4 and 11) uses the road raster (:mod:`shared.map.raster`) when one
 is given; the exact facet contractor is applied to the result by the estimator.
 """
 
@@ -31,9 +31,9 @@ import math
 import numba
 import numpy as np
 
-from shared import interval as iv
-from shared.kernels import dn, kernel_array, up
-from shared.raster import RoadRaster, raster_contract
+from shared.intervals import interval as iv
+from shared.intervals.compiled import dn, kernel_array, up
+from shared.map.raster import RoadRaster, raster_contract
 
 Array = np.ndarray
 
@@ -51,7 +51,7 @@ def _grid_in(lo: float, hi: float, offset: float) -> bool:
 
 @numba.njit(cache=True)
 def _trig(lo: float, hi: float, sine: bool) -> tuple[float, float]:  # pragma: no cover (compiled)
-    """Enclosure of cos or sin over [lo, hi], as ``shared.interval.cos`` / ``sin`` compute it."""
+    """Enclosure of cos or sin over [lo, hi], as ``shared.intervals.interval.cos`` / ``sin`` compute it."""
     if not (hi - lo < _TWO_PI):
         return -1.0, 1.0
     a, b = (math.sin(lo), math.sin(hi)) if sine else (math.cos(lo), math.cos(hi))
@@ -280,7 +280,7 @@ class HorizonContractor:
     ``odometry`` is (N + 1, 3): t, speed, yaw rate, the last sample at the time of the boxes;
     ``bounds``: ``dv_rel``, ``dv_abs`` (|v − v_meas| ≤ dv_rel·|v_meas| + dv_abs) and ``dw``.
     ``macro`` samples are composed into one rotated macro-step (1 = the per-sample model of the
-    paper); ``road`` is an optional :class:`~shared.raster.RoadRaster` applied after every step.
+    paper); ``road`` is an optional :class:`~shared.map.raster.RoadRaster` applied after every step.
     ``last_failed`` (k, o) says, after a call, which fixes rejected each box (a box rejected by more
     than q fixes reports every fix after the first as failing: they were not evaluated).
     """

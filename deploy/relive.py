@@ -1,0 +1,120 @@
+"""``setloc eval --live-run DIR``: a recorded live run replayed through the pipeline, and compared.
+
+The live run's own odometry and fixes (as its recorder received them) go through
+:class:`~shared.estimators.pipeline.SmhfPipeline` — the horizon's schedule and the predictor — each
+fix arriving at the data time of the last odometry sample recorded before it, as it reached the
+live horizon. The replay's rounds are written to ``<out>/smhf_q<q>.msgpack`` beside the live run's
+truth, so that ``setloc report`` judges them; ``agreement.json`` compares each live robust round's
+inputs (the fixes its horizon held, ``fix_t``) with the replay round started by the same newest fix.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.estimators.pipeline import Event, Latency, SmhfPipeline
+from shared.estimators.robust import RobustConfig
+from shared.protocol import keys
+from shared.protocol.messages import Fix, Odometry, PoseDomain
+from shared.protocol.runlog import RunLog, RunLogError, RunWriter, read_run, write_info
+from shared.transport.map_source import scenario_provider
+
+AGREEMENT = "agreement.json"
+
+
+def live_events(run: RunLog, vehicle: str) -> list[Event]:
+    """The recorded odometry and fixes in the order the recorder received them, each fix at the data
+    time of the last odometry sample before it."""
+    odom, fix = keys.stream(vehicle, "odom"), keys.stream(vehicle, "fix")
+    events: list[Event] = []
+    now = -np.inf
+    for _tw, key, msg in run.records:
+        if key == odom and isinstance(msg, Odometry):
+            now = msg.t
+            events.append((msg.t, "odom", msg))
+        elif key == fix and isinstance(msg, Fix) and now > -np.inf:
+            events.append((now, "fix", msg))
+    return events
+
+
+def compare(live: list[PoseDomain], replay: list[PoseDomain]) -> dict[str, Any]:
+    """Each live round against the replay round started by the same newest fix: matched, identical
+    buffers (the same fix times), start-time differences."""
+    by_newest = {p.fix_t[-1]: p for p in replay if p.fix_t}
+    rounds = [p for p in live if p.fix_t]
+    matched = [(p, by_newest[p.fix_t[-1]]) for p in rounds if p.fix_t[-1] in by_newest]
+    same = [a for a, b in matched if a.fix_t == b.fix_t]
+    dt = np.array([abs(a.t - b.t) for a, b in matched]) if matched else np.zeros(0)
+    return {
+        "live_rounds": len(rounds),
+        "replay_rounds": sum(bool(p.fix_t) for p in replay),
+        "matched": len(matched),
+        "same_buffer": len(same),
+        "same_buffer_share": len(same) / len(matched) if matched else 0.0,
+        "matched_share": len(matched) / len(rounds) if rounds else 0.0,
+        "start_dt_median_s": float(np.median(dt)) if dt.size else None,
+        "start_dt_max_s": float(dt.max()) if dt.size else None,
+        "first_differences": [
+            {"t": a.t, "live": a.fix_t, "replay": b.fix_t} for a, b in matched if a.fix_t != b.fix_t
+        ][:5],
+    }
+
+
+def replay_live(live_dir: Path, out: Path, round_latency_s: float | None = None) -> dict[str, Any]:
+    """Replay the live run in ``live_dir`` into ``out``; the agreement figures (also in
+    ``agreement.json``)."""
+    run = read_run(live_dir)
+    vehicle = run.info.get("vehicle", "car1")
+    scenario = run.info.get("scenario")
+    if not scenario:
+        raise RunLogError(f"{live_dir}: its run.json names no scenario (the map and odometry bounds)")
+    live = [m for _, m in run.stream("pose/robust") if isinstance(m, PoseDomain)]
+    if not live:
+        raise RunLogError(f"{live_dir}: the run has no robust round to replay")
+    q = next((p.q for p in live if p.q is not None), RobustConfig().q)
+    budget = run.info.get("budget_s", RobustConfig().budget_s)
+    provider = scenario_provider()
+    cfg = RobustConfig(q=q, o=max(p.o or 0 for p in live) or RobustConfig().o, budget_s=budget)
+    pipe = SmhfPipeline(
+        provider.drivable_map(scenario),
+        provider.odometry_bounds(scenario),
+        cfg,
+        latency=Latency(fix_s=0.0, round_s=round_latency_s),
+    )
+    pipe.warm_up()
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob("*.msgpack"):
+        old.unlink()
+    replay: list[PoseDomain] = []
+    with RunWriter(out / f"smhf_q{q}.msgpack") as w:
+        for name, msg in pipe.stream(live_events(run, vehicle)):
+            if name == "fix":
+                continue
+            if name == "pose/robust":
+                assert isinstance(msg, PoseDomain)
+                replay.append(msg)
+            w.write(keys.stream(vehicle, name), msg)
+        for _, fix in run.stream("fix"):
+            w.write(keys.stream(vehicle, "fix"), fix)
+    with RunWriter(out / "truth.msgpack") as w:
+        for _, tr in run.stream("truth"):
+            w.write(keys.stream(vehicle, "truth"), tr)
+    figures = compare(live, replay)
+    write_info(
+        out,
+        kind="offline",
+        scenario=scenario,
+        vehicle=vehicle,
+        replay_of=str(live_dir),
+        created=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        estimators=[f"smhf_q{q}"],
+        budget_s=budget,
+        settings={"q": [q], "o": cfg.o, "budget_s": budget, "round_latency_s": round_latency_s},
+    )
+    (out / AGREEMENT).write_text(json.dumps(figures, indent=2) + "\n")
+    return figures

@@ -1,0 +1,18 @@
+"""The simulator as a scenario provider (entry point ``setloc.scenarios``): a named scenario's
+drivable map and odometry bounds, for processes that are given ``scenario`` instead of a map."""
+
+from __future__ import annotations
+
+from shared.map.drivable import DrivableMap
+from sim_feeder.city import build_city
+from sim_feeder.scenario import load_scenario
+
+
+def drivable_map(name: str) -> DrivableMap:
+    scn = load_scenario(name)
+    city = build_city(scn.city, scn.seed)
+    return DrivableMap.from_mesh(city.drivable, city.map_id)
+
+
+def odometry_bounds(name: str) -> dict[str, float]:
+    return load_scenario(name).odometry.bounds()
