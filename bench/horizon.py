@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from dataclasses import replace
@@ -30,19 +28,18 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from deploy.evaluate import worker_pool
 from shared.estimators.pipeline import positioner_fixes, robust_rounds
 from shared.estimators.robust import HorizonProblem, LocalSolver, RobustConfig
 from shared.intervals import interval as iv
 from shared.map.drivable import DrivableMap
-from shared.map.raster import RoadRaster
-from shared.map.road import RoadContractor
+from shared.map.pose_road import pose_road
 from shared.protocol import keys
 from shared.transport.bus import Bus, BusConfig
 from shared.transport.pool import WorkerPool
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import load_scenario
 
-ROOT = Path(__file__).resolve().parents[1]
 DEADLINE_S = 0.5
 TARGET_AREA = 1.25
 TARGET_SPEEDUP = 1.7
@@ -95,9 +92,8 @@ def main() -> int:
     )
 
     dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
-    road = RoadContractor(dmap, dims=(0, 1), planar=True)
+    road, raster = pose_road(dmap, cfg.raster_cell)
     road.warm_up()
-    raster = RoadRaster.from_map(dmap, cfg.raster_cell) if cfg.raster_cell else None
     if raster is not None:
         raster.warm_up()
     local = LocalSolver(road, raster)  # the service's configuration: the road raster in the passes
@@ -105,45 +101,21 @@ def main() -> int:
 
     warm_up()
 
-    # a router and two workers on a private port
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    ep = f"tcp/127.0.0.1:{port}"
-    env = dict(os.environ, SETLOC_BUS__CONNECT=ep, SETLOC_LOG_LEVEL="WARNING")
-    procs = [subprocess.Popen([sys.executable, "-m", "deploy.cli", "router"], cwd=ROOT, env=env)]
     results: dict = {}
-    try:
-        with Bus(BusConfig(connect=[ep])) as bus:
-            msg = run.map_data()
-            bus.queryable(keys.map_key(msg.map_id), lambda _r: msg)
-            bus.wait_alive(keys.alive(keys.POOL, "router", "0"), timeout=30)
-            for w in ("b1", "b2"):
-                procs.append(
-                    subprocess.Popen(
-                        [sys.executable, "-m", "services.sivia_worker", "--instance", w], cwd=ROOT, env=env
-                    )
-                )
-            bus.wait_alive("setloc/pool/alive/sivia_worker/*", timeout=120, count=2)
-            pool2 = WorkerPool(bus, "bench", local)
-            # one-worker pool: only b1
-            pool1 = WorkerPool(bus, "bench", local, max_workers=1)
-            for pool in (pool1, pool2):  # first jobs fetch the map: not timed
-                p, x0, _ = rounds[0]
-                pool(newest(p, 10), x0, 2.0)
-            results = measure(console, Table, rounds, local, pool1, pool2)
-            pool1.close()
-            pool2.close()
-    finally:
-        for pr in reversed(procs):
-            pr.terminate()
-        for pr in procs:
-            try:
-                pr.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                pr.kill()
+    # a router and two workers on a private port
+    with worker_pool(2, prefix="b") as ep, Bus(BusConfig(connect=[ep])) as bus:
+        msg = run.map_data()
+        bus.queryable(keys.map_key(msg.map_id), lambda _r: msg)
+        bus.wait_alive("setloc/pool/alive/sivia_worker/*", timeout=120, count=2)
+        pool2 = WorkerPool(bus, "bench", local)
+        # one-worker pool: only b1
+        pool1 = WorkerPool(bus, "bench", local, max_workers=1)
+        for pool in (pool1, pool2):  # first jobs fetch the map: not timed
+            p, x0, _ = rounds[0]
+            pool(newest(p, 10), x0, 2.0)
+        results = measure(console, Table, rounds, local, pool1, pool2)
+        pool1.close()
+        pool2.close()
     print(json.dumps(results))
     return 0
 

@@ -172,26 +172,29 @@ def _smhf(run, settings: EvalSettings, q: int, progress, pool: _Pool):
 
 
 @contextlib.contextmanager
-def worker_pool(n: int) -> Iterator[None]:
-    """``n`` SIVIA worker processes and a private router on a free loopback port, for the duration;
-    the estimator processes find them through ``SETLOC_BUS__CONNECT``."""
+def worker_pool(n: int, prefix: str = "eval") -> Iterator[str | None]:
+    """``n`` SIVIA worker processes (``<prefix>0``, …) and a private router on a free loopback port,
+    for the duration; the router's endpoint, which processes started meanwhile find in
+    ``SETLOC_BUS__CONNECT``."""
     if n <= 0:
-        yield
+        yield None
         return
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-    env = {**os.environ, "SETLOC_BUS__CONNECT": endpoint}
+    env = {**os.environ, "SETLOC_BUS__CONNECT": endpoint, "SETLOC_LOG_LEVEL": "WARNING"}
     quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env}
     procs = [subprocess.Popen([sys.executable, "-m", "deploy.cli", "router"], **quiet)]
     procs += [
-        subprocess.Popen([sys.executable, "-m", "services.sivia_worker", "--instance", f"eval{i}"], **quiet)
+        subprocess.Popen(
+            [sys.executable, "-m", "services.sivia_worker", "--instance", f"{prefix}{i}"], **quiet
+        )
         for i in range(n)
     ]
     old = os.environ.get("SETLOC_BUS__CONNECT")
     os.environ["SETLOC_BUS__CONNECT"] = endpoint
     try:
-        yield
+        yield endpoint
     finally:
         if old is None:
             os.environ.pop("SETLOC_BUS__CONNECT", None)

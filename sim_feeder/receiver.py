@@ -1,8 +1,7 @@
 """A replay of real receiver files: RINEX observations and navigation, ground truth, odometry and a
 map, turned into the streams the simulator publishes (``gnss/epoch``, ``odom``, ``truth``) and the map
-it serves. :class:`ReceiverRun` has the shape of :class:`sim_feeder.generate.SimRun` where the
-offline estimators look (``epochs``, ``odometry``, ``truth``, ``events()``, ``drivable_map()``,
-``odometry_bounds()``), so ``setloc eval`` and the feeder run it like a scenario.
+it serves. :class:`ReceiverRun`, like :class:`sim_feeder.generate.SimRun`, is a
+:class:`shared.estimators.pipeline.Run`, so ``setloc eval`` and the feeder run it like a scenario.
 
 - Frame: local ENU at the first ground-truth point (or the reference, or the header's position).
 - Odometry from the truth (``odometry_from_truth``) is **synthetic**: the truth, linearly

@@ -1,0 +1,99 @@
+"""The one pipeline (shared.estimators.pipeline): the horizon's live schedule offline — a round per
+fix, fixes that arrive during a round wait and only the newest starts one, results reach the
+predictor their latency later — the typed Run, and the integrity rules shared by monitor and report.
+The replay of a recorded live run is tested with the live stack (tests/test_stack_e2e.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from shared.estimators.pipeline import Latency, Run, SmhfPipeline
+from shared.estimators.robust import RobustConfig
+from shared.integrity.monitor import REGIONS, stanford_counts, stanford_region
+from shared.protocol.messages import PoseDomain
+from sim_feeder.receiver import ReceiverRun
+
+
+def rounds_of(run, fixes, cfg: RobustConfig, latency: Latency):
+    """(stream, message) of the pipeline over the run, and the pipeline."""
+    pipe = SmhfPipeline(run.drivable_map(), run.odometry_bounds(), cfg, latency=latency)
+    pipe.horizon.warm_up()
+    return list(pipe.stream(run.events(), fixes)), pipe
+
+
+def test_simulated_and_real_runs_are_runs(offline_run):
+    run, _ = offline_run("paris-short")
+    assert isinstance(run, Run)
+    fields = {f.name: [] for f in dataclasses.fields(ReceiverRun)}
+    assert isinstance(ReceiverRun(**fields), Run)
+
+
+def test_late_rounds_reach_the_predictor_late_and_pending_fixes_wait(offline_run):
+    """A round that takes 1.2 s of data (more than two GNSS periods): its result comes after the
+    poses of those 1.2 s; the fixes that arrived meanwhile are offered together and only the newest
+    starts the next round (the others are counted as skipped)."""
+    run, fixes = offline_run("paris-short")
+    cfg = RobustConfig(q=1, budget_s=0.1)
+    out, pipe = rounds_of(run, fixes, cfg, Latency(fix_s=0.0, round_s=1.2))
+    last_pose_t = -np.inf
+    robust = []
+    for name, msg in out:
+        if name == "pose":
+            last_pose_t = msg.t
+        elif name == "pose/robust":
+            assert isinstance(msg, PoseDomain)
+            if msg.t + 1.2 <= run.odometry[-1].t:  # (the last round's result comes after the run)
+                assert last_pose_t >= msg.t + 1.2 - 0.05 - 1e-9, "a round reached the predictor too early"
+            robust.append(msg)
+    counts = pipe.horizon.counters.counts
+    assert len(robust) > 10
+    assert counts["rounds_skipped"] >= len(robust), counts  # ~2 fixes arrive during each round
+    offered = sum(v for k, v in counts.items() if k.startswith("fix_"))
+    assert offered == len(fixes), "a fix was never offered to the horizon"
+    starts = np.array([p.t for p in robust])
+    # (a round starts at the last odometry sample before its predecessor ended: up to 50 ms earlier)
+    assert np.all(np.diff(starts) >= 1.2 - 0.05 - 1e-9), "a round started while another ran"
+    # every non-empty result reached the predictor for a past time (1.2 s late) and was caught up,
+    # but the first (it starts the state) and the last (it comes after the run's last sample)
+    pc = pipe.predictor.counts
+    assert pc["catch_ups"] + pc["emptied"] == sum(p.boxes.shape[0] > 0 for p in robust) - 2, pc
+
+
+def test_a_round_per_fix_or_per_stated_spacing(offline_run):
+    run, fixes = offline_run("paris-short")
+    every, _ = rounds_of(run, fixes, RobustConfig(q=1, budget_s=0.05), Latency(0.0, 0.0))
+    spaced, _ = rounds_of(run, fixes, RobustConfig(q=1, budget_s=0.05, round_every_s=2.0), Latency(0.0, 0.0))
+    per_fix = [m for n, m in every if n == "pose/robust"]
+    per_2s = [m for n, m in spaced if n == "pose/robust"]
+    usable = sum(f.status in ("ok", "timeout") for f in fixes)
+    assert len(per_fix) >= 0.6 * usable  # a round for (nearly) every fix once the horizon is full
+    # with no latency a round starts at the time of the fix that started it
+    fix_times = {round(f.t, 6) for f in fixes}
+    assert all(round(p.t, 6) in fix_times for p in per_fix)
+    gaps = np.diff([p.t for p in per_2s])  # each at the time of the fix that started it
+    assert gaps.size and np.all(gaps >= 2.0 - 1e-6) and np.median(gaps) < 3.0
+    assert len(per_2s) < 0.35 * len(per_fix)
+
+
+def test_stanford_regions_one_definition():
+    """The monitor's per-epoch rule and the report's counts agree on every epoch, and misleading
+    information is HPE > HPL whatever the alert limit."""
+    import services.integrity.service as live
+
+    assert live.stanford_region is stanford_region and live.REGIONS is REGIONS
+    rng = np.random.default_rng(3)
+    hpe, hpl = rng.uniform(0, 20, 2000), rng.uniform(0, 20, 2000)
+    al = 10.0
+    counts = stanford_counts(hpe, hpl, al)
+    per_epoch = [stanford_region(e, p, al) for e, p in zip(hpe, hpl, strict=True)]
+    for region in REGIONS:
+        assert counts[region] == per_epoch.count(region), region
+    assert sum(counts[r] for r in REGIONS) == hpe.size
+    assert counts["misleading_information"] == int(np.sum(hpe > hpl))
+    assert stanford_region(12.0, 11.0, 10.0) == "unavailable_misleading"
+    assert stanford_region(5.0, 4.0, 10.0) == "misleading"
+    assert stanford_region(11.0, 4.0, 10.0) == "hazardously_misleading"
+    assert stanford_region(3.0, 4.0, 10.0) == "nominal"
+    assert stanford_region(3.0, 14.0, 10.0) == "unavailable"
