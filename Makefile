@@ -43,9 +43,12 @@ format: $(STAMP)
 
 BENCHES := bench/bus_latency.py bench/sivia_gps.py bench/positioner.py bench/horizon.py bench/predictor.py bench/fleet.py
 
+# every bench, then docs/RESULTS.md's "Last JSON line" blocks rewritten from their last lines
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[test,bench]'
-	@for f in $(BENCHES); do echo "== $$f"; $(PY) $$f || exit 1; done
+	@mkdir -p runs; for f in $(BENCHES); do echo "== $$f"; \
+	  bash -o pipefail -c "$(PY) $$f | tee runs/$$(basename $$f .py).bench.log" || exit 1; done
+	$(PY) bench/results.py runs/*.bench.log
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
