@@ -10,9 +10,16 @@ import dataclasses
 import numpy as np
 
 from shared.estimators.pipeline import Latency, Run, SmhfPipeline
+from shared.estimators.predictor import protection_levels
 from shared.estimators.robust import RobustConfig
-from shared.integrity.monitor import REGIONS, stanford_counts, stanford_region
-from shared.protocol.messages import PoseDomain
+from shared.integrity.monitor import (
+    REGIONS,
+    IntegrityMonitor,
+    MonitorConfig,
+    stanford_counts,
+    stanford_region,
+)
+from shared.protocol.messages import PoseDomain, Truth
 from sim_feeder.receiver import ReceiverRun
 
 
@@ -58,6 +65,12 @@ def test_late_rounds_reach_the_predictor_late_and_pending_fixes_wait(offline_run
     # every non-empty result reached the predictor for a past time (1.2 s late) and was caught up,
     # but the first (it starts the state) and the last (it comes after the run's last sample)
     pc = pipe.predictor.counts
+    # and every pose was judged by the monitor, against the truth of its time
+    integ = [m for n, m in out if n == "integrity"]
+    poses = [m for n, m in out if n == "pose"]
+    assert [i.t for i in integ] == [p.t for p in poses]
+    judged = [i for i in integ if i.truth_inside is not None]
+    assert len(judged) > 0.3 * len(poses) and all(i.truth_inside for i in judged)
     assert pc["catch_ups"] + pc["emptied"] == sum(p.boxes.shape[0] > 0 for p in robust) - 2, pc
 
 
@@ -80,9 +93,6 @@ def test_a_round_per_fix_or_per_stated_spacing(offline_run):
 def test_stanford_regions_one_definition():
     """The monitor's per-epoch rule and the report's counts agree on every epoch, and misleading
     information is HPE > HPL whatever the alert limit."""
-    import services.integrity.service as live
-
-    assert live.stanford_region is stanford_region and live.REGIONS is REGIONS
     rng = np.random.default_rng(3)
     hpe, hpl = rng.uniform(0, 20, 2000), rng.uniform(0, 20, 2000)
     al = 10.0
@@ -97,3 +107,29 @@ def test_stanford_regions_one_definition():
     assert stanford_region(11.0, 4.0, 10.0) == "hazardously_misleading"
     assert stanford_region(3.0, 4.0, 10.0) == "nominal"
     assert stanford_region(3.0, 14.0, 10.0) == "unavailable"
+
+
+def test_the_monitor_counts_as_the_report_does():
+    """Poses judged by the integrity monitor (the live service's core) fall in the regions the
+    report's counts give for the same errors and protection levels."""
+    rng = np.random.default_rng(5)
+    monitor = IntegrityMonitor(MonitorConfig(alert_limit_m=10.0))
+    hpe, hpl = [], []
+    for k in range(300):
+        t = 0.05 * k
+        half = rng.uniform(1.0, 12.0)  # the domain's half-width: HPL ≈ half·√2
+        off = rng.uniform(-15.0, 15.0, 2)  # the truth's offset from the point estimate
+        boxes = np.array([[[-half, half], [-half, half], [-0.1, 0.1]]])
+        pose = PoseDomain(
+            t=t, source="predictor", mode="robust", boxes=boxes.reshape(-1, 6), hull=boxes.reshape(-1),
+            point=[0.0, 0.0, 0.0], pl=protection_levels(boxes, np.zeros(3)), R=1e-3,
+        )  # fmt: skip
+        monitor.on_truth(Truth(t=t, e=off[0], n=off[1], u=0.0, heading=0.0, speed=0.0))
+        msg = monitor.judge(pose)
+        assert msg.truth_inside == bool(np.all(np.abs(off) <= half))
+        hpe.append(float(np.hypot(*off)))
+        hpl.append(pose.pl.horizontal)
+    expected = stanford_counts(np.array(hpe), np.array(hpl), 10.0)
+    for name in (*REGIONS, "misleading_information"):
+        assert monitor.counts[name] == expected[name], name
+    assert monitor.counts["poses"] == 300 and monitor.counts["truth_outside"] > 0

@@ -1,6 +1,6 @@
 """The set-membership horizon filter's wiring, one for the live stack and ``setloc eval`` (Fig. 15).
 
-fix → robust round → predictor catch-up, with the live schedule:
+fix → robust round → predictor catch-up → integrity, with the live schedule:
 
 - :class:`HorizonStage` is the horizon's schedule, called by the horizon service event by event and
   by :class:`SmhfPipeline` offline: odometry fed as it comes; the fixes that arrived since the last
@@ -14,7 +14,9 @@ fix → robust round → predictor catch-up, with the live schedule:
   stated (:class:`Latency`). The solver is the in-process one, or any :data:`Solver` (the worker
   pool over the bus).
 
-The predictor's poses go back to the positioner as its prior, as the ``pose`` stream does live.
+The predictor's poses go back to the positioner as its prior, as the ``pose`` stream does live, and
+each is judged by the integrity monitor's core (:class:`~shared.integrity.monitor.IntegrityMonitor`,
+the one the integrity service runs).
 Every message is yielded as ``(stream, message)``, the stream names of the key space.
 """
 
@@ -33,6 +35,7 @@ from shared.estimators.cpf import ConstrainedParticleFilter, CpfConfig
 from shared.estimators.positioner import Positioner, PositionerConfig
 from shared.estimators.predictor import Predictor, PredictorConfig
 from shared.estimators.robust import HorizonProblem, RobustConfig, RobustEstimator, Solver
+from shared.integrity.monitor import IntegrityMonitor, MonitorConfig
 from shared.intervals.interval import pose_contains
 from shared.map.drivable import DrivableMap
 from shared.protocol.counters import Counters
@@ -162,6 +165,7 @@ class SmhfPipeline:
         latency: Latency | None = None,
         solver: Solver | None = None,
         first_round_t: float = -math.inf,
+        monitor: MonitorConfig | None = None,
     ) -> None:
         """``positioner``: solve each epoch (with the latest pose as prior); without it the fixes are
         given to :meth:`stream`. ``first_round_t``: no round before this data time (fixes are buffered)."""
@@ -171,6 +175,7 @@ class SmhfPipeline:
         self.latency = latency or Latency()
         self.solver = solver
         self.first_round_t = first_round_t
+        self.monitor = IntegrityMonitor(monitor)
 
     def warm_up(self) -> None:
         if self.positioner is not None:
@@ -181,11 +186,12 @@ class SmhfPipeline:
     def stream(
         self, events: Iterable[Event], fixes: Sequence[Fix] | None = None, progress: Progress | None = None
     ) -> Iterator[tuple[str, Message]]:
-        """Every ``fix``, ``pose/robust`` and ``pose`` of the run, in the order the stack publishes them.
+        """Every ``fix``, ``pose/robust``, ``pose`` and ``integrity`` of the run, in the order the stack
+        publishes them.
 
         ``events``: (t, stream, message) in data order — ``odom``, ``gnss/epoch`` (solved by the
         positioner, or answered by ``fixes``, one per epoch in order) and ``fix`` (a fix that reaches
-        the horizon at that moment: a recorded run's own fixes); others are ignored."""
+        the horizon at that moment: a recorded run's own fixes), ``truth`` (for the monitor)."""
         arriving: list[tuple[float, int, Fix]] = []  # fixes on their way to the horizon (a heap)
         waiting: list[Fix] = []  # arrived, not yet offered (a round is running)
         running: tuple[float, PoseDomain] | None = None  # the round in flight and when it is done
@@ -205,6 +211,7 @@ class SmhfPipeline:
                     robust = running[1]
                     running = None
                     self.predictor.on_robust(robust)
+                    self.monitor.on_robust(robust)
                     yield "pose/robust", robust
                 else:
                     waiting.append(heapq.heappop(arriving)[2])
@@ -216,7 +223,18 @@ class SmhfPipeline:
                         if pose is not None:
                             running = (t + self.latency.of(self.latency.round_s, pose), pose)
 
+        judged: list[PoseDomain] = []  # the last pose, judged once its time's truth has come (as live)
+
+        def judge() -> Iterator[tuple[str, Message]]:
+            while judged:
+                yield "integrity", self.monitor.judge(judged.pop())
+
         for t, _name, msg in events:
+            if isinstance(msg, Truth):
+                self.monitor.on_truth(msg)
+                yield from judge()
+                continue
+            yield from judge()
             if isinstance(msg, Odometry):
                 yield from advance(t, inclusive=False)
                 self.horizon.on_odometry(msg)
@@ -226,6 +244,7 @@ class SmhfPipeline:
                     if self.positioner is not None:
                         self.positioner.on_pose(pose)
                     yield "pose", pose
+                    judged.append(pose)
                 if progress is not None:
                     progress(t)
                 continue
@@ -244,9 +263,11 @@ class SmhfPipeline:
                 fix, delay = msg, 0.0
             else:
                 continue
+            self.monitor.on_fix(fix)
             heapq.heappush(arriving, (t + delay, seq, fix))
             seq += 1
             yield from advance(t)
+        yield from judge()
         yield from advance(math.inf)
 
 

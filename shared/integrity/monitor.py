@@ -17,11 +17,16 @@ or not the protection level was within the alert limit: the last three rows but 
 
 from __future__ import annotations
 
+import bisect
+import collections
 import math
+from collections.abc import Sequence
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
-from shared.protocol.messages import PoseDomain
+from shared.intervals.interval import pose_contains
+from shared.protocol.messages import Fix, Integrity, PoseDomain, Truth
 
 Array = np.ndarray
 
@@ -60,3 +65,122 @@ def horizontal_pl(pose: PoseDomain) -> float:
 def available(pose: PoseDomain, al: float) -> bool:
     """A pose serves the alert limit: past initialization, with a domain and HPL ≤ AL."""
     return pose.mode != "initializing" and pose.hull is not None and horizontal_pl(pose) <= al
+
+
+class MonitorConfig(BaseModel):
+    """The integrity monitor's settings (the service's, and an evaluation's)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    alert_limit_m: float = Field(10.0, gt=0.0)
+    robust_stale_s: float = Field(3.0, gt=0.0)
+    fix_window: int = Field(40, ge=1)
+    inconsistent_rate: float = Field(0.25, ge=0.0, le=1.0)
+
+
+class IntegrityMonitor:
+    """The monitor's state machine: ``on_fix``, ``on_robust``, ``on_truth``, then ``judge`` each pose
+    into an :class:`Integrity` with its alarms and the run's counters. The integrity service adds
+    what only a live process knows (staleness by the wall clock, liveliness); ``setloc eval`` runs it
+    as it is.
+
+    Alarms: ``robust_stale`` (the pose's robust estimate older than ``robust_stale_s``),
+    ``deadline_miss`` (the last robust round was cut by its deadline), ``workers_lost``,
+    ``positioner_inconsistent`` (share of inconsistent fixes over the last ``fix_window`` above
+    ``inconsistent_rate``). With a truth at the pose's time: the true horizontal error, whether the
+    truth is in the domain, the Stanford regions and misleading information."""
+
+    TRUTH_KEPT_S = 30.0
+
+    def __init__(self, config: MonitorConfig | None = None) -> None:
+        self.config = config or MonitorConfig()
+        self.counts: dict[str, int] = {r: 0 for r in REGIONS}
+        self.counts.update(
+            poses=0,
+            truth_inside=0,
+            truth_outside=0,
+            misleading_information=0,
+            stale_pose=0,
+            deadline_misses=0,
+            workers_lost=0,
+            robust_rounds=0,
+        )
+        self.fixes: collections.deque[str] = collections.deque(maxlen=self.config.fix_window)
+        self.truth_t: collections.deque[float] = collections.deque()
+        self.truth: collections.deque[Truth] = collections.deque()
+        self.last_robust: PoseDomain | None = None
+
+    def on_fix(self, fix: Fix) -> None:
+        self.fixes.append(fix.status)
+
+    def on_robust(self, pose: PoseDomain) -> None:
+        self.last_robust = pose
+        self.counts["robust_rounds"] += 1
+        self.counts["deadline_misses"] += int(pose.timed_out)
+        self.counts["workers_lost"] += pose.workers_lost
+
+    def on_truth(self, tr: Truth) -> None:
+        self.truth.append(tr)
+        self.truth_t.append(tr.t)
+        while self.truth_t and self.truth_t[0] < tr.t - self.TRUTH_KEPT_S:
+            self.truth.popleft()
+            self.truth_t.popleft()
+
+    def truth_at(self, t: float) -> Truth | None:
+        i = bisect.bisect_left(self.truth_t, t - 1e-6)
+        if i < len(self.truth_t) and abs(self.truth_t[i] - t) < 1e-6:
+            return self.truth[i]
+        return None
+
+    def alarms(self, pose: PoseDomain | None) -> list[str]:
+        cfg = self.config
+        out = []
+        if pose is not None and pose.mode != "initializing" and pose.age_s > cfg.robust_stale_s:
+            out.append("robust_stale")
+        rob = self.last_robust
+        if rob is not None and rob.timed_out:
+            out.append("deadline_miss")
+        if rob is not None and rob.workers_lost:
+            out.append("workers_lost")
+        if self.fixes and self.fixes.count("inconsistent") / len(self.fixes) > cfg.inconsistent_rate:
+            out.append("positioner_inconsistent")
+        return out
+
+    def judge(self, pose: PoseDomain, extra_alarms: Sequence[str] = ()) -> Integrity:
+        """The pose against the alert limit (and the truth, where there is one), counted."""
+        al = self.config.alert_limit_m
+        self.counts["poses"] += 1
+        hpl = horizontal_pl(pose)
+        msg = Integrity(
+            t=pose.t,
+            R=pose.R,
+            pl=pose.pl,
+            alert_limit=al,
+            available=available(pose, al),
+            stale=False,
+            alarms=[*self.alarms(pose), *extra_alarms],
+        )
+        tr = self.truth_at(pose.t)
+        if tr is not None and pose.point is not None and pose.mode != "initializing":
+            err = float(math.hypot(pose.point[0] - tr.e, pose.point[1] - tr.n))
+            inside = pose_contains(pose.boxes, np.array([tr.e, tr.n, tr.heading]))
+            msg.true_error, msg.truth_inside = err, inside
+            self.counts["truth_inside" if inside else "truth_outside"] += 1
+            self.counts[stanford_region(err, hpl, al)] += 1
+            self.counts["misleading_information"] += int(err > hpl)
+        msg.counters = dict(self.counts)
+        return msg
+
+    def stale(self, pose: PoseDomain, extra_alarms: Sequence[str] = ()) -> Integrity:
+        """No pose came when one was due: the last one, unavailable, with the ``stale_pose`` alarm."""
+        self.counts["stale_pose"] += 1
+        return Integrity(
+            t=pose.t,
+            R=pose.R,
+            pl=pose.pl,
+            alert_limit=self.config.alert_limit_m,
+            available=False,
+            stale=True,
+            alarms=["stale_pose", *self.alarms(pose), *extra_alarms],
+            counters=dict(self.counts),
+        )
