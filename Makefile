@@ -26,6 +26,11 @@ test: $(STAMP)
 	@$(PY) -m pytest; code=$$?; \
 	if [ $$code -eq 5 ]; then echo "make test: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
 
+# make test without the tests marked slow (e2e stacks, paris-loop and Hong Kong evaluations)
+test-fast: $(STAMP)
+	@$(PY) -m pytest -m "not slow and not multihost"; code=$$?; \
+	if [ $$code -eq 5 ]; then echo "make test-fast: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
+
 # the slower suite: several hosts (Linux network namespaces, root), TLS and access control, a fleet
 test-multihost: $(STAMP)
 	@$(PY) -m pytest -m multihost tests/multihost; code=$$?; \

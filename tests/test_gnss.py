@@ -162,6 +162,7 @@ def test_positioner_without_a_map_at_a_geonet_station(station):
     assert miss <= misses_allowed(len(boxes), cfg.risk)
 
 
+@pytest.mark.slow
 @needs_data
 def test_hong_kong_static_point_least_squares_positioner_and_q_relaxed():
     """A deep urban canyon with reflected signals: plain least squares is tens of metres off; the

@@ -15,10 +15,10 @@ import pytest
 
 from deploy.evaluate import EvalSettings, evaluate
 from deploy.report import ReportError, write_report
-from shared.messages import Odometry
-from shared.metrics import radius_in_box, radius_in_ellipse
-from shared.risk import misses_allowed
-from shared.runlog import RunLogError, RunWriter, read_run, write_info
+from shared.integrity.metrics import radius_in_box, radius_in_ellipse
+from shared.integrity.risk import misses_allowed
+from shared.protocol.messages import Odometry
+from shared.protocol.runlog import RunLogError, RunWriter, read_run, write_info
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -96,44 +96,63 @@ def test_eval_never_overwrites_a_recording(tmp_path):
     assert (rec / "bus.msgpack").read_bytes() == b"kept"
 
 
+@pytest.mark.slow
 def test_paris_loop_offline_table_one(tmp_path):
     """The paper's comparison on paris-loop: every SMHF variant consistent at its risk R (misses
-    within the binomial bound) and available at every epoch after initialization; the CPF measured."""
+    within the binomial bound), available at every epoch after initialization, its rounds on their
+    schedule, its errors within its confidence radius; the CPF tighter, and inconsistent."""
     out = tmp_path / "paris-loop"
     # rounds every 6 s at a 0.2 s budget keep the suite short; the defaults are 2 s and 0.4 s
-    evaluate(EvalSettings("paris-loop", out, qs=[0, 1], cpf=True, round_every_s=6.0, budget_s=0.2), False)
+    every = 6.0
+    evaluate(EvalSettings("paris-loop", out, qs=[0, 1], cpf=True, round_every_s=every, budget_s=0.2), False)
     summary = write_report(out)
     saved = json.loads((out / "summary.json").read_text())
-    assert saved["scenario"] == "paris-loop" and saved["epochs"] > 16000 and saved["duration_s"] > 800
+    assert saved["scenario"] == "paris-loop" and saved["duration_s"] > 800
+    # a pose for every odometry sample (20 Hz) from every estimator (seen: 847.65 s, 16954 samples)
+    assert saved["epochs"] == round(20 * saved["duration_s"]) + 1
     print()
     for name in ("smhf_q0", "smhf_q1", "cpf"):
         f = saved[name]
-        for key in (
-            "hpe_mean_m",
-            "hpe_median_m",
-            "hpe_p95_m",
-            "hpe_max_m",
-            "consistency",
-            "availability",
-            "conf_radius_p95_m",
-        ):
-            assert isinstance(f[key], float), (name, key)
         print(
             f"{name}: HPE mean {f['hpe_mean_m']:.2f} median {f['hpe_median_m']:.2f} p95 {f['hpe_p95_m']:.2f} "
             f"max {f['hpe_max_m']:.2f} m; consistency {100 * f['consistency']:.2f} % "
             f"({f['misses']} misses of {f['epochs']}); availability {100 * f['availability']:.2f} %; "
-            f"radius p95 {f['conf_radius_p95_m']:.2f} m"
+            f"radius p95 {f['conf_radius_p95_m']:.2f} m; from epoch {f['epochs_before_start']}"
         )
+        assert f["epochs"] + f["epochs_before_start"] == saved["epochs"], name
+        assert f["epochs_before_start"] < 20 * 40, f"{name} started after 40 s"
+        assert 0 < f["hpe_median_m"] <= f["hpe_p95_m"] <= f["hpe_max_m"], name
+        assert f["hpe_mean_m"] <= f["hpe_max_m"], name
+    # the SMHF (seen: HPE mean 1.06 / 1.10 m, p95 2.3 / 2.9 m, max 4.3 / 7.6 m; radius p95 16 m;
+    # 132 rounds each; no miss)
     for name in ("smhf_q0", "smhf_q1"):
         f = saved[name]
+        assert f["stated_risk"] == pytest.approx(1e-3), name
         assert f["availability"] == 1.0, f"{name} lost its domain after initialization"
         assert f["misses"] <= misses_allowed(f["epochs"], f["stated_risk"]), f"{name} misses exceed R"
         assert f["consistency"] >= 1 - f["stated_risk"] - f["miss_rate_upper99"]
-        assert f["robust_rounds"] > 120
-    assert 0.0 < saved["cpf"]["consistency"] < 1.0  # measured (the paper found 59 %)
+        # the truth in every domain makes every error at most its radius, so in mean and percentile too
+        if f["misses"] == 0:
+            assert f["hpe_p95_m"] <= f["conf_radius_p95_m"] and f["hpe_mean_m"] <= f["conf_radius_mean_m"]
+        assert f["hpe_mean_m"] < 2.0 and f["hpe_p95_m"] < 5.0 and f["hpe_max_m"] < 15.0, name
+        assert f["conf_radius_p95_m"] < 25.0, name
+        # a round at most every `every` s of data once started, each on a fix: nearly as many as fit
+        running_s = saved["duration_s"] - f["epochs_before_start"] / 20
+        most = running_s / every + 2 + f["rounds_empty"]  # an empty round gives no domain: it may come first
+        assert 0.9 * running_s / every <= f["robust_rounds"] <= most, name
+    # the CPF, seeded (seen: consistency 80.8 %, 3190 misses, 95 allowed; HPE mean 2.5 m; radius p95
+    # 6.8 m): its k·σ ellipse, tighter than the SMHF's domain, misses the truth far more often than
+    # its stated risk allows (the paper found 59 % consistency)
+    cpf = saved["cpf"]
+    assert 0.5 < cpf["consistency"] < 0.95 and cpf["misses"] > cpf["misses_allowed_at_risk"]
+    assert cpf["availability"] > 0.99 and cpf["hpe_mean_m"] < 4.0 and cpf["hpe_median_m"] < 3.0
+    assert cpf["conf_radius_p95_m"] < min(saved[q]["conf_radius_p95_m"] for q in ("smhf_q0", "smhf_q1"))
+    # the positioner (seen: a domain at 71 % of 1696 epochs, 1 miss, width 14.8 m)
     pos = saved["positioner"]
-    assert 0.3 < pos["fix_availability"] < 1.0 and pos["fix_containment"] > 0.98
-    assert pos["fix_box_width_median_m"] > 0
+    with_domain = round(pos["fix_availability"] * pos["epochs"])
+    assert abs(pos["epochs"] - 2 * saved["duration_s"]) <= 1 and 0.5 < pos["fix_availability"] < 1.0
+    assert pos["fix_misses"] <= misses_allowed(with_domain, pos["risk"]), "positioner misses exceed r"
+    assert 2.0 < pos["fix_box_width_median_m"] < 30.0
     report = (out / "report.md").read_text()
     assert "Table I" in report and "SMHF (q=0)" in report and "CPF" in report
     assert len(summary["figures"]) == 12

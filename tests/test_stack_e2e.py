@@ -12,6 +12,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from shared.intervals.interval import pose_contains
 from shared.protocol import keys
@@ -20,6 +21,7 @@ from shared.protocol.runlog import write_info
 from tests.conftest import setloc_cli
 
 V = "car9"
+pytestmark = pytest.mark.slow  # a whole stack in real time: a minute or more each
 
 
 def start_stack(procs, bus, scenario: str, speed: float, duration: float | None = None, extra=()):

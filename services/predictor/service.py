@@ -4,7 +4,9 @@ odometry sample and answers the ``pose`` queryable.
 The queryable answers the latest pose, or with ``?t=<data time>`` the nearest earlier pose from a
 ring buffer of the last ``ring_s`` seconds (a clear error reply when ``t`` is not in it); with
 ``format=json`` in the selector the reply is JSON, for generic Zenoh tools. Odometry and robust
-estimates are handled on one thread, in arrival order.
+estimates come on two subscriber threads (Zenoh runs each subscriber's callbacks on its own thread),
+one at a time under a lock: between the two streams the order is the order they are handled in.
+A pose is in the ring buffer before it is published, so a query after a pose arrived finds it.
 """
 
 from __future__ import annotations
@@ -73,16 +75,16 @@ class PredictorService(Service):
                 if pose is None:
                     self.counters.inc("odometry_out_of_order")
                     return
-                self.pub.put(pose)
-                self.counters.inc("out")
-                self.counters.inc(f"mode_{pose.mode}")
-                self.counters.timing("predict", time.perf_counter() - t0)
                 with self.ring_lock:
                     self.ring.append(pose)
                     self.ring_t.append(pose.t)
                     while self.ring_t and self.ring_t[0] < pose.t - cfg.ring_s:
                         self.ring.popleft()
                         self.ring_t.popleft()
+                self.pub.put(pose)
+                self.counters.inc("out")
+                self.counters.inc(f"mode_{pose.mode}")
+                self.counters.timing("predict", time.perf_counter() - t0)
             else:
                 t0 = time.perf_counter()
                 with self.core_lock:
