@@ -29,8 +29,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deploy.evaluate import worker_pool
+from shared.estimators.horizon import HorizonProblem, LocalSolver, RobustConfig
 from shared.estimators.pipeline import positioner_fixes, robust_rounds
-from shared.estimators.robust import HorizonProblem, LocalSolver, RobustConfig
 from shared.intervals import interval as iv
 from shared.map.drivable import DrivableMap
 from shared.map.pose_road import pose_road

@@ -157,7 +157,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from deploy.evaluate import EvalError, EvalSettings, check_out, evaluate
     from deploy.report import ReportError, table_markdown, write_report
     from shared.estimators.cpf import CpfConfig
-    from shared.estimators.robust import RobustConfig
+    from shared.estimators.horizon import RobustConfig
     from shared.protocol.config import explain
     from shared.protocol.runlog import RunLogError
     from sim_feeder.scenario import ScenarioError, load_scenario

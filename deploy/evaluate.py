@@ -151,9 +151,9 @@ class _Pool:
 
 def _smhf(run, settings: EvalSettings, q: int, progress, pool: _Pool):
     """The set-membership horizon filter for ``q``: the live pipeline over the run."""
+    from shared.estimators.horizon import RobustConfig
     from shared.estimators.pipeline import Latency, SmhfPipeline
     from shared.estimators.positioner import PositionerConfig
-    from shared.estimators.robust import RobustConfig
     from shared.integrity.risk import position_risk_for
 
     cfg = RobustConfig(

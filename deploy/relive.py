@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from shared.estimators.horizon import RobustConfig
 from shared.estimators.pipeline import Event, Latency, SmhfPipeline
-from shared.estimators.robust import RobustConfig
 from shared.protocol import keys
 from shared.protocol.messages import Fix, Odometry, PoseDomain
 from shared.protocol.runlog import RunLog, RunLogError, RunWriter, read_run, write_info

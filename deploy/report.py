@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from shared.estimators.cpf import CpfConfig
-from shared.estimators.robust import RobustConfig
+from shared.estimators.horizon import RobustConfig
 from shared.integrity.metrics import Series, series, table_one
 from shared.integrity.risk import misses_allowed
 from shared.protocol.messages import Fix, Odometry, PoseDomain, Truth

@@ -98,7 +98,7 @@ def test_bad_input():
 
 
 def test_robust_estimator_core_end_to_end_on_clean_fixes(run):
-    from shared.estimators.robust import RobustConfig, RobustEstimator
+    from shared.estimators.horizon import RobustConfig, RobustEstimator
     from shared.map.drivable import DrivableMap
     from shared.protocol.messages import Fix
 

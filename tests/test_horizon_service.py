@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from shared.estimators.robust import RobustConfig
+from shared.estimators.horizon import RobustConfig
 from shared.intervals.interval import pose_contains
 from shared.protocol import keys
 from shared.protocol.messages import Fix, Odometry, PoseDomain, ServiceStatus

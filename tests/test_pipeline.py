@@ -9,9 +9,9 @@ import dataclasses
 
 import numpy as np
 
+from shared.estimators.horizon import RobustConfig
 from shared.estimators.pipeline import Latency, Run, SmhfPipeline
 from shared.estimators.predictor import protection_levels
-from shared.estimators.robust import RobustConfig
 from shared.integrity.monitor import (
     REGIONS,
     IntegrityMonitor,

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from shared.estimators.robust import HorizonProblem, LocalSolver
+from shared.estimators.horizon import HorizonProblem, LocalSolver
 from shared.intervals import interval as iv
 from shared.map.drivable import DrivableMap
 from shared.map.road import RoadContractor

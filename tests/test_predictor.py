@@ -12,8 +12,8 @@ import threading
 import numpy as np
 import pytest
 
+from shared.estimators.horizon import RobustConfig, RobustEstimator
 from shared.estimators.predictor import Predictor, PredictorConfig, protection_levels
-from shared.estimators.robust import RobustConfig, RobustEstimator
 from shared.intervals import interval as iv
 from shared.intervals.interval import merge_boxes, pose_contains
 from shared.map.drivable import DrivableMap

@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
+from shared.estimators.horizon import RobustConfig, RobustEstimator, _wrap_heading
 from shared.estimators.pipeline import robust_rounds
-from shared.estimators.robust import RobustConfig, RobustEstimator, _wrap_heading
 from shared.integrity.risk import misses_allowed
 from shared.intervals.interval import pose_contains
 from shared.protocol.messages import Fix

@@ -16,8 +16,8 @@ from __future__ import annotations
 import collections
 import threading
 
+from shared.estimators.horizon import RobustConfig
 from shared.estimators.pipeline import HorizonStage
-from shared.estimators.robust import RobustConfig
 from shared.protocol import keys
 from shared.protocol.messages import Fix, Odometry, PoseDomain, ServiceStatus
 from shared.transport.map_source import MapSource, load_map

@@ -21,7 +21,7 @@ import numba
 import numpy as np
 from pydantic import Field
 
-from shared.estimators.robust import HorizonProblem
+from shared.estimators.horizon import HorizonProblem
 from shared.map.drivable import DrivableMap, MapError
 from shared.map.pose_road import pose_road
 from shared.map.raster import RoadRaster

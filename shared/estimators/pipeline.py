@@ -32,9 +32,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from shared.estimators.cpf import ConstrainedParticleFilter, CpfConfig
+from shared.estimators.horizon import HorizonProblem, RobustConfig, RobustEstimator, Solver
 from shared.estimators.positioner import Positioner, PositionerConfig
 from shared.estimators.predictor import Predictor, PredictorConfig
-from shared.estimators.robust import HorizonProblem, RobustConfig, RobustEstimator, Solver
 from shared.integrity.monitor import IntegrityMonitor, MonitorConfig
 from shared.intervals.interval import pose_contains
 from shared.map.drivable import DrivableMap

@@ -1,4 +1,4 @@
-"""The SIVIA worker pool as seen from the horizon: a :data:`~shared.estimators.robust.Solver` over
+"""The SIVIA worker pool as seen from the horizon: a :data:`~shared.estimators.horizon.Solver` over
 Zenoh (§VII-B).
 
 One round: a short in-process SIVIA splits the initial domain into a frontier of chunks (the boxes
@@ -31,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from shared.estimators.robust import HorizonProblem, LocalSolver, RoundResult
+from shared.estimators.horizon import HorizonProblem, LocalSolver, RoundResult
 from shared.intervals import interval as iv
 from shared.protocol import keys
 from shared.protocol.messages import MAX_BOXES, SiviaResult

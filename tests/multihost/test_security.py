@@ -150,7 +150,7 @@ def test_tls_and_access_control_on_the_pipeline(tmp_path, procs, wait_for):
 
 def sivia_job():
     """A small valid job (the worker's own warm-up problem, on the scenario's map id)."""
-    from shared.estimators.robust import HorizonProblem
+    from shared.estimators.horizon import HorizonProblem
 
     odo = np.column_stack([np.arange(21) * 0.05, np.ones(21), np.zeros(21)])
     problem = HorizonProblem(
