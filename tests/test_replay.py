@@ -152,7 +152,8 @@ def test_eval_on_the_hong_kong_drive(hong_kong_eval):
 
 URBAN_ERRORS = (
     "the receiver's reflected and blocked signals break the pseudorange error bounds the guarantees "
-    "rest on (seen: SMHF 275 misses of 306, 1 allowed; positioner 22 of 38, 2 allowed); bounds learned from real drives are not there yet"
+    "rest on (seen: SMHF 275 misses of 306, 1 allowed; positioner 22 of 38, 2 allowed); bounds learned "
+    "from real drives are not there yet"
 )
 
 
