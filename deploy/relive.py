@@ -27,19 +27,23 @@ from shared.transport.map_source import scenario_provider
 AGREEMENT = "agreement.json"
 
 
-def live_events(run: RunLog, vehicle: str) -> list[Event]:
+def live_events(run: RunLog, vehicle: str) -> tuple[list[Event], int]:
     """The recorded odometry and fixes in the order the recorder received them, each fix at the data
-    time of the last odometry sample before it."""
+    time of the last odometry sample before it; and the number of fixes recorded before any odometry
+    (no time to place them at: left out, and counted)."""
     odom, fix = keys.stream(vehicle, "odom"), keys.stream(vehicle, "fix")
     events: list[Event] = []
-    now = -np.inf
+    now, early = -np.inf, 0
     for _tw, key, msg in run.records:
         if key == odom and isinstance(msg, Odometry):
             now = msg.t
             events.append((msg.t, "odom", msg))
-        elif key == fix and isinstance(msg, Fix) and now > -np.inf:
-            events.append((now, "fix", msg))
-    return events
+        elif key == fix and isinstance(msg, Fix):
+            if now == -np.inf:
+                early += 1
+            else:
+                events.append((now, "fix", msg))
+    return events, early
 
 
 def compare(live: list[PoseDomain], replay: list[PoseDomain]) -> dict[str, Any]:
@@ -90,9 +94,10 @@ def replay_live(live_dir: Path, out: Path, round_latency_s: float | None = None)
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("*.msgpack"):
         old.unlink()
+    events, early = live_events(run, vehicle)
     replay: list[PoseDomain] = []
     with RunWriter(out / f"smhf_q{q}.msgpack") as w:
-        for name, msg in pipe.stream(live_events(run, vehicle)):
+        for name, msg in pipe.stream(events):
             if name == "fix":
                 continue
             if name == "pose/robust":
@@ -104,7 +109,7 @@ def replay_live(live_dir: Path, out: Path, round_latency_s: float | None = None)
     with RunWriter(out / "truth.msgpack") as w:
         for _, tr in run.stream("truth"):
             w.write(keys.stream(vehicle, "truth"), tr)
-    figures = compare(live, replay)
+    figures = {**compare(live, replay), "fixes_before_odometry": early}
     write_info(
         out,
         kind="offline",

@@ -148,8 +148,11 @@ class Latency:
     fix_s: float | None = None
     round_s: float | None = None
 
-    def of(self, stated: float | None, msg: Fix | PoseDomain) -> float:
-        return msg.compute_ms / 1e3 if stated is None else stated
+    def of_fix(self, fix: Fix) -> float:
+        return fix.compute_ms / 1e3 if self.fix_s is None else self.fix_s
+
+    def of_round(self, pose: PoseDomain) -> float:
+        return pose.compute_ms / 1e3 if self.round_s is None else self.round_s
 
 
 class SmhfPipeline:
@@ -221,7 +224,7 @@ class SmhfPipeline:
                     if due and t >= self.first_round_t:
                         pose = self.horizon.round(self.solver)
                         if pose is not None:
-                            running = (t + self.latency.of(self.latency.round_s, pose), pose)
+                            running = (t + self.latency.of_round(pose), pose)
 
         judged: list[PoseDomain] = []  # the last pose, judged once its time's truth has come (as live)
 
@@ -258,7 +261,7 @@ class SmhfPipeline:
                 else:
                     raise ValueError("an epoch, but neither a positioner nor fixes")
                 yield "fix", fix
-                delay = self.latency.of(self.latency.fix_s, fix)
+                delay = self.latency.of_fix(fix)
             elif isinstance(msg, Fix):
                 fix, delay = msg, 0.0
             else:
