@@ -192,16 +192,22 @@ class ReceiverRun:
         )
 
     def events(self) -> Iterator[tuple[float, str, Message]]:
-        """(t, stream, message) in data order: odometry and truth at each sample, a GNSS epoch right
-        after the last sample at or before its time."""
-        # merged by time; at equal times odometry first, then truth, then the epoch (as the simulator)
-        order = {"odom": 0, "truth": 1, "gnss/epoch": 2}
-        items = [(m.t, order["odom"], "odom", m) for m in self.odometry]
-        items += [(m.t, order["truth"], "truth", m) for m in self.truth]
-        items += [(m.t, order["gnss/epoch"], "gnss/epoch", m) for m in self.epochs]
-        items.sort(key=lambda x: (x[0], x[1]))
-        for t, _, name, msg in items:
-            yield t, name, msg
+        return merge_events(self.odometry, self.truth, self.epochs)
+
+
+def merge_events(
+    odometry: list[Odometry], truth: list[Truth], epochs: list[GnssEpoch]
+) -> Iterator[tuple[float, str, Message]]:
+    """(t, stream, message) in data order: odometry and truth at each sample, a GNSS epoch right
+    after the last sample at or before its time (at equal times odometry, truth, then the epoch, as
+    the simulator publishes them)."""
+    order = {"odom": 0, "truth": 1, "gnss/epoch": 2}
+    items: list[tuple[float, int, str, Message]] = [(m.t, order["odom"], "odom", m) for m in odometry]
+    items += [(m.t, order["truth"], "truth", m) for m in truth]
+    items += [(m.t, order["gnss/epoch"], "gnss/epoch", m) for m in epochs]
+    items.sort(key=lambda x: (x[0], x[1]))
+    for t, _, name, msg in items:
+        yield t, name, msg
 
 
 def _track_from_truth(t: Array, enu: Array, rate_hz: float) -> TruthTrack:

@@ -162,12 +162,12 @@ def satellites_at_reception(
     else:
         tau = np.linalg.norm(pos - rx_ecef, axis=1) / C
         for _ in range(2):
-            rot = _rotate_z(pos, we * tau)
+            rot = rotate_z(pos, we * tau)
             tau = np.linalg.norm(rot - rx_ecef, axis=1) / C
-    return _rotate_z(pos, we * tau), dts, k
+    return rotate_z(pos, we * tau), dts, k
 
 
-def _rotate_z(pos: Array, angle: Array) -> Array:
+def rotate_z(pos: Array, angle: Array) -> Array:
     """Positions in the ECEF frame of ``angle / ω_E`` later (the Earth has turned east by ``angle``)."""
     c, s = np.cos(angle), np.sin(angle)
     return np.stack([c * pos[:, 0] + s * pos[:, 1], -s * pos[:, 0] + c * pos[:, 1], pos[:, 2]], axis=-1)
