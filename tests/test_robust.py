@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from shared.estimators.horizon import RobustConfig, RobustEstimator, _wrap_heading
+from shared.estimators.horizon import RobustConfig, RobustEstimator, RoundResult, _wrap_heading
 from shared.estimators.pipeline import robust_rounds
 from shared.integrity.risk import misses_allowed
 from shared.intervals.interval import pose_contains
@@ -115,16 +115,19 @@ def test_heading_branches():
 
 def test_rounds_that_overrun_teach_the_next_ones_to_end_in_time(offline_run):
     """A host that adds a fixed tail after the solvers (here 40 ms) makes the first round late; the
-    next rounds keep that time back and end within the budget."""
+    next rounds keep that time back and end within the budget. The solver stands in for one that uses
+    all the time it is given and returns the whole initial domain (a budget-stopped SIVIA's pending
+    boxes): the round's timing is then the estimator's alone, not how far a real SIVIA got. It keeps
+    the CPU busy meanwhile, as a solver does: after an idle sleep this VM runs the next milliseconds
+    of Python several times slower (cold caches), which would add its own tail."""
     run, _ = offline_run("paris-short")
     est = RobustEstimator(run.scenario.odometry.bounds(), None, RobustConfig())
-    local = est.local_solver()
 
     def slow_host(p, x0, budget_s):
-        t0 = time.perf_counter()
-        res = local(p, x0, budget_s)
-        time.sleep(max(0.0, budget_s - (time.perf_counter() - t0)) + 0.04)  # all its time, and a tail
-        return res
+        end = time.perf_counter() + budget_s + 0.04  # all its time, and a tail
+        while time.perf_counter() < end:
+            pass
+        return RoundResult(x0[None].copy(), timed_out=True)
 
     fixes = clean_fixes(run, est.r)
     k = 0
