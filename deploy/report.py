@@ -24,6 +24,7 @@ from shared.protocol.messages import Fix, Odometry, PoseDomain, Truth
 from shared.protocol.runlog import RunLog, read_run
 
 Array = np.ndarray
+REPORT_STREAMS = {"pose", "pose/robust", "cpf/pose", "fix", "truth", "odom"}  # what the report reads
 ORDER = ("smhf_q0", "smhf_q1", "smhf_q2", "smhf_q3", "cpf")
 LABELS = {"cpf": "CPF"}
 
@@ -299,7 +300,7 @@ def write_report(folder: str | Path, alert_limit: float = 10.0, figures: bool = 
     from deploy import figures as figs
 
     folder = Path(folder)
-    run = read_run(folder)
+    run = read_run(folder, streams=REPORT_STREAMS)
     summary, all_series, ests = build_summary(run, alert_limit)
     pngs: list[str] = []
     if figures:

@@ -121,8 +121,9 @@ def _records(path: Path) -> Iterator[tuple[float, str, bytes] | str]:
             yield f"{path.name}: the last {size - end} bytes are a truncated record"
 
 
-def read_run(folder: str | Path) -> RunLog:
-    """Every valid message of every ``*.msgpack`` log in ``folder``, sorted by wall time."""
+def read_run(folder: str | Path, streams: set[str] | None = None) -> RunLog:
+    """Every valid message of every ``*.msgpack`` log in ``folder``, sorted by wall time; with
+    ``streams`` (e.g. ``{"pose", "truth"}``) only those streams' messages are decoded and kept."""
     folder = Path(folder)
     if not folder.is_dir():
         raise RunLogError(f"run folder {folder} does not exist")
@@ -148,6 +149,8 @@ def read_run(folder: str | Path) -> RunLog:
             model = keys.model_for_key(key)
             if model is None:
                 continue  # not a message stream (e.g. a status key): nothing the report reads
+            if streams is not None and keys.parse(key)[1] not in streams:
+                continue
             try:
                 run.records.append((t_wall, key, decode(payload, model)))
                 run.origins.append(path.stem)
