@@ -272,6 +272,8 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
             w.write(keys.stream(settings.vehicle, "truth"), tr)
     variants = settings.variants()
     jobs = settings.jobs or min(len(variants), os.cpu_count() or 1)
+    if settings.workers:
+        jobs = 1  # variants sharing the workers would queue behind each other's rounds
     threads = max(1, (os.cpu_count() or 1) // min(jobs, len(variants)))
     write_info(
         out,

@@ -49,9 +49,13 @@ def live_events(run: RunLog, vehicle: str) -> tuple[list[Event], int]:
 def compare(live: list[PoseDomain], replay: list[PoseDomain]) -> dict[str, Any]:
     """Each live round against the replay round started by the same newest fix: matched, identical
     buffers (the same fix times), start-time differences."""
-    by_newest = {p.fix_t[-1]: p for p in replay if p.fix_t}
+
+    def newest(p: PoseDomain) -> float:  # the newest fix the round saw (held, or dropped by it)
+        return max(p.fix_t + p.dropped_t)
+
+    by_newest = {newest(p): p for p in replay if p.fix_t}
     rounds = [p for p in live if p.fix_t]
-    matched = [(p, by_newest[p.fix_t[-1]]) for p in rounds if p.fix_t[-1] in by_newest]
+    matched = [(p, by_newest[newest(p)]) for p in rounds if newest(p) in by_newest]
     same = [a for a, b in matched if a.fix_t == b.fix_t]
     dt = np.array([abs(a.t - b.t) for a, b in matched]) if matched else np.zeros(0)
     return {
@@ -72,7 +76,7 @@ def compare(live: list[PoseDomain], replay: list[PoseDomain]) -> dict[str, Any]:
 def replay_live(live_dir: Path, out: Path, round_latency_s: float | None = None) -> dict[str, Any]:
     """Replay the live run in ``live_dir`` into ``out``; the agreement figures (also in
     ``agreement.json``)."""
-    run = read_run(live_dir)
+    run = read_run(live_dir, streams={"odom", "fix", "pose/robust", "truth"})
     vehicle = run.info.get("vehicle", "car1")
     scenario = run.info.get("scenario")
     if not scenario:
@@ -109,7 +113,13 @@ def replay_live(live_dir: Path, out: Path, round_latency_s: float | None = None)
     with RunWriter(out / "truth.msgpack") as w:
         for _, tr in run.stream("truth"):
             w.write(keys.stream(vehicle, "truth"), tr)
-    figures = {**compare(live, replay), "fixes_before_odometry": early}
+    figures = {
+        **compare(live, replay),
+        "fixes_before_odometry": early,
+        # the replay runs the stack's default R and budget (a recording does not say the live ones):
+        # fixes made at another risk are counted here
+        "risk_mismatches": pipe.horizon.counters.counts.get("alarm_risk_mismatch", 0),
+    }
     write_info(
         out,
         kind="offline",

@@ -140,13 +140,16 @@ def read_smartloc(
     pr = _rows(input_path, "pseudorange3", 10)
     od = _rows(input_path, "odom3", 7)
     gt = _rows(truth_path, "point3", 4)
-    if not pr.size or not gt.size:
-        raise SmartLocError(f"{input_path}: no pseudorange3 lines, or {truth_path}: no point3 lines")
+    if not pr.size or gt.shape[0] < 2:
+        raise SmartLocError(
+            f"{input_path}: no pseudorange3 lines, or {truth_path}: fewer than 2 point3 lines"
+        )
     frame = LocalFrame(gt[0, 1:4])
     dropped: Counter[int] = Counter()
     per_system: Counter[str] = Counter()
     corrected: list[CorrectedEpoch] = []
     rx: Array | None = None
+    unrotated = 0  # epochs without a rough fix yet to rotate from
     for t in np.unique(pr[:, 0]):
         rows = pr[pr[:, 0] == t]
         keep, prns = [], []
@@ -174,11 +177,16 @@ def read_smartloc(
         )
         if earth_rotation and prns:
             start = rx if rx is not None else _above(ce.sat_ecef)
-            rx = rough_fix(ce, start) if len(prns) >= 5 else rx
+            found = rough_fix(ce, start) if len(prns) >= 5 else None
+            rx = found if found is not None else rx  # else the last one: metres off, enough for τ
             if rx is not None:
                 ce = with_earth_rotation(ce, rx)
+            else:
+                unrotated += 1
         corrected.append(ce)
     notes = []
+    if unrotated:
+        notes.append(f"{unrotated} epochs before the first rough fix: satellites not rotated")
     if dropped:
         what = ", ".join(f"{n} of system {s}" for s, n in sorted(dropped.items()))
         notes.append(f"pseudoranges of systems not read left out: {what}")

@@ -101,11 +101,11 @@ class HorizonService(Service):
             if not self.wake.wait(0.2):
                 continue
             self.wake.clear()
-            while self.odo_in:
-                self.stage.on_odometry(self.odo_in.popleft())
-            fixes = []
+            fixes = []  # the fixes first: odometry that came meanwhile is then in for their round
             while self.fix_in:
                 fixes.append(self.fix_in.popleft())
+            while self.odo_in:
+                self.stage.on_odometry(self.odo_in.popleft())
             if not self.stage.offer(fixes):
                 continue
             try:

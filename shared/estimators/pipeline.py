@@ -6,9 +6,11 @@ fix → robust round → predictor catch-up → integrity, with the live schedul
   by :class:`SmhfPipeline` offline: odometry fed as it comes; the fixes that arrived since the last
   round offered to the position buffer in order; then one round (Alg. 5–6) at the time of the latest
   odometry sample, for the newest fix (older pending fixes get no round of their own: counted
-  ``rounds_skipped``), at most one per ``RobustConfig.round_every_s`` (0: a round per fix).
+  ``rounds_skipped``), at most one per ``RobustConfig.round_every_s`` (0: a round per fix; the fixes
+  offered between spaced rounds are buffered, not counted as skipped).
 - :class:`SmhfPipeline` drives a :class:`Run` (simulated or real) in data order on a simulated
-  clock: a fix reaches the horizon its positioner latency after its epoch, a round's result reaches
+  clock: a fix reaches the horizon its positioner latency after its epoch (or after the previous
+  fix, the positioner solving one epoch at a time), a round's result reaches
   the predictor its round latency after the round started, and fixes that arrive meanwhile wait for
   the next round — as they do live. Latencies are the compute times measured here (as live) or
   stated (:class:`Latency`). The solver is the in-process one, or any :data:`Solver` (the worker
@@ -200,6 +202,7 @@ class SmhfPipeline:
         running: tuple[float, PoseDomain] | None = None  # the round in flight and when it is done
         given = iter(fixes) if fixes is not None else None
         seq = 0
+        positioner_free = -math.inf  # when the positioner is done with the epoch before
 
         def advance(now: float, inclusive: bool = True) -> Iterator[tuple[str, Message]]:
             """Deliver what is due by ``now``: fixes to the horizon, round results to the predictor."""
@@ -216,8 +219,9 @@ class SmhfPipeline:
                     self.predictor.on_robust(robust)
                     self.monitor.on_robust(robust)
                     yield "pose/robust", robust
-                else:
-                    waiting.append(heapq.heappop(arriving)[2])
+                else:  # every fix of this instant: live, they are drained into one round
+                    while arriving and arriving[0][0] <= t:
+                        waiting.append(heapq.heappop(arriving)[2])
                 if running is None and waiting:
                     due = self.horizon.offer(waiting)
                     waiting.clear()
@@ -261,13 +265,14 @@ class SmhfPipeline:
                 else:
                     raise ValueError("an epoch, but neither a positioner nor fixes")
                 yield "fix", fix
-                delay = self.latency.of_fix(fix)
+                arrival = max(t, positioner_free) + self.latency.of_fix(fix)
+                positioner_free = arrival
             elif isinstance(msg, Fix):
-                fix, delay = msg, 0.0
+                fix, arrival = msg, t
             else:
                 continue
             self.monitor.on_fix(fix)
-            heapq.heappush(arriving, (t + delay, seq, fix))
+            heapq.heappush(arriving, (arrival, seq, fix))
             seq += 1
             yield from advance(t)
         yield from judge()

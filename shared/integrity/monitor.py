@@ -12,7 +12,7 @@ its horizontal protection level HPL and the alert limit AL, in the regions of th
 | ``unavailable_misleading`` | AL < HPL < HPE |
 
 *Misleading information* is any epoch whose error exceeds its protection level (HPE > HPL), whether
-or not the protection level was within the alert limit: the last three rows but ``unavailable``.
+or not the protection level was within the alert limit: the last four rows but ``unavailable``.
 """
 
 from __future__ import annotations
@@ -45,15 +45,9 @@ def stanford_region(hpe: float, hpl: float, al: float) -> str:
 def stanford_counts(hpe: Array, hpl: Array, al: float) -> dict[str, int]:
     """Epochs per region, and ``misleading_information`` (HPE > HPL), over arrays of epochs."""
     hpe, hpl = np.asarray(hpe, dtype=float), np.asarray(hpl, dtype=float)
-    over = hpe > hpl
-    out = {
-        "nominal": int(np.sum(~over & (hpl <= al))),
-        "misleading": int(np.sum(over & (hpe <= al) & (hpl <= al))),
-        "hazardously_misleading": int(np.sum((hpl <= al) & (hpe > al))),
-        "unavailable": int(np.sum((hpl > al) & ~over)),
-        "unavailable_misleading": int(np.sum((hpl > al) & over)),
-    }
-    out["misleading_information"] = int(np.sum(over))
+    regions = collections.Counter(stanford_region(e, p, al) for e, p in zip(hpe, hpl, strict=True))
+    out = {r: regions[r] for r in REGIONS}
+    out["misleading_information"] = int(np.sum(hpe > hpl))
     return out
 
 
