@@ -43,10 +43,9 @@ class HorizonService(Service):
         bounds = cfg.odometry_bounds()
         self.drivable = load_map(self.bus, cfg)
         self.stage = HorizonStage(bounds, self.drivable, cfg.robust, self.counters, self.log)
-        self.core = self.stage.core
         self.worker_pool = (
             WorkerPool(
-                self.bus, cfg.vehicle, self.core.local_solver(), chunks_per_worker=cfg.chunks_per_worker
+                self.bus, cfg.vehicle, self.stage.core.local_solver(), chunks_per_worker=cfg.chunks_per_worker
             )
             if cfg.use_pool
             else None
@@ -57,7 +56,7 @@ class HorizonService(Service):
             cfg.robust.R,
             cfg.robust.o,
             cfg.robust.q,
-            self.core.r,
+            self.stage.core.r,
             cfg.robust.budget_s * 1e3,
         )
         self.pub = self.bus.publisher(keys.stream(cfg.vehicle, "pose/robust"), PoseDomain, block=True)
@@ -68,7 +67,7 @@ class HorizonService(Service):
         self.bus.subscribe(keys.stream(cfg.vehicle, "fix"), Fix, self._on_fix)
 
     def warm_up(self) -> None:
-        self.core.warm_up()
+        self.stage.core.warm_up()
 
     def status(self) -> ServiceStatus:
         """The counters, with the pool's workers that gave no reply and those back since."""
