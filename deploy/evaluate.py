@@ -82,6 +82,7 @@ def _run_variant(
     settings: EvalSettings, name: str, reached: Any, threads: int, errors: Any, run: Any = None
 ) -> None:
     """One estimator over the scenario, in a child process; its messages to ``<name>.msgpack``."""
+    pool: _Pool | None = None
     try:
         import numba
 
@@ -110,11 +111,13 @@ def _run_variant(
         with RunWriter(settings.out / f"{name}.msgpack") as w:
             for stream_name, msg in stream:
                 w.write(keys.stream(settings.vehicle, stream_name), msg)
-        pool.close()
         reached.value = float("inf")
     except BaseException:
         errors.put((name, traceback.format_exc()))
         raise SystemExit(1) from None
+    finally:
+        if pool is not None:
+            pool.close()  # an open Zenoh session would hold the process at exit
 
 
 class _Pool:
