@@ -8,6 +8,7 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import Any
 from urllib.parse import quote
 
 from shared.protocol import keys
@@ -154,7 +155,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     from pydantic import ValidationError
 
-    from deploy.evaluate import EvalError, EvalSettings, check_out, evaluate
+    from deploy.evaluate import EvalError, EvalSettings, check_out, evaluate, self_evaluation
     from deploy.report import ReportError, table_markdown, write_report
     from shared.estimators.cpf import CpfConfig
     from shared.estimators.horizon import RobustConfig
@@ -164,12 +165,31 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     replay = None
     name = args.scenario
+    smartloc = None
+    measured: list[Path] = []
     try:  # clear errors before any process starts
-        if args.obs:
+        if args.smartloc:
+            if args.obs:
+                raise ValueError("--smartloc or --obs, not both")
+            if not args.truth:
+                raise ValueError("--smartloc needs --truth (the drive's ground-truth file)")
+            for f in (args.smartloc, args.truth):
+                if not Path(f).is_file():
+                    raise ValueError(f"{f} does not exist")
+            if not args.no_map and args.flat_height is None:
+                raise ValueError("no map of this drive: give --flat-height H DH (or --no-map: fixes only)")
+            smartloc = (Path(args.smartloc), Path(args.truth))
+            measured = list(smartloc)
+            name = Path(args.smartloc).stem
+        elif args.obs:
             replay = _replay_settings(args).settings()
             name = Path(args.obs).stem
+            measured = [Path(f) for f in (args.obs, args.truth) if f]
         else:
             load_scenario(args.scenario)
+        model_path = _error_model_path(args.error_model, real=bool(measured))
+        if args.flat_height is not None and not args.flat_height[1] > 0:
+            raise ValueError("--flat-height H DH: the margin DH must be positive")
         CpfConfig(particles=args.particles)
         for q in args.q:
             RobustConfig(R=args.risk, q=q, budget_s=args.budget)
@@ -178,10 +198,26 @@ def cmd_eval(args: argparse.Namespace) -> int:
             err = explain(err)
         print(f"setloc eval: {err}", file=sys.stderr)
         return 2
+    reused = self_evaluation(model_path, measured) if model_path is not None else []
+    if reused and not args.allow_self_eval:
+        print(
+            f"setloc eval: the error model {model_path} was learned from {', '.join(reused)}, the data "
+            "evaluated here: an error model is judged on other data. Give a model learned elsewhere "
+            "(--error-model F), or --allow-self-eval to run anyway (marked in report.md and summary.json)",
+            file=sys.stderr,
+        )
+        return 2
     settings = EvalSettings(
         scenario=name,
         replay=replay,
-        no_map=bool(args.obs) and args.no_map,
+        smartloc=smartloc,
+        flat_height=tuple(args.flat_height) if args.flat_height is not None else None,
+        error_model=model_path,
+        self_evaluation=bool(reused),
+        measured_files=measured,
+        no_prior_fixes=args.no_prior_fixes,
+        wls=args.wls,
+        no_map=bool(measured) and args.no_map,
         reference_tolerance_m=args.reference_tolerance if args.reference_ecef else 0.0,
         cn0_mask=args.cn0_mask,
         out=Path(args.out),
@@ -212,6 +248,103 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(table_markdown(summary))
     print(f"report: {settings.out / 'report.md'} (summary.json, {len(summary['figures'])} figures)")
     return 0
+
+
+class _InOrder(argparse.Action):
+    """Keeps the source options of ``setloc calibrate`` in their command-line order (a new source
+    starts at each --obs or --smartloc)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        seq = getattr(namespace, "ordered", None) or []
+        seq.append((self.dest, values))
+        namespace.ordered = seq
+
+
+def _calibration_sources(ordered: list[tuple[str, Any]]):  # -> list[CalibrationSource]
+    from deploy.calibrate import CalibrationSource
+
+    out: list[CalibrationSource] = []
+    for dest, value in ordered:
+        if dest in ("obs", "smartloc"):
+            out.append(CalibrationSource(kind="rinex" if dest == "obs" else "smartloc"))
+            setattr(out[-1], dest, Path(value))
+            continue
+        if not out:
+            raise ValueError(f"--{dest.replace('_', '-')} before any --obs or --smartloc")
+        src = out[-1]
+        if dest == "nav":
+            src.nav.append(Path(value))
+        elif dest == "truth":
+            src.truth = Path(value)
+        elif dest == "reference_ecef":
+            src.reference_ecef = tuple(value)
+        elif dest == "systems":
+            src.systems = tuple(x.strip().upper() for x in value.split(",") if x.strip())
+    if not out:
+        raise ValueError("give at least one source: --obs F --nav F… --truth F, or --smartloc F --truth F")
+    return out
+
+
+def _float_list(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"numbers separated by commas, not {text!r}") from None
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from deploy.calibrate import calibrate, overbound_figure
+
+    out = Path(args.out)
+    try:
+        sources = _calibration_sources(getattr(args, "ordered", None) or [])
+        for s in sources:
+            s.check()
+        if any(not 0 < p < 1 for p in args.risks):
+            raise ValueError("--risks are probabilities in (0, 1)")
+        if out.exists() and not args.force:
+            raise ValueError(f"{out} exists: choose another --out or give --force")
+    except ValueError as err:
+        print(f"setloc calibrate: {err}", file=sys.stderr)
+        return 2
+    try:
+        model, residuals = calibrate(
+            sources, args.risks, args.cn0_edges, args.elevation_edges, args.confidence, args.margin
+        )
+    except Exception as err:  # a recording that cannot be read: say which, no traceback
+        print(f"setloc calibrate: {err}", file=sys.stderr)
+        return 1
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(out)
+    fig = overbound_figure(model, residuals, out.with_suffix(".png"))
+    pooled = [b for b in model.bins if b.system == "*"]
+    print(f"{len(residuals)} residuals, {len(model.bins)} bins ({len(pooled)} pooled)")
+    for b in pooled:
+        at = {p: b.at(p) for p in (0.1, 0.01)}
+        txt = ", ".join(f"p={p:g}: [{v[0]:.1f}, {v[1]:.1f}] m" for p, v in at.items() if v) or "too few"
+        print(
+            f"  C/N0 [{b.cn0[0]:g}, {b.cn0[1]:g}) el [{b.elevation[0]:g}, {b.elevation[1]:g}) n={b.n}: {txt}"
+        )
+    if model.odometry is not None:
+        o = model.odometry
+        print(f"odometry: dv_rel {o.dv_rel:g}, dv_abs {o.dv_abs:g} m/s, dw {o.dw:g} rad/s")
+    print(f"model: {out} (overbounding plot {fig})")
+    return 0
+
+
+def _error_model_path(value: str | None, real: bool) -> Path | None:
+    """``--error-model``: a file, ``default`` (the shipped model) or ``sigma`` (Eq. 6 with the stated σ,
+    no learned model). Unset: the shipped model for real data, ``sigma`` for the simulator (whose
+    errors are drawn within those σ-bounds)."""
+    from shared.gnss.error_model import DEFAULT_MODEL, ErrorModel
+
+    if value is None:
+        value = "default" if real else "sigma"
+    if value == "sigma":
+        return None
+    path = DEFAULT_MODEL if value == "default" else Path(value)
+    ErrorModel.load(path)  # a clear error now rather than in every estimator process
+    return path
 
 
 def _replay_settings(args: argparse.Namespace, evaluating: bool = True):  # -> ReceiverSource
@@ -498,6 +631,8 @@ ZENOH_CONFIG_HELP = (
 
 
 def parser() -> argparse.ArgumentParser:
+    from shared.gnss.error_model import DEFAULT_CN0_EDGES, DEFAULT_ELEVATION_EDGES, DEFAULT_RISKS
+
     p = argparse.ArgumentParser(prog="setloc", description="Guaranteed localization confidence domains.")
     sub = p.add_subparsers(dest="command", required=True)
     on_bus = argparse.ArgumentParser(add_help=False)
@@ -629,9 +764,50 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--jobs", type=_count, default=0, help="estimators run at once (default 0: one per core)")
     ev.add_argument("--alert-limit", type=_positive, default=10.0, help="alert limit (m) of the report")
     ev.add_argument("--quiet", action="store_true", help="no progress bars")
-    ev.add_argument("--no-map", action="store_true", help="a static station: the positioner's 4D problem")
+    ev.add_argument("--no-map", action="store_true", help="no map: the positioner's 4D problem (fixes only)")
+    ev.add_argument("--smartloc", help="a smartLoc input file (with --truth: its ground-truth file)")
+    ev.add_argument(
+        "--error-model",
+        metavar="F",
+        help="pseudorange/odometry error model: a file from 'setloc calibrate', 'default' (the shipped "
+        "one) or 'sigma' (Eq. 6 with the stated σ); default: 'default' for real data, 'sigma' simulated",
+    )
+    ev.add_argument(
+        "--allow-self-eval",
+        action="store_true",
+        help="evaluate even when the model was learned from this data (marked loudly in the report)",
+    )
+    ev.add_argument(
+        "--no-prior-fixes", action="store_true", help="also the positioner without the pose prior"
+    )
+    ev.add_argument("--wls", action="store_true", help="also weighted least squares per epoch (baseline)")
     _replay_options(ev)
     ev.set_defaults(fn=cmd_eval)
+
+    cal = sub.add_parser(
+        "calibrate",
+        help="learn an error model (pseudorange and odometry bounds) from recordings with truth",
+        description="sources: (--obs F --nav F… --truth F | --smartloc F --truth F)…, each option "
+        "applying to the last --obs or --smartloc",
+    )
+    cal.add_argument("--out", required=True, help="the model file (TOML) to write; a PNG goes beside it")
+    cal.add_argument("--force", action="store_true", help="replace an existing model file")
+    cal.add_argument("--obs", action=_InOrder, help="a RINEX observation file (starts a source)")
+    cal.add_argument("--nav", action=_InOrder, help="its navigation file (repeat for several)")
+    cal.add_argument("--smartloc", action=_InOrder, help="a smartLoc input file (starts a source)")
+    cal.add_argument("--truth", action=_InOrder, help="the source's ground truth file")
+    cal.add_argument("--reference-ecef", action=_InOrder, type=float, nargs=3, metavar=("X", "Y", "Z"))
+    cal.add_argument("--systems", action=_InOrder, help="RINEX constellations (default G,C)")
+    cal.add_argument(
+        "--risks", type=_float_list, default=list(DEFAULT_RISKS), help="per-measurement risks of the bounds"
+    )
+    cal.add_argument("--cn0-edges", type=_float_list, default=list(DEFAULT_CN0_EDGES), help="dB-Hz")
+    cal.add_argument(
+        "--elevation-edges", type=_float_list, default=list(DEFAULT_ELEVATION_EDGES), help="degrees"
+    )
+    cal.add_argument("--confidence", type=float, default=0.95, help="of the upper confidence limit")
+    cal.add_argument("--margin", type=float, default=0.5, help="m added to each side of every bound")
+    cal.set_defaults(fn=cmd_calibrate)
 
     rl = sub.add_parser(
         "replay", help="publish real receiver files (RINEX) as the simulator publishes", parents=[on_bus]

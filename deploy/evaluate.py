@@ -55,11 +55,24 @@ class EvalSettings:
     no_map: bool = False  # a static station: the positioner's 4D problem only
     reference_tolerance_m: float = 0.0  # how well the reference position is known
     cn0_mask: float = 35.0  # dB-Hz: satellites under it are not used (positioner and CPF)
+    smartloc: tuple[Path, Path] | None = None  # a smartLoc drive (input, truth) instead of a scenario
+    flat_height: tuple[float, float] | None = None  # a smartLoc drive's height plane (H, DH)
+    error_model: Path | None = None  # learned pseudorange (and odometry) bounds; None: Eq. 6 with σ
+    self_evaluation: bool = False  # the model was learned from this run's files: allowed, marked
+    measured_files: list[Path] = field(default_factory=list)  # the run's measurement and truth files
+    no_prior_fixes: bool = False  # also the positioner without the pose prior (fix containment)
+    wls: bool = False  # also weighted least squares per epoch (the baseline)
+
+    def model(self):  # -> ErrorModel | None
+        from shared.gnss.error_model import ErrorModel
+
+        return ErrorModel.load(self.error_model) if self.error_model is not None else None
 
     def variants(self) -> list[str]:
+        extra = (["positioner_noprior"] if self.no_prior_fixes else []) + (["wls"] if self.wls else [])
         if self.no_map:
-            return [f"positioner_q{q}" for q in self.qs]
-        return [f"smhf_q{q}" for q in self.qs] + (["cpf"] if self.cpf else [])
+            return [f"positioner_q{q}" for q in self.qs] + extra
+        return [f"smhf_q{q}" for q in self.qs] + (["cpf"] if self.cpf else []) + extra
 
 
 def _simulate(settings: EvalSettings):
@@ -67,6 +80,20 @@ def _simulate(settings: EvalSettings):
     from sim_feeder.generate import simulate
     from sim_feeder.scenario import load_scenario
 
+    if settings.smartloc is not None:
+        from sim_feeder.smartloc import read_smartloc
+
+        model = settings.model()
+        odometry = model.odometry if model is not None else None
+        run = read_smartloc(
+            *settings.smartloc,
+            flat_height=settings.flat_height,
+            duration_s=settings.duration_s,
+            bounds=odometry.bounds() if odometry is not None else None,
+        )
+        if odometry is not None:
+            run.notes.append(f"odometry bounds of the error model: {odometry.bounds()} ({odometry.rule})")
+        return run
     if settings.replay is not None:
         from sim_feeder.receiver import build_replay
 
@@ -87,7 +114,7 @@ def _run_variant(
         import numba
 
         from shared.estimators.cpf import CpfConfig
-        from shared.estimators.pipeline import cpf_stream
+        from shared.estimators.pipeline import cpf_stream, wls_stream
         from shared.protocol import keys
         from shared.protocol.runlog import RunWriter
 
@@ -99,15 +126,20 @@ def _run_variant(
         def progress(t: float) -> None:
             reached.value = t - first
 
+        model = settings.model()
         if name.startswith("positioner_q"):
             q = int(name.removeprefix("positioner_q"))
-            stream = _static_fixes(run, settings, q, progress)
+            stream = _static_fixes(run, settings, q, progress, model)
+        elif name == "positioner_noprior":
+            stream = _fixes_without_prior(run, settings, progress, model)
+        elif name == "wls":
+            stream = wls_stream(run, settings.cn0_mask, progress=progress, error_model=model)
         elif name == "cpf":
             cpf_cfg = CpfConfig(particles=settings.particles, cn0_mask=settings.cn0_mask)
-            stream = cpf_stream(run, cpf_cfg, progress=progress)
+            stream = cpf_stream(run, cpf_cfg, progress=progress, error_model=model)
         else:
             q = int(name.removeprefix("smhf_q"))
-            stream = _smhf(run, settings, q, progress, pool)
+            stream = _smhf(run, settings, q, progress, pool, model)
         with RunWriter(settings.out / f"{name}.msgpack") as w:
             for stream_name, msg in stream:
                 w.write(keys.stream(settings.vehicle, stream_name), msg)
@@ -152,22 +184,35 @@ class _Pool:
             self.bus.close()
 
 
-def _smhf(run, settings: EvalSettings, q: int, progress, pool: _Pool):
+def _positioner_config(settings: EvalSettings, model, q: int = 1, **kw):
+    """The positioner's settings: its risk for the horizon's (R, o, q); with a learned model, the
+    clocks are not bisected (the bounds are metres to tens of metres wide)."""
+    from shared.estimators.positioner import PositionerConfig
+    from shared.integrity.risk import position_risk_for
+
+    extra = {"clock_eps": 1e9} if model is not None else {}
+    return PositionerConfig(
+        risk=position_risk_for(settings.R, settings.o, q), cn0_mask=settings.cn0_mask, **extra, **kw
+    )
+
+
+def _smhf(run, settings: EvalSettings, q: int, progress, pool: _Pool, model=None):
     """The set-membership horizon filter for ``q``: the live pipeline over the run."""
     from shared.estimators.horizon import RobustConfig
     from shared.estimators.pipeline import Latency, SmhfPipeline
-    from shared.estimators.positioner import PositionerConfig
-    from shared.integrity.risk import position_risk_for
 
     cfg = RobustConfig(
         R=settings.R, o=settings.o, q=q, budget_s=settings.budget_s, round_every_s=settings.round_every_s
     )
+    if run.drivable_map() is None:
+        raise EvalError(f"{settings.scenario}: the SMHF needs a map or a height plane (--flat-height H DH)")
     pipe = SmhfPipeline(
         run.drivable_map(),
         run.odometry_bounds(),
         cfg,
-        PositionerConfig(risk=position_risk_for(settings.R, settings.o, q), cn0_mask=settings.cn0_mask),
+        _positioner_config(settings, model, q),
         latency=Latency(settings.fix_latency_s, settings.round_latency_s),
+        error_model=model,
     )
     pipe.warm_up()
     pipe.solver = pool.solver(run, pipe.horizon.core.local_solver())
@@ -217,24 +262,64 @@ def _first_t(run) -> float:
     return float(msgs[0].t) if msgs else 0.0
 
 
-def _static_fixes(run, settings: EvalSettings, q: int, progress):
-    """A static station without a map: the positioner's 4D problem (e, n, u, b) in the header or
-    reference position ± 50 m, ``q`` pseudoranges tolerated; one ``fix`` per epoch."""
+def _static_fixes(run, settings: EvalSettings, q: int, progress, model=None):
+    """A receiver without a map: the positioner's 4D problem (e, n, u, b…) in the header or
+    reference position ± 50 m (a static station) or the run's region (a drive), ``q`` pseudoranges
+    tolerated (with a learned model: q from the binomial rule, at least this one); a ``fix`` per epoch,
+    each from the region alone (no pose prior)."""
     import numpy as np
 
-    from shared.estimators.positioner import Positioner, PositionerConfig
-    from shared.integrity.risk import position_risk_for
+    from shared.estimators.positioner import Positioner
 
-    cfg = PositionerConfig(
-        risk=position_risk_for(settings.R, settings.o, 1), q=q, eps=(2.0, 2.0, 2.0, 4.0), max_boxes=20000
-    )
-    centre = run.approx_enu if getattr(run, "approx_enu", None) is not None else np.zeros(3)
-    region = centre[:, None] + np.array([[-50.0, 50.0], [-50.0, 50.0], [-50.0, 50.0]])
-    pos = Positioner(None, cfg, region=region)
+    cfg = _positioner_config(settings, model, q=q, eps=(2.0, 2.0, 2.0, 4.0), max_boxes=20000)
+    region = getattr(run, "region", None)
+    if region is None:
+        centre = run.approx_enu if getattr(run, "approx_enu", None) is not None else np.zeros(3)
+        region = centre[:, None] + np.array([[-50.0, 50.0], [-50.0, 50.0], [-50.0, 50.0]])
+    pos = Positioner(None, cfg, region=region, error_model=model)
     pos.warm_up()
     for ep in run.epochs:
         yield "fix", pos.on_epoch(ep, budget_s=1.0)
         progress(ep.t)
+
+
+def _fixes_without_prior(run, settings: EvalSettings, progress, model=None):
+    """The positioner on every epoch with the map's (the run's) region as its only prior, as the
+    SMHF's positioner would be without the predicted pose: the fixes' containment with and without
+    the prior, side by side in the report."""
+    from shared.estimators.positioner import Positioner
+
+    cfg = _positioner_config(settings, model, eps=(2.0, 2.0, 2.0, 4.0), max_boxes=20000)
+    drivable = run.drivable_map()
+    pos = Positioner(drivable, cfg, region=getattr(run, "region", None) if drivable is None else None,
+                     error_model=model)  # fmt: skip
+    pos.warm_up()
+    for ep in run.epochs:
+        pos.clock = {}
+        yield "fix/noprior", pos.on_epoch(ep, budget_s=1.0)
+        progress(ep.t)
+
+
+def _model_info(settings: EvalSettings) -> dict[str, Any] | None:
+    """What run.json (and so the report) says of the error model: file, sources, self-evaluation."""
+    model = settings.model()
+    if model is None:
+        return {"name": "sigma", "describe": "Eq. 6 bounds from the stated σ (no learned model)"}
+    return {
+        "name": settings.error_model.name if settings.error_model else None,
+        "describe": model.describe(),
+        "sources": [s.model_dump() for s in model.sources],
+        "self_evaluation": settings.self_evaluation,
+        "odometry": model.odometry.model_dump() if model.odometry is not None else None,
+    }
+
+
+def self_evaluation(model_path: Path, files: list[Path]) -> list[str]:
+    """The files of the run that the model was learned from (by content: SHA-256)."""
+    from shared.gnss.error_model import ErrorModel, file_sha256
+
+    learned = ErrorModel.load(model_path).source_hashes()
+    return [f.name for f in files if f.is_file() and file_sha256(f) in learned]
 
 
 class EvalError(RuntimeError):
@@ -289,6 +374,7 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
         created=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         estimators=variants,
         budget_s=settings.budget_s,
+        error_model=_model_info(settings),
         cpf_k_sigma=CpfConfig().k_sigma,
         settings={
             "R": settings.R,
@@ -335,7 +421,7 @@ def _run_all(
                 v = pending.pop(0)
                 # a replay is handed over as it is (reading RINEX takes a while); a scenario is simulated
                 # again in the child (deterministic, and cheaper than pickling its city)
-                shared_run = run if settings.replay is not None else None
+                shared_run = run if settings.replay is not None or settings.smartloc is not None else None
                 p = ctx.Process(
                     target=_run_variant, args=(settings, v, reached[v], threads, errors, shared_run), name=v
                 )

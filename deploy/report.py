@@ -24,9 +24,19 @@ from shared.protocol.messages import Fix, Odometry, PoseDomain, Truth
 from shared.protocol.runlog import RunLog, read_run
 
 Array = np.ndarray
-REPORT_STREAMS = {"pose", "pose/robust", "cpf/pose", "fix", "truth", "odom"}  # what the report reads
-ORDER = ("smhf_q0", "smhf_q1", "smhf_q2", "smhf_q3", "cpf")
-LABELS = {"cpf": "CPF"}
+REPORT_STREAMS = {
+    "pose",
+    "pose/robust",
+    "cpf/pose",
+    "wls/pose",
+    "fix",
+    "fix/noprior",
+    "truth",
+    "odom",
+}  # what the report reads
+ORDER = ("smhf_q0", "smhf_q1", "smhf_q2", "smhf_q3", "cpf", "wls")
+LABELS = {"cpf": "CPF", "wls": "WLS"}
+GAUSSIAN = ("cpf", "wls")  # estimators whose domain is a ±k·σ ellipse
 
 
 def label(name: str) -> str:
@@ -100,6 +110,9 @@ def estimators(run: RunLog) -> dict[str, Estimator]:
     out = {e.name: e for e in by_q.values() if e.poses}
     if cpf.poses:
         out["cpf"] = cpf
+    wls = Estimator("wls", poses=[(tw, m) for tw, m in run.stream("wls/pose") if isinstance(m, PoseDomain)])
+    if wls.poses:
+        out["wls"] = wls
     fixes = [m for _, m in run.stream("fix") if isinstance(m, Fix)]
     for e in out.values():
         e.fixes = fixes
@@ -196,11 +209,11 @@ def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict
     epochs = 0
     for name, e in ests.items():
         tt = truth_at(t_truth, truth, np.array([p.t for _, p in e.poses]))
-        s = series(name, e.poses, tt, gaussian_k=cpf_k if name == "cpf" else None)
+        s = series(name, e.poses, tt, gaussian_k=cpf_k if name in GAUSSIAN else None)
         all_series[name] = s
         fig = table_one(s, alert_limit)
         fig["latency_ms"] = latency_ms(run, e.poses)
-        if name != "cpf":
+        if name not in GAUSSIAN:
             fig.update(_deadlines(e, budget_ms, realtime=summary["kind"] == "realtime"))
         summary[name] = fig
         epochs = max(epochs, len(e.poses))
@@ -218,6 +231,15 @@ def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict
         with_domain = sum(f.status in ("ok", "timeout") and f.hull is not None for f in fixes)
         risk = summary[origin].get("risk")
         summary[origin]["misses_allowed_at_risk"] = misses_allowed(with_domain, risk) if risk else 0
+    noprior = [m for _, m in run.stream("fix/noprior") if isinstance(m, Fix)]
+    if noprior:  # the positioner without the pose prior, the prior's effect on containment
+        summary["positioner_noprior"], _ = _positioner(
+            noprior, t_truth, np.column_stack([truth[:, 0], truth[:, 1]])
+        )
+    model = run.info.get("error_model")
+    if model is not None:
+        summary["error_model"] = model
+        summary["self_evaluation"] = bool(model.get("self_evaluation"))
     if static and "positioner" not in summary:
         summary["positioner"] = summary[static[0]]
         summary["epochs"] = summary[static[0]]["epochs"]
@@ -313,9 +335,18 @@ def write_report(folder: str | Path, alert_limit: float = 10.0, figures: bool = 
 
 def report_markdown(summary: dict[str, Any], run: RunLog) -> str:
     p = summary["positioner"]
-    lines = [
-        f"# setloc run report — {summary.get('scenario') or run.folder.name}",
-        "",
+    lines = [f"# setloc run report — {summary.get('scenario') or run.folder.name}", ""]
+    model = summary.get("error_model")
+    if summary.get("self_evaluation"):
+        lines += [
+            "> **SELF-EVALUATION — these figures do not show integrity.** The error model was learned "
+            "from the data evaluated here (" + ", ".join(s["name"] for s in model.get("sources", [])) + "); "
+            "judge a model on other data.",
+            "",
+        ]
+    if model is not None:
+        lines += [f"Error model: `{model.get('name')}`, {model.get('describe')}.", ""]
+    lines += [
         f"{summary['kind']} run, {summary['duration_s']:.0f} s of data, {summary['epochs']} pose epochs; "
         f"alert limit {summary['alert_limit_m']:g} m. HPE: horizontal position error of the point estimate "
         "(the domain's volume-weighted centre; the CPF's mean). Consistency: share of epochs after "
@@ -334,6 +365,13 @@ def report_markdown(summary: dict[str, Any], run: RunLog) -> str:
         f"(risk r = {p.get('risk', float('nan')):.3g}); "
         f"median hull width {_fmt(p['fix_box_width_median_m'], ' m')}",
     ]
+    if summary.get("positioner_noprior"):
+        n = summary["positioner_noprior"]
+        lines.append(
+            f"- without the pose prior: `ok` in {_fmt(n['fix_availability'], pct=True)}, containment "
+            f"{_fmt(n['fix_containment'], pct=True)} ({n['fix_misses']} misses), median hull width "
+            f"{_fmt(n['fix_box_width_median_m'], ' m')}"
+        )
     for r, f in summary.get("positioner_by_risk", {}).items():
         lines.append(
             f"- at r = {r}: ok {_fmt(f['fix_availability'], pct=True)}, containment "

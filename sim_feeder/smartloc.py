@@ -18,19 +18,21 @@ the range plus that clock (and the residual errors), as the file gives them.
 from __future__ import annotations
 
 import math
+import re
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from shared.gnss.ephemeris import SYSTEMS, C, rotate_z
 from shared.gnss.geodesy import LocalFrame
 from shared.gnss.pseudorange import CorrectedEpoch, single_point, to_message
 from shared.map.drivable import DrivableMap
 from shared.protocol.messages import GnssEpoch, MapData, Message, Odometry, Truth
-from sim_feeder.receiver import merge_events
+from sim_feeder.receiver import flat_map, merge_events
 
 Array = np.ndarray
 SYSTEM_LETTERS = {1: "G", 4: "R"}
@@ -107,6 +109,8 @@ class SmartLocRun:
     bounds: dict[str, float]
     notes: list[str] = field(default_factory=list)
     sats_per_system: dict[str, int] = field(default_factory=dict)
+    region: Array | None = None  # (e, n, u) box (3, 2) holding the drive: the rough fixes' hull ± a margin
+    drivable: DrivableMap | None = None  # a height plane (``flat_height``), or None: no map
 
     @property
     def duration_s(self) -> float:
@@ -114,13 +118,23 @@ class SmartLocRun:
         return float(ts[-1] - ts[0]) if ts else 0.0
 
     def drivable_map(self) -> DrivableMap | None:
-        return None
+        return self.drivable
 
     def odometry_bounds(self) -> dict[str, float]:
         return self.bounds
 
     def map_data(self) -> MapData:
-        raise SmartLocError(f"{self.name}: a smartLoc drive comes with no map")
+        if self.drivable is None:
+            raise SmartLocError(f"{self.name}: a smartLoc drive comes with no map (give a flat height)")
+        mesh = trimesh.Trimesh(self.drivable.vertices, self.drivable.faces, process=False)
+        return MapData(
+            t=0.0,
+            map_id=self.drivable.map_id,
+            origin=[self.frame.lat, self.frame.lon, self.frame.h],
+            drivable_ply=mesh.export(file_type="ply"),
+            vertex_sigma_h=self.drivable.sigma_h,
+            vertex_sigma_v=self.drivable.sigma_v,
+        )
 
     def events(self) -> Iterator[tuple[float, str, Message]]:
         return merge_events(self.odometry, self.truth, self.epochs)
@@ -132,10 +146,16 @@ def read_smartloc(
     *,
     earth_rotation: bool = True,
     bounds: dict[str, float] | None = None,
+    flat_height: tuple[float, float] | None = None,
+    margin_m: float = 300.0,
+    duration_s: float | None = None,
 ) -> SmartLocRun:
     """Read a smartLoc input file and its ground truth. ``bounds``: the odometry error bounds
     (|Δv| ≤ dv_rel·|v| + dv_abs, |Δω| ≤ dw); by default 3.29 times the dataset's stated σ, as
-    stated (not learned: the file's own claim)."""
+    stated (not learned: the file's own claim). The run's ``region`` is the rough fixes' hull ±
+    ``margin_m`` (height ± 50 m, or the plane's); ``flat_height`` (H, DH): a horizontal plane at
+    H ± DH m in the local frame over that region stands in for a map. ``duration_s``: keep this
+    many seconds from the start."""
     input_path, truth_path = Path(input_path), Path(truth_path)
     pr = _rows(input_path, "pseudorange3", 10)
     od = _rows(input_path, "odom3", 7)
@@ -150,6 +170,7 @@ def read_smartloc(
     corrected: list[CorrectedEpoch] = []
     rx: Array | None = None
     unrotated = 0  # epochs without a rough fix yet to rotate from
+    rough: list[Array] = []
     for t in np.unique(pr[:, 0]):
         rows = pr[pr[:, 0] == t]
         keep, prns = [], []
@@ -175,10 +196,15 @@ def read_smartloc(
             iono=np.zeros(len(prns)),
             tropo=np.zeros(len(prns)),
         )
+        if duration_s is not None and t > pr[0, 0] + duration_s:
+            break
+        found = None
+        if len(prns) >= 5:
+            found = rough_fix(ce, rx if rx is not None else _above(ce.sat_ecef))
+        rx = found if found is not None else rx  # else the last one: metres off, enough for τ
+        if found is not None:
+            rough.append(frame.to_enu(found))
         if earth_rotation and prns:
-            start = rx if rx is not None else _above(ce.sat_ecef)
-            found = rough_fix(ce, start) if len(prns) >= 5 else None
-            rx = found if found is not None else rx  # else the last one: metres off, enough for τ
             if rx is not None:
                 ce = with_earth_rotation(ce, rx)
             else:
@@ -197,7 +223,15 @@ def read_smartloc(
     }
     if bounds is None:
         notes.append("odometry bounds: 3.29 × the dataset's stated σ (0.05 m/s, 0.002 rad/s), not learned")
-    odometry = [Odometry(t=float(r[0]), speed=float(r[1]), yaw_rate=float(r[6])) for r in od]
+    t_end = corrected[-1].t if corrected else math.inf
+    odometry = [Odometry(t=float(r[0]), speed=float(r[1]), yaw_rate=float(r[6])) for r in od if r[0] <= t_end]
+    gt = gt[gt[:, 0] <= t_end + 1e-6] if duration_s is not None else gt
+    region, drivable = _region(np.array(rough), margin_m, flat_height, input_path.stem)
+    if drivable is not None:
+        notes.append(
+            f"no map: a horizontal plane at {flat_height[0]:g} ± {flat_height[1]:g} m over the rough fixes "
+            f"± {margin_m:g} m stands in for the drivable space (it bounds the height only)"
+        )
     return SmartLocRun(
         name=input_path.stem,
         frame=frame,
@@ -209,7 +243,28 @@ def read_smartloc(
         bounds=dict(bounds or stated),
         notes=notes,
         sats_per_system=dict(sorted(per_system.items())),
+        region=region,
+        drivable=drivable,
     )
+
+
+def _region(
+    rough: Array, margin_m: float, flat_height: tuple[float, float] | None, stem: str
+) -> tuple[Array | None, DrivableMap | None]:
+    """The box holding the drive (the rough fixes within 2 km of their median, ± the margin) and the
+    height plane over it."""
+    if rough.size == 0:
+        return None, None
+    med = np.median(rough, axis=0)
+    near = rough[np.linalg.norm(rough[:, :2] - med[:2], axis=1) < 2000.0]
+    near = near if near.size else rough
+    en = np.stack([near[:, :2].min(axis=0) - margin_m, near[:, :2].max(axis=0) + margin_m], axis=-1)
+    if flat_height is None:
+        return np.vstack([en, [[med[2] - 50.0, med[2] + 50.0]]]), None
+    h, dh = flat_height
+    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", stem)
+    plane = flat_map(h, dh, en, map_id=f"flat-{stem}"[:64])
+    return np.vstack([en, [[h - dh, h + dh]]]), plane
 
 
 def _above(sat_ecef: Array) -> Array:

@@ -31,6 +31,7 @@ import numba
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from shared.gnss.error_model import ErrorModel, debiased_epoch
 from shared.map.drivable import DrivableMap
 from shared.map.raster import rasterize
 from shared.protocol.messages import GnssEpoch, Odometry, PoseDomain, ProtectionLevels
@@ -163,21 +164,37 @@ class MapAltitude:
 
 
 def gps_least_squares(
-    sats: Array, rho: Array, sigma: Array, altitude: MapAltitude, x0: Array, sigma_alt: float, iters: int = 10
+    sats: Array,
+    rho: Array,
+    sigma: Array,
+    altitude: MapAltitude | None,
+    x0: Array,
+    sigma_alt: float,
+    iters: int = 10,
+    clock_of: Array | None = None,
 ) -> tuple[Array, Array] | None:
-    """Weighted least squares on (e, n, u, b) from pseudoranges ``rho`` of satellites at ENU ``sats``
-    (m, 3) and the map altitude as one more measurement. (x, covariance 4×4), or None when the
-    geometry is singular or the iteration does not settle."""
-    x = np.array(x0, dtype=float)
-    w = np.concatenate([1.0 / sigma**2, [1.0 / sigma_alt**2]])
+    """Weighted least squares on (e, n, u, b₀, b₁, …) from pseudoranges ``rho`` of satellites at ENU
+    ``sats`` (m, 3), one receiver clock per value of ``clock_of`` (default: one for all), and the map
+    altitude as one more measurement (None: no map). (x, covariance), or None when the geometry is
+    singular or the iteration does not settle; the clocks start from the median residuals at ``x0``."""
+    m = sats.shape[0]
+    clock_of = np.zeros(m, dtype=int) if clock_of is None else np.asarray(clock_of, dtype=int)
+    k = int(clock_of.max()) + 1 if m else 1
+    r0 = np.linalg.norm(sats - np.asarray(x0[:3], dtype=float), axis=1)
+    clocks = [float(np.median((rho - r0)[clock_of == c])) if (clock_of == c).any() else 0.0 for c in range(k)]
+    x = np.concatenate([np.asarray(x0[:3], dtype=float), clocks])
+    rows = m + (altitude is not None)
+    w = 1.0 / sigma**2 if altitude is None else np.concatenate([1.0 / sigma**2, [1.0 / sigma_alt**2]])
     for _ in range(iters):
         d = sats - x[:3]
         r = np.linalg.norm(d, axis=1)
-        h = np.zeros((sats.shape[0] + 1, 4))
-        h[:-1, :3] = -d / r[:, None]
-        h[:-1, 3] = 1.0
-        h[-1, 2] = 1.0
-        res = np.concatenate([rho - (r + x[3]), [altitude(x[0], x[1]) - x[2]]])
+        h = np.zeros((rows, 3 + k))
+        h[:m, :3] = -d / r[:, None]
+        h[np.arange(m), 3 + clock_of] = 1.0
+        res = rho - (r + x[3 + clock_of])
+        if altitude is not None:
+            h[-1, 2] = 1.0
+            res = np.concatenate([res, [altitude(x[0], x[1]) - x[2]]])
         hw = h.T * w
         try:
             cov = np.linalg.inv(hw @ h)
@@ -201,9 +218,15 @@ class ConstrainedParticleFilter:
     the GPS likelihood of the next sample (or starts the filter)."""
 
     def __init__(
-        self, bounds: dict[str, float], drivable: DrivableMap, config: CpfConfig | None = None
+        self,
+        bounds: dict[str, float],
+        drivable: DrivableMap,
+        config: CpfConfig | None = None,
+        error_model: ErrorModel | None = None,
     ) -> None:
+        """``error_model``: pseudoranges debiased and weighted by its bounds (else their stated σ)."""
         self.config = cfg = config or CpfConfig()
+        self.error_model = error_model
         self.bounds = dict(bounds)
         self.road = RoadLikelihood(drivable, cfg.map_taper_m, cfg.map_cell_m)
         self.altitude = MapAltitude(drivable)
@@ -230,15 +253,21 @@ class ConstrainedParticleFilter:
     def gps_fix(self, epoch: GnssEpoch) -> tuple[Array, Array, frozenset[str]] | None:
         """(e, n), its 2×2 covariance and the PRNs used, or None (< min_sats, bad geometry)."""
         cfg = self.config
+        if self.error_model is not None:
+            epoch = debiased_epoch(epoch, self.error_model)
         sats = [s for s in epoch.sats if s.cn0 >= cfg.cn0_mask]
         if len(sats) < cfg.min_sats:
             return None
         pos = np.array([s.pos for s in sats], dtype=float)
         rho = np.array([s.rho for s in sats])
         sig = np.array([s.sigma for s in sats])
-        x0 = self.gps_x.copy()
-        x0[3] = float(np.median(rho - np.linalg.norm(pos - x0[:3], axis=1)))
-        sol = gps_least_squares(pos, rho, sig, self.altitude, x0, cfg.altitude_sigma_m)
+        systems = sorted({s.prn[0] for s in sats})
+        clock_of = np.array([systems.index(s.prn[0]) for s in sats])
+        if len(sats) < cfg.min_sats + len(systems) - 1:  # a clock per system: one more unknown each
+            return None
+        sol = gps_least_squares(
+            pos, rho, sig, self.altitude, self.gps_x, cfg.altitude_sigma_m, clock_of=clock_of
+        )
         if sol is None:
             return None
         x, cov = sol

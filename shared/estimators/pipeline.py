@@ -33,15 +33,25 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from shared.estimators.cpf import ConstrainedParticleFilter, CpfConfig
+from shared.estimators.cpf import ConstrainedParticleFilter, CpfConfig, gps_least_squares
 from shared.estimators.horizon import HorizonProblem, RobustConfig, RobustEstimator, Solver
 from shared.estimators.positioner import Positioner, PositionerConfig
 from shared.estimators.predictor import Predictor, PredictorConfig
+from shared.gnss.error_model import ErrorModel, debiased_epoch
 from shared.integrity.monitor import IntegrityMonitor, MonitorConfig
 from shared.intervals.interval import pose_contains
 from shared.map.drivable import DrivableMap
 from shared.protocol.counters import Counters
-from shared.protocol.messages import Fix, GnssEpoch, MapData, Message, Odometry, PoseDomain, Truth
+from shared.protocol.messages import (
+    Fix,
+    GnssEpoch,
+    MapData,
+    Message,
+    Odometry,
+    PoseDomain,
+    ProtectionLevels,
+    Truth,
+)
 
 Array = np.ndarray
 Progress = Callable[[float], None]  # called with the data time reached
@@ -171,10 +181,16 @@ class SmhfPipeline:
         solver: Solver | None = None,
         first_round_t: float = -math.inf,
         monitor: MonitorConfig | None = None,
+        error_model: ErrorModel | None = None,
+        pose_prior: bool = True,
     ) -> None:
-        """``positioner``: solve each epoch (with the latest pose as prior); without it the fixes are
-        given to :meth:`stream`. ``first_round_t``: no round before this data time (fixes are buffered)."""
-        self.positioner = Positioner(drivable, positioner) if positioner is not None else None
+        """``positioner``: solve each epoch (with the latest pose as prior, unless ``pose_prior`` is
+        False); without it the fixes are given to :meth:`stream`. ``first_round_t``: no round before
+        this data time (fixes are buffered). ``error_model``: the positioner's pseudorange bounds."""
+        self.positioner = (
+            Positioner(drivable, positioner, error_model=error_model) if positioner is not None else None
+        )
+        self.pose_prior = pose_prior
         self.horizon = HorizonStage(bounds, drivable, robust)
         self.predictor = Predictor(bounds, drivable, predictor)
         self.latency = latency or Latency()
@@ -248,7 +264,7 @@ class SmhfPipeline:
                 yield from advance(t)
                 pose = self.predictor.on_odometry(msg)
                 if pose is not None:
-                    if self.positioner is not None:
+                    if self.positioner is not None and self.pose_prior:
                         self.positioner.on_pose(pose)
                     yield "pose", pose
                     judged.append(pose)
@@ -297,10 +313,13 @@ def positioner_fixes(
 
 
 def cpf_stream(
-    run: Run, config: CpfConfig | None = None, progress: Progress | None = None
+    run: Run,
+    config: CpfConfig | None = None,
+    progress: Progress | None = None,
+    error_model: ErrorModel | None = None,
 ) -> Iterator[tuple[str, Message]]:
     """The constrained particle filter (Alg. 1) over the run: a ``cpf/pose`` per odometry sample."""
-    cpf = ConstrainedParticleFilter(run.odometry_bounds(), run.drivable_map(), config)
+    cpf = ConstrainedParticleFilter(run.odometry_bounds(), run.drivable_map(), config, error_model)
     for _t, _name, msg in run.events():
         if isinstance(msg, GnssEpoch):
             cpf.on_epoch(msg)
@@ -308,6 +327,74 @@ def cpf_stream(
             yield "cpf/pose", cpf.on_odometry(msg)
             if progress is not None:
                 progress(msg.t)
+
+
+def wls_stream(
+    run: Run,
+    cn0_mask: float = 35.0,
+    k_sigma: float = 3.29,
+    progress: Progress | None = None,
+    error_model: ErrorModel | None = None,
+) -> Iterator[tuple[str, Message]]:
+    """Weighted least squares per epoch (the baseline of §VI), one clock per system, no map: a
+    ``wls/pose`` per epoch, its point and the boxes ±``k_sigma``·σ of its covariance (any heading).
+    With ``error_model``, the pseudoranges are debiased and weighted by its bounds."""
+    x = np.zeros(3)
+    for ep in run.epochs:
+        if progress is not None:
+            progress(ep.t)
+        epoch = debiased_epoch(ep, error_model) if error_model is not None else ep
+        sats = [s for s in epoch.sats if s.cn0 >= cn0_mask]
+        systems = sorted({s.prn[0] for s in sats})
+        if len(sats) < 3 + len(systems):
+            continue
+        pos = np.array([s.pos for s in sats])
+        sol = gps_least_squares(
+            pos,
+            np.array([s.rho for s in sats]),
+            np.array([s.sigma for s in sats]),
+            None,
+            x,
+            1.0,
+            clock_of=np.array([systems.index(s.prn[0]) for s in sats]),
+        )
+        if sol is None:
+            continue
+        est, cov = sol
+        if not np.linalg.norm(est[:3] - x) < 1e5:
+            continue
+        x = est[:3]
+        sd = np.sqrt(np.maximum(np.diag(cov)[:2], 0.0))
+        box = np.array(
+            [
+                [x[0] - k_sigma * sd[0], x[0] + k_sigma * sd[0]],
+                [x[1] - k_sigma * sd[1], x[1] + k_sigma * sd[1]],
+                [-math.pi, math.pi],
+            ]
+        )
+        lam = np.linalg.eigvalsh(cov[:2, :2])
+        c2 = np.zeros((3, 3))
+        c2[:2, :2] = cov[:2, :2]
+        c2[2, 2] = (math.pi / k_sigma) ** 2
+        yield (
+            "wls/pose",
+            PoseDomain(
+                t=ep.t,
+                source="wls",
+                mode="robust",
+                boxes=box.reshape(1, 6),
+                hull=box.reshape(-1),
+                point=[float(x[0]), float(x[1]), 0.0],
+                pl=ProtectionLevels(
+                    horizontal=k_sigma * math.sqrt(max(float(lam[-1]), 0.0)),
+                    along=0.0,
+                    cross=0.0,
+                    heading=math.pi,
+                ),
+                R=math.erfc(k_sigma / math.sqrt(2.0)),
+                cov=c2.reshape(-1),
+            ),
+        )
 
 
 @dataclass

@@ -18,6 +18,15 @@ satellites fix the position on a known road. When that prior yields no solution 
 fix, a clock jump), the epoch is solved again with b bounded from the pseudoranges alone (each
 ``ρᵢ − |x − sᵢ|`` over the prior box), so a bad clock prior can cost time but never a wrong
 ``inconsistent``.
+
+Real receivers: the state holds one receiver clock per system in view, (e, n, u, b_G, b_R, …): the
+second clock is the first plus the inter-system bias, an interval state like the first, propagated
+from the last fix with its own drift bound. With a learned :class:`shared.gnss.error_model.ErrorModel`
+the pseudorange intervals are the model's asymmetric bounds ``[ρ − upper, ρ − lower]`` at a
+per-measurement risk ``p``, and ``q`` (the pseudoranges tolerated wrong) scales with the satellites:
+the smallest q whose binomial tail ``Pr(Binomial(m, p) > q)`` is ≤ the fix's risk ``r``, for the
+largest ``p`` of the model that leaves enough satellites (:func:`choose_risk`). That tail assumes
+independent errors; reflections off one facade are not, which the evaluation measures.
 """
 
 from __future__ import annotations
@@ -28,8 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from shared.gnss.error_model import ErrorModel
 from shared.gnss.pseudorange_kernel import PseudorangeKernel
-from shared.integrity.risk import position_risk_for, pseudorange_alpha
+from shared.integrity.risk import pose_risk, position_risk_for, pseudorange_alpha
 from shared.intervals import interval as iv
 from shared.intervals.contractors import Chain, Contractor, Fixpoint, QRelax
 from shared.intervals.sivia import sivia
@@ -59,6 +69,25 @@ class PositionerConfig(BaseModel):
     clock_drift_max_mps: float = 3.0
     clock_margin_m: float = 5.0
     fixpoint_ratio: float = 0.05
+    clock_per_system: bool = True  # one receiver clock per constellation in view (else one for all)
+    # with an error model: a fixed per-measurement risk (else the largest of the model's that fits)
+    measurement_risk: float | None = Field(None, gt=0.0, lt=1.0)
+    q_max: int = Field(8, ge=0)  # with an error model: the most pseudoranges tolerated wrong
+    clock_eps: float | None = Field(None, gt=0.0)  # bisection width of the clocks (None: eps[3])
+
+
+def choose_risk(m_at: dict[float, int], r: float, need: int, q_max: int) -> tuple[float, int] | None:
+    """(p, q) for an epoch under an error model: ``m_at[p]`` satellites have a bound at per-measurement
+    risk ``p``; q is the smallest with ``Pr(Binomial(m, p) > q) ≤ r`` (the q-relaxed fix's risk), and
+    ``m − q ≥ need``. The largest such ``p`` (the narrowest bounds) wins; None if none fits."""
+    for p in sorted(m_at, reverse=True):
+        m = m_at[p]
+        for q in range(min(q_max, m - 1) + 1):
+            if m - q < need:
+                break
+            if pose_risk(m, q, p) <= r:
+                return p, q
+    return None
 
 
 @dataclass
@@ -76,6 +105,7 @@ class Positioner:
         drivable: DrivableMap | None,
         config: PositionerConfig | None = None,
         region: Array | None = None,
+        error_model: ErrorModel | None = None,
     ) -> None:
         """``drivable``: the map; or None, then ``region`` (3, 2), a box in (e, n, u) known to hold
         the antenna (a static station: its approximate position with a margin), is the prior and
@@ -88,8 +118,11 @@ class Positioner:
             np.asarray(region, dtype=float).reshape(3, 2) if region is not None else drivable.bounds  # type: ignore[union-attr]
         )
         self.road = RoadContractor(drivable, dims=(0, 1, 2)) if drivable is not None else None
+        self.error_model = error_model
         self.pose: PoseDomain | None = None
-        self.clock: _Clock | None = None
+        self.clock: dict[str, _Clock] = {}
+        self.last_q = config.q if config else 0
+        self.last_measurement_risk: float | None = None
 
     def warm_up(self) -> None:
         """Compile the kernels (numba caches them on disk) before the first real epoch."""
@@ -137,24 +170,63 @@ class Positioner:
         m = len(los)
         return sorted(los)[m - q - 1], sorted(his)[q]
 
+    def _intervals(
+        self, used: list, sats: Array, centre: Array, need: int
+    ) -> tuple[list, Array, Array, Array, int] | None:
+        """The satellites kept, their positions and pseudorange intervals [ρ] and q: ``ρ ± α·σ``
+        (Eq. 6) with the configured q, or the error model's bounds at the risk :func:`choose_risk`
+        picks. None: too few satellites for the risk."""
+        cfg = self.config
+        rho = np.array([s.rho for s in used])
+        model = self.error_model
+        if model is None:
+            if len(used) < cfg.q + max(need, 1):  # q of them may be wrong: the others must still suffice
+                return None
+            half = pseudorange_alpha(cfg.risk, len(used)) * np.array([s.sigma for s in used])
+            self.last_q, self.last_measurement_risk = cfg.q, None
+            return used, sats, iv.down(rho - half), iv.up(rho + half), cfg.q
+        d = sats - centre
+        el = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
+        cn0 = np.array([s.cn0 for s in used])
+        systems = [s.prn[0] for s in used]
+        risks = [cfg.measurement_risk] if cfg.measurement_risk is not None else model.usable_risks()
+        bounds = {p: model.bounds(systems, cn0, el, p) for p in risks}
+        m_at = {p: int(np.isfinite(lo).sum()) for p, (lo, _) in bounds.items()}
+        choice = choose_risk(m_at, cfg.risk, max(need, 1), cfg.q_max)
+        if choice is None:
+            return None
+        p, q = choice
+        lo, hi = bounds[p]
+        keep = np.flatnonzero(np.isfinite(lo))
+        self.last_q, self.last_measurement_risk = q, p
+        # residual e = ρ − |x − s| − b ∈ [lo, hi]  ⇔  |x − s| + b ∈ [ρ − hi, ρ − lo]
+        return (
+            [used[k] for k in keep],
+            sats[keep],
+            iv.down(rho[keep] - hi[keep]),
+            iv.up(rho[keep] - lo[keep]),
+            q,
+        )
+
     def on_epoch(self, epoch: GnssEpoch, budget_s: float | None = None) -> Fix:
         """The position domain of one epoch (never raises on a valid epoch)."""
         t0 = time.perf_counter()
         cfg = self.config
         budget = cfg.budget_s if budget_s is None else budget_s
         used = [s for s in epoch.sats if s.cn0 >= cfg.cn0_mask]
-        m = len(used)
         en, from_pose = self._prior_en(epoch.t)
         need = cfg.min_sats_with_prior if from_pose else cfg.min_sats_without_prior
+        systems = sorted({s.prn[0] for s in used}) if cfg.clock_per_system else ["*"]
         if self.road is None:
             need = max(need, cfg.min_sats_without_map)
+        need += len(systems) - 1  # a clock per system: one more unknown each
         prns = [s.prn for s in used]
 
         def fix(status: str, hull: Array | None = None, boxes: Array | None = None) -> Fix:
             return Fix(
                 t=epoch.t,
                 status=status,
-                n_sats=m,
+                n_sats=len(prns),
                 prns=prns,
                 risk=cfg.risk,
                 hull=None if hull is None else hull.reshape(-1),
@@ -162,48 +234,85 @@ class Positioner:
                 compute_ms=(time.perf_counter() - t0) * 1e3,
             )
 
-        if m < cfg.q + max(need, 1):  # q of them may be wrong: the others must still suffice
+        if not used:
             return fix("insufficient")
-        sats = np.array([s.pos for s in used])
-        alpha = pseudorange_alpha(cfg.risk, m)
-        rho = np.array([s.rho for s in used])
-        half = alpha * np.array([s.sigma for s in used])
-        rho_lo, rho_hi = iv.down(rho - half), iv.up(rho + half)
-        box = np.concatenate([en, self.region[2:3], [[-np.inf, np.inf]]])
-        wide_b = self._clock_from_ranges(box, sats, rho_lo, rho_hi, cfg.q)
-        if not wide_b[0] <= wide_b[1]:
-            self.clock = None
-            return fix("inconsistent")
-        priors = []
-        if self.clock is not None and epoch.t >= self.clock.t:
-            g = cfg.clock_drift_max_mps * (epoch.t - self.clock.t) + cfg.clock_margin_m
-            lo, hi = max(self.clock.lo - g, wide_b[0]), min(self.clock.hi + g, wide_b[1])
-            if lo <= hi:
-                priors.append((lo, hi))
-        priors.append(wide_b)
-        if cfg.q:
+        box = np.concatenate([en, self.region[2:3]])
+        picked = self._intervals(used, np.array([s.pos for s in used]), box.mean(axis=1), need)
+        if picked is None:
+            return fix("insufficient")
+        used, sats, rho_lo, rho_hi, q = picked
+        prns = [s.prn for s in used]
+        systems = sorted({p[0] for p in prns}) if cfg.clock_per_system else ["*"]
+        clock_of = np.array([systems.index(p[0]) if cfg.clock_per_system else 0 for p in prns])
+        m, k = len(used), len(systems)
+        # each system's clock: the q-relaxed hull over the prior box, narrowed by its drift from the last fix
+        wide, narrow = [], []
+        for c, name in enumerate(systems):
+            idx = np.flatnonzero(clock_of == c)
+            if idx.size > q:
+                b = self._clock_from_ranges(box, sats[idx], rho_lo[idx], rho_hi[idx], q)
+            else:  # all of them may be wrong: then any clock in their hull does as well as one outside
+                b = self._clock_from_ranges(box, sats[idx], rho_lo[idx], rho_hi[idx], idx.size - 1)
+                b = (min(b[0], b[1]), max(b[0], b[1]))
+            if not b[0] <= b[1]:
+                self.clock = {}
+                return fix("inconsistent")
+            wide.append(b)
+            last = self.clock.get(name)
+            nb = b
+            if last is not None and epoch.t >= last.t:
+                g = cfg.clock_drift_max_mps * (epoch.t - last.t) + cfg.clock_margin_m
+                lo, hi = max(last.lo - g, b[0]), min(last.hi + g, b[1])
+                nb = (lo, hi) if lo <= hi else b
+            narrow.append(nb)
+        priors = [narrow] + ([wide] if narrow != wide else [])
+        d = 3 + k
+        if q:
             ranges: Contractor = QRelax(
-                [PseudorangeKernel(sats[i : i + 1], rho_lo[i : i + 1], rho_hi[i : i + 1]) for i in range(m)],
-                cfg.q,
+                [
+                    PseudorangeKernel(
+                        sats[i : i + 1],
+                        rho_lo[i : i + 1],
+                        rho_hi[i : i + 1],
+                        dims=(0, 1, 2, 3 + clock_of[i]),
+                        d=d,
+                    )
+                    for i in range(m)
+                ],
+                q,
             )
         else:
-            ranges = PseudorangeKernel(sats, rho_lo, rho_hi)
+            ranges = Chain(
+                [
+                    PseudorangeKernel(
+                        sats[clock_of == c],
+                        rho_lo[clock_of == c],
+                        rho_hi[clock_of == c],
+                        dims=(0, 1, 2, 3 + c),
+                        d=d,
+                    )
+                    for c in range(k)
+                ]
+            )
         parts = [ranges] + ([self.road] if self.road is not None else [])
         ctc = Fixpoint(Chain(parts), ratio=cfg.fixpoint_ratio)
+        eps = np.array([*cfg.eps[:3], *([cfg.clock_eps or cfg.eps[3]] * k)])
         sp = None
-        for blo, bhi in priors:
-            x0 = box.copy()
-            x0[3] = [blo, bhi]
+        for clocks in priors:
+            x0 = np.concatenate([box, np.array(clocks, dtype=float)])
             left = budget - (time.perf_counter() - t0)
-            sp = sivia(x0, ctc, np.array(cfg.eps), time_budget_s=max(left, 1e-3), max_boxes=cfg.max_boxes)
+            sp = sivia(x0, ctc, eps, time_budget_s=max(left, 1e-3), max_boxes=cfg.max_boxes)
             if not sp.empty:
                 break
         assert sp is not None
         if sp.empty:
-            self.clock = None
+            self.clock = {}
             return fix("inconsistent")
         hull = sp.hull
-        self.clock = _Clock(epoch.t, float(hull[3, 0]), float(hull[3, 1]))
+        self.clock = {
+            name: _Clock(epoch.t, float(hull[3 + c, 0]), float(hull[3 + c, 1]))
+            for c, name in enumerate(systems)
+        }
         en_boxes = _merge_en(sp.boxes[:, :2])
         return fix("timeout" if sp.timed_out else "ok", hull[:3], en_boxes.reshape(-1, 4))
 

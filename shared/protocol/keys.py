@@ -34,6 +34,9 @@ STREAMS: dict[str, type[Message]] = {
     "pose": PoseDomain,
     "integrity": Integrity,
     "cpf/pose": PoseDomain,
+    # baselines of an evaluation: weighted least squares per epoch, fixes without the pose prior
+    "wls/pose": PoseDomain,
+    "fix/noprior": Fix,
 }
 
 
