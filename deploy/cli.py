@@ -402,6 +402,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from sim_feeder.feeder import SimFeeder, record_offline
     from sim_feeder.receiver import ReplayError, build_replay
 
+    if args.smartloc:
+        return _replay_smartloc(args)
     try:
         src = _replay_settings(args, evaluating=False)
     except ValueError as err:
@@ -425,6 +427,51 @@ def cmd_replay(args: argparse.Namespace) -> int:
     argv = [x for s in args.set for x in ("--set", s)]
     for k, v in src.model_dump(exclude_none=True).items():  # one TOML value per key
         argv += ["--set", f"receiver.{k}={json.dumps(list(v) if isinstance(v, tuple) else v)}"]
+    argv += ["--set", f"speed={args.speed}"]
+    if args.vehicle:
+        argv += ["--vehicle", args.vehicle]
+    if args.record:
+        argv += ["--set", f"record={json.dumps(args.record)}"]
+    return SimFeeder.main(argv)
+
+
+def _replay_smartloc(args: argparse.Namespace) -> int:
+    """``setloc replay --smartloc F --truth F``: the drive's streams, on the bus or into a recording."""
+    from sim_feeder.feeder import SimFeeder, SmartLocSource, record_offline
+    from sim_feeder.smartloc import SmartLocError, read_smartloc
+
+    try:
+        src = SmartLocSource(
+            input=args.smartloc,
+            truth=args.truth or "",
+            flat_height=tuple(args.flat_height) if args.flat_height else None,
+            duration_s=args.duration,
+        )
+        if not args.truth:
+            raise ValueError("--smartloc needs --truth (the drive's ground-truth file)")
+        for f in (src.input, src.truth):
+            if not Path(f).is_file():
+                raise ValueError(f"{f} does not exist")
+    except ValueError as err:
+        print(f"setloc replay: {err}", file=sys.stderr)
+        return 2
+    if args.offline:
+        if not args.record:
+            print("setloc replay: --offline needs --record FILE", file=sys.stderr)
+            return 2
+        try:
+            run = read_smartloc(src.input, src.truth, flat_height=src.flat_height, duration_s=src.duration_s)
+        except SmartLocError as err:
+            print(f"setloc replay: {err}", file=sys.stderr)
+            return 2
+        for note in run.notes:
+            print(f"note: {note}")
+        n = record_offline(run, args.record, keys.check_vehicle(args.vehicle or _base_config(args).vehicle))
+        print(f"recorded {n} messages ({run.duration_s:.0f} s, {len(run.epochs)} epochs) to {args.record}")
+        return 0
+    argv = [x for s in args.set for x in ("--set", s)]
+    for k, v in src.model_dump(exclude_none=True).items():
+        argv += ["--set", f"smartloc.{k}={json.dumps(list(v) if isinstance(v, tuple) else v)}"]
     argv += ["--set", f"speed={args.speed}"]
     if args.vehicle:
         argv += ["--vehicle", args.vehicle]
@@ -819,6 +866,7 @@ def parser() -> argparse.ArgumentParser:
     rl.add_argument("--vehicle")
     rl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     _replay_options(rl)
+    rl.add_argument("--smartloc", help="a smartLoc input file (with --truth) instead of RINEX")
     rl.set_defaults(fn=cmd_replay, no_map=False)
 
     rp = sub.add_parser("report", help="Table I, integrity figures and plots of a run folder")

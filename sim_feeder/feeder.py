@@ -12,7 +12,7 @@ import sys
 import threading
 import time
 
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from shared.protocol import keys
 from shared.protocol.messages import MapData, Message
@@ -22,6 +22,7 @@ from sim_feeder.generate import SimRun, simulate
 from sim_feeder.receiver import ReceiverSource, build_replay
 from sim_feeder.record import McapRecorder, read_recording
 from sim_feeder.scenario import load_scenario
+from sim_feeder.smartloc import read_smartloc
 
 
 class FeederConfig(ServiceConfig):
@@ -33,6 +34,17 @@ class FeederConfig(ServiceConfig):
     exit_when_done: bool = True
     duration_s: float | None = None
     receiver: ReceiverSource | None = None  # real receiver files (RINEX) instead of the scenario
+    smartloc: SmartLocSource | None = None  # a smartLoc drive instead of the scenario
+
+
+class SmartLocSource(BaseModel):
+    """A smartLoc drive to publish (``setloc replay --smartloc``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    input: str
+    truth: str
+    flat_height: tuple[float, float] | None = None
+    duration_s: float | None = Field(None, gt=0.0)
 
 
 def histogram_text(run: SimRun) -> str:
@@ -77,6 +89,16 @@ class SimFeeder(Service):
         if cfg.replay:
             self.events = [(t / 1e9, key, msg) for t, key, msg in read_recording(cfg.replay)]
             self.log.info("replaying %d messages from %s", len(self.events), cfg.replay)
+        elif cfg.smartloc is not None:
+            src = cfg.smartloc
+            run = read_smartloc(src.input, src.truth, flat_height=src.flat_height, duration_s=src.duration_s)
+            self.log.info("replaying %s: %d epochs, %.0f s", src.input, len(run.epochs), run.duration_s)
+            for note in run.notes:
+                self.log.warning("%s", note)
+            if run.drivable is not None:
+                self.map = run.map_data()
+                self.bus.queryable(keys.map_key(self.map.map_id), self._answer_map)
+            self.events = [(t, keys.stream(cfg.vehicle, s), m) for t, s, m in run.events()]
         elif cfg.receiver is not None:
             t0 = time.perf_counter()
             run = build_replay(cfg.receiver.settings())

@@ -29,7 +29,9 @@ class CpfService(Service):
 
     def setup(self) -> None:
         cfg: CpfServiceConfig = self.config  # type: ignore[assignment]
-        self.core = ConstrainedParticleFilter(cfg.odometry_bounds(), load_map(self.bus, cfg), cfg.cpf)
+        self.core = ConstrainedParticleFilter(
+            cfg.odometry_bounds(), load_map(self.bus, cfg), cfg.cpf, cfg.load_error_model()
+        )
         self.lock = threading.Lock()
         self.pub = self.bus.publisher(keys.stream(cfg.vehicle, "cpf/pose"), PoseDomain)
         self.bus.subscribe(keys.stream(cfg.vehicle, "odom"), Odometry, self._on_message)

@@ -35,12 +35,14 @@ class PositionerService(Service):
     def setup(self) -> None:
         cfg: PositionerServiceConfig = self.config  # type: ignore[assignment]
         self.drivable = load_map(self.bus, cfg)
-        self.core = Positioner(self.drivable, cfg.positioner)
+        model = cfg.load_error_model()
+        self.core = Positioner(self.drivable, cfg.positioner, error_model=model)
         self.log.info(
-            "map %s: %d facets; risk r = %.3g",
+            "map %s: %d facets; risk r = %.3g; pseudorange bounds: %s",
             self.drivable.map_id,
             len(self.drivable.faces),
             cfg.positioner.risk,
+            f"error model {cfg.error_model}, {model.describe()}" if model else "Eq. 6 with the stated σ",
         )
         self.fix_pub = self.bus.publisher(keys.stream(cfg.vehicle, "fix"), Fix, block=True)
         self.queue: queue.Queue[GnssEpoch] = queue.Queue(maxsize=cfg.queue_depth)

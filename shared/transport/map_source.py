@@ -15,6 +15,7 @@ from typing import Protocol
 
 from pydantic import BaseModel, Field
 
+from shared.gnss.error_model import ErrorModel
 from shared.map.drivable import DrivableMap, MapError
 from shared.protocol import keys
 from shared.protocol.messages import MapData
@@ -45,12 +46,22 @@ class MapSource(BaseModel):
     map_id: str | None = None
     scenario: str | None = None
     map_timeout_s: float = Field(30.0, gt=0.0)
-    #: odometry error bounds |Δv| ≤ dv_rel·|v| + dv_abs, |Δω| ≤ dw; default: the scenario's
+    #: odometry error bounds |Δv| ≤ dv_rel·|v| + dv_abs, |Δω| ≤ dw; default: the error model's, else
+    #: the scenario's
     bounds: dict[str, float] | None = None
+    #: a learned error model (``setloc calibrate``): pseudorange bounds for the positioner and the CPF,
+    #: odometry bounds for the horizon, the predictor and the CPF; None: Eq. 6 with the stated σ
+    error_model: str | None = None
+
+    def load_error_model(self) -> ErrorModel | None:
+        return ErrorModel.load(self.error_model) if self.error_model else None
 
     def odometry_bounds(self) -> dict[str, float]:
-        """The stated odometry bounds, or the scenario's; a clear error when neither is there."""
+        """The stated odometry bounds, the error model's, or the scenario's (else a clear error)."""
         bounds = self.bounds
+        model = self.load_error_model() if bounds is None else None
+        if model is not None and model.odometry is not None:
+            bounds = model.odometry.bounds()
         if bounds is None:
             if not self.scenario:
                 raise ValueError("set the odometry bounds (bounds.dv_rel, .dv_abs, .dw) or a scenario")

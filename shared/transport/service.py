@@ -201,6 +201,12 @@ class Service:
             metavar="FILE",
             help="Zenoh JSON5 file to start from (same as --set bus.config_file=...)",
         )
+        if "error_model" in cls.config_model.model_fields:
+            p.add_argument(
+                "--error-model",
+                metavar="F",
+                help="learned error model (setloc calibrate; same as --set error_model=...)",
+            )
         return p
 
     @classmethod
@@ -214,6 +220,8 @@ class Service:
             sets.append(f"instance={json.dumps(args.instance)}")
         if args.zenoh_config:
             sets.append(f"bus.config_file={json.dumps(args.zenoh_config)}")
+        if getattr(args, "error_model", None):
+            sets.append(f"error_model={json.dumps(args.error_model)}")
         try:
             config = load_config(cls.config_model, args.config, sets)
         except ConfigError as err:
