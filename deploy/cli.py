@@ -217,6 +217,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         measured_files=measured,
         no_prior_fixes=args.no_prior_fixes,
         wls=args.wls,
+        measurement_risk=args.measurement_risk,
+        pose_prior=not args.no_pose_prior,
         no_map=bool(measured) and args.no_map,
         reference_tolerance_m=args.reference_tolerance if args.reference_ecef else 0.0,
         cn0_mask=args.cn0_mask,
@@ -283,6 +285,18 @@ def _calibration_sources(ordered: list[tuple[str, Any]]):  # -> list[Calibration
     if not out:
         raise ValueError("give at least one source: --obs F --nav F… --truth F, or --smartloc F --truth F")
     return out
+
+
+def _risk_or_auto(text: str) -> float | None:
+    if text == "auto":
+        return None
+    try:
+        p = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a probability or 'auto', not {text!r}") from None
+    if not 0 < p < 1:
+        raise argparse.ArgumentTypeError(f"a probability in (0, 1), not {text!r}")
+    return p
 
 
 def _float_list(text: str) -> list[float]:
@@ -827,7 +841,19 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--no-prior-fixes", action="store_true", help="also the positioner without the pose prior"
     )
+    ev.add_argument(
+        "--no-pose-prior",
+        action="store_true",
+        help="the SMHF's positioner solves each epoch in the map's region, not around the predicted pose",
+    )
     ev.add_argument("--wls", action="store_true", help="also weighted least squares per epoch (baseline)")
+    ev.add_argument(
+        "--measurement-risk",
+        type=_risk_or_auto,
+        default=0.01,
+        help="with an error model: the per-pseudorange risk of its bounds (default 0.01; 'auto': the "
+        "largest of the model's that leaves enough satellites)",
+    )
     _replay_options(ev)
     ev.set_defaults(fn=cmd_eval)
 

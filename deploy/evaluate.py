@@ -62,6 +62,8 @@ class EvalSettings:
     measured_files: list[Path] = field(default_factory=list)  # the run's measurement and truth files
     no_prior_fixes: bool = False  # also the positioner without the pose prior (fix containment)
     wls: bool = False  # also weighted least squares per epoch (the baseline)
+    pose_prior: bool = True  # the SMHF's positioner takes the predicted pose as its prior
+    measurement_risk: float | None = 0.01  # with a model: its per-pseudorange risk (None: the rule's)
 
     def model(self):  # -> ErrorModel | None
         from shared.gnss.error_model import ErrorModel
@@ -190,7 +192,7 @@ def _positioner_config(settings: EvalSettings, model, q: int = 1, **kw):
     from shared.estimators.positioner import PositionerConfig
     from shared.integrity.risk import position_risk_for
 
-    extra = {"clock_eps": 1e9} if model is not None else {}
+    extra = {"clock_eps": 1e9, "measurement_risk": settings.measurement_risk} if model is not None else {}
     return PositionerConfig(
         risk=position_risk_for(settings.R, settings.o, q), cn0_mask=settings.cn0_mask, **extra, **kw
     )
@@ -213,6 +215,7 @@ def _smhf(run, settings: EvalSettings, q: int, progress, pool: _Pool, model=None
         _positioner_config(settings, model, q),
         latency=Latency(settings.fix_latency_s, settings.round_latency_s),
         error_model=model,
+        pose_prior=settings.pose_prior,
     )
     pipe.warm_up()
     pipe.solver = pool.solver(run, pipe.horizon.core.local_solver())
@@ -385,6 +388,8 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
             "round_latency_s": settings.round_latency_s,
             "workers": settings.workers,
             "cn0_mask": settings.cn0_mask,
+            "measurement_risk": settings.measurement_risk if settings.error_model else None,
+            "pose_prior": settings.pose_prior,
             "budget_s": settings.budget_s,
             "cpf_particles": settings.particles if settings.cpf else None,
             "jobs": jobs,

@@ -11,8 +11,9 @@ bin's ``n`` calibration residuals, with ``k`` the largest count whose one-sided 
 confidence limit (at ``confidence``) on the exceedance rate is ≤ ``p``; of the intervals leaving out
 ``k``, the narrowest; then widened by ``margin_m`` on each side. A bin with too few residuals for
 ``p`` (``n < ln(1 − confidence)/ln(1 − p)``) has no bound at ``p``. Bins are looked up for a
-satellite's system, else in the pooled bins of every system (``system = "*"``); a satellite with no
-bound at the risk asked is not used.
+satellite's system, else in the pooled bins of every system (``system = "*"``), else in the nearest
+pooled bin of lower C/N0 (then elevation) with a bound at the risk asked; a satellite with none is
+not used.
 
 The receiver clock ``b`` of the residuals is, per epoch and system, the median residual of the
 satellites with C/N0 ≥ 40 dB-Hz and elevation ≥ 25° (at least two; else the three strongest); only
@@ -254,12 +255,22 @@ class ErrorModel(BaseModel):
         return f"learned from {names}"
 
     def bin_for(self, system: str, cn0: float, el_deg: float, risk: float) -> PseudorangeBin | None:
-        """The bin of the system holding (C/N0, elevation) with a bound at ``risk``, else the pooled one."""
+        """The bin holding (C/N0, elevation) with a bound at ``risk``: the system's, else the pooled
+        one; where that cell has too few residuals for ``risk``, the nearest pooled cell of lower C/N0
+        (then lower elevation) that has one — errors grow as C/N0 and elevation fall, so a weaker
+        cell's bound is the conservative stand-in."""
         for want in (system, "*"):
             for b in self.bins:
                 if b.system == want and b.holds(cn0, el_deg) and b.at(risk) is not None:
                     return b
-        return None
+        weaker = [
+            b
+            for b in self.bins
+            if b.system == "*" and b.cn0[0] <= cn0 and b.elevation[0] <= el_deg and b.at(risk) is not None
+        ]
+        if not weaker:
+            return None
+        return max(weaker, key=lambda b: (b.cn0[0], b.elevation[0]))
 
     def bounds(self, systems: Sequence[str], cn0: Array, el_deg: Array, risk: float) -> tuple[Array, Array]:
         """Lower and upper error bounds (m) per satellite at ``risk``; NaN where none exists."""
