@@ -109,6 +109,8 @@ def calibrate(
                 odometry.append((src, odo))
         for f in src.measurement_files():
             recorded.append(Source(name=f.name, sha256=file_sha256(f), kind=src.kind, samples=len(res)))
+        for f in src.nav:  # inputs too, though not measurements of the drive
+            recorded.append(Source(name=f.name, sha256=file_sha256(f), kind="navigation", samples=0))
         progress(
             f"{src.measurement_files()[0].name}: {len(res)} residuals ({time.perf_counter() - t0:.1f} s)"
         )

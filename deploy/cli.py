@@ -219,6 +219,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         wls=args.wls,
         measurement_risk=args.measurement_risk,
         pose_prior=not args.no_pose_prior,
+        density=args.density,
         no_map=bool(measured) and args.no_map,
         reference_tolerance_m=args.reference_tolerance if args.reference_ecef else 0.0,
         cn0_mask=args.cn0_mask,
@@ -350,13 +351,13 @@ def _error_model_path(value: str | None, real: bool) -> Path | None:
     """``--error-model``: a file, ``default`` (the shipped model) or ``sigma`` (Eq. 6 with the stated σ,
     no learned model). Unset: the shipped model for real data, ``sigma`` for the simulator (whose
     errors are drawn within those σ-bounds)."""
-    from shared.gnss.error_model import DEFAULT_MODEL, ErrorModel
+    from shared.gnss.error_model import ErrorModel, model_path
 
     if value is None:
         value = "default" if real else "sigma"
     if value == "sigma":
         return None
-    path = DEFAULT_MODEL if value == "default" else Path(value)
+    path = model_path(value)
     ErrorModel.load(path)  # a clear error now rather than in every estimator process
     return path
 
@@ -830,8 +831,9 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--error-model",
         metavar="F",
-        help="pseudorange/odometry error model: a file from 'setloc calibrate', 'default' (the shipped "
-        "one) or 'sigma' (Eq. 6 with the stated σ); default: 'default' for real data, 'sigma' simulated",
+        help="pseudorange/odometry error model: a file from 'setloc calibrate', a shipped one (berlin = "
+        "'default', hong-kong, geonet-3040, geonet-0759) or 'sigma' (Eq. 6 with the stated σ); default: "
+        "'default' for real data, 'sigma' for the simulator",
     )
     ev.add_argument(
         "--allow-self-eval",
@@ -840,6 +842,13 @@ def parser() -> argparse.ArgumentParser:
     )
     ev.add_argument(
         "--no-prior-fixes", action="store_true", help="also the positioner without the pose prior"
+    )
+    ev.add_argument(
+        "--density",
+        type=_positive,
+        default=2.0,
+        help="the position buffer's spacing ratio: a fix whose box scaled by it meets the last one's is "
+        "not buffered (§V-A; default 2, the paper's; wide real fixes need less)",
     )
     ev.add_argument(
         "--no-pose-prior",

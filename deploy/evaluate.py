@@ -63,6 +63,7 @@ class EvalSettings:
     no_prior_fixes: bool = False  # also the positioner without the pose prior (fix containment)
     wls: bool = False  # also weighted least squares per epoch (the baseline)
     pose_prior: bool = True  # the SMHF's positioner takes the predicted pose as its prior
+    density: float = 2.0  # the position buffer's spacing ratio (§V-A; the paper's 2)
     measurement_risk: float | None = 0.01  # with a model: its per-pseudorange risk (None: the rule's)
 
     def model(self):  # -> ErrorModel | None
@@ -186,15 +187,18 @@ class _Pool:
             self.bus.close()
 
 
-def _positioner_config(settings: EvalSettings, model, q: int = 1, **kw):
+def _positioner_config(settings: EvalSettings, model, horizon_q: int = 1, **kw):
     """The positioner's settings: its risk for the horizon's (R, o, q); with a learned model, the
     clocks are not bisected (the bounds are metres to tens of metres wide)."""
     from shared.estimators.positioner import PositionerConfig
     from shared.integrity.risk import position_risk_for
 
-    extra = {"clock_eps": 1e9, "measurement_risk": settings.measurement_risk} if model is not None else {}
+    extra = {}
+    if model is not None:  # bounds metres to tens of metres wide: boxes of 4 m, clocks not bisected
+        extra = {"clock_eps": 1e9, "measurement_risk": settings.measurement_risk}
+        kw.setdefault("eps", (4.0, 4.0, 4.0, 4.0))
     return PositionerConfig(
-        risk=position_risk_for(settings.R, settings.o, q), cn0_mask=settings.cn0_mask, **extra, **kw
+        risk=position_risk_for(settings.R, settings.o, horizon_q), cn0_mask=settings.cn0_mask, **extra, **kw
     )
 
 
@@ -204,7 +208,12 @@ def _smhf(run, settings: EvalSettings, q: int, progress, pool: _Pool, model=None
     from shared.estimators.pipeline import Latency, SmhfPipeline
 
     cfg = RobustConfig(
-        R=settings.R, o=settings.o, q=q, budget_s=settings.budget_s, round_every_s=settings.round_every_s
+        R=settings.R,
+        o=settings.o,
+        q=q,
+        budget_s=settings.budget_s,
+        round_every_s=settings.round_every_s,
+        density=settings.density,
     )
     if run.drivable_map() is None:
         raise EvalError(f"{settings.scenario}: the SMHF needs a map or a height plane (--flat-height H DH)")
@@ -212,7 +221,7 @@ def _smhf(run, settings: EvalSettings, q: int, progress, pool: _Pool, model=None
         run.drivable_map(),
         run.odometry_bounds(),
         cfg,
-        _positioner_config(settings, model, q),
+        _positioner_config(settings, model, horizon_q=q),
         latency=Latency(settings.fix_latency_s, settings.round_latency_s),
         error_model=model,
         pose_prior=settings.pose_prior,
@@ -274,8 +283,11 @@ def _static_fixes(run, settings: EvalSettings, q: int, progress, model=None):
 
     from shared.estimators.positioner import Positioner
 
-    cfg = _positioner_config(settings, model, q=q, eps=(2.0, 2.0, 2.0, 4.0), max_boxes=20000)
     region = getattr(run, "region", None)
+    fine = (1.0, 1.0, 1.0, 4.0) if region is None else (4.0, 4.0, 4.0, 4.0)  # a station's ± 50 m: fine boxes
+    cfg = _positioner_config(
+        settings, model, q=q, max_boxes=20000, eps=fine if model else (2.0, 2.0, 2.0, 4.0)
+    )
     if region is None:
         centre = run.approx_enu if getattr(run, "approx_enu", None) is not None else np.zeros(3)
         region = centre[:, None] + np.array([[-50.0, 50.0], [-50.0, 50.0], [-50.0, 50.0]])
@@ -292,7 +304,9 @@ def _fixes_without_prior(run, settings: EvalSettings, progress, model=None):
     the prior, side by side in the report."""
     from shared.estimators.positioner import Positioner
 
-    cfg = _positioner_config(settings, model, eps=(2.0, 2.0, 2.0, 4.0), max_boxes=20000)
+    cfg = _positioner_config(
+        settings, model, max_boxes=20000, **({} if model else {"eps": (2.0, 2.0, 2.0, 4.0)})
+    )
     drivable = run.drivable_map()
     pos = Positioner(drivable, cfg, region=getattr(run, "region", None) if drivable is None else None,
                      error_model=model)  # fmt: skip
@@ -390,6 +404,7 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
             "cn0_mask": settings.cn0_mask,
             "measurement_risk": settings.measurement_risk if settings.error_model else None,
             "pose_prior": settings.pose_prior,
+            "density": settings.density,
             "budget_s": settings.budget_s,
             "cpf_particles": settings.particles if settings.cpf else None,
             "jobs": jobs,

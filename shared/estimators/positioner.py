@@ -38,7 +38,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.gnss.error_model import ErrorModel
-from shared.gnss.pseudorange_kernel import PseudorangeKernel
+from shared.gnss.pseudorange_kernel import PseudorangeKernel, QRelaxedClockTest
 from shared.integrity.risk import pose_risk, position_risk_for, pseudorange_alpha
 from shared.intervals import interval as iv
 from shared.intervals.contractors import Chain, Contractor, Fixpoint, QRelax
@@ -67,6 +67,12 @@ class PositionerConfig(BaseModel):
     speed_max: float = 20.0  # m/s, to inflate a pose prior for its age
     pose_prior_max_age_s: float = 5.0
     clock_drift_max_mps: float = 3.0
+    # narrow each clock from the last fix by the drift bound; None: only without an error model (a
+    # real receiver's clock may drift at tens of m/s and jump: its bound is not known)
+    clock_prior: bool | None = None
+    # solve again in the whole region when the solution touches the pose prior's edge (the prior cut
+    # it: the fix would confirm the predicted pose); None: only with an error model
+    prior_check: bool | None = None
     clock_margin_m: float = 5.0
     fixpoint_ratio: float = 0.05
     clock_per_system: bool = True  # one receiver clock per constellation in view (else one for all)
@@ -79,11 +85,13 @@ class PositionerConfig(BaseModel):
 def choose_risk(m_at: dict[float, int], r: float, need: int, q_max: int) -> tuple[float, int] | None:
     """(p, q) for an epoch under an error model: ``m_at[p]`` satellites have a bound at per-measurement
     risk ``p``; q is the smallest with ``Pr(Binomial(m, p) > q) ≤ r`` (the q-relaxed fix's risk), and
-    ``m − q ≥ need``. The largest such ``p`` (the narrowest bounds) wins; None if none fits."""
+    ``m − q ≥ need`` (``need + 1`` when q > 0: without a redundant satellite every subset of m − q fits
+    some position, and the fix is the whole prior). The largest such ``p`` (the narrowest bounds)
+    wins; None if none fits."""
     for p in sorted(m_at, reverse=True):
         m = m_at[p]
         for q in range(min(q_max, m - 1) + 1):
-            if m - q < need:
+            if m - q < need + (q > 0):  # tolerating faults needs a redundant satellite
                 break
             if pose_risk(m, q, p) <= r:
                 return p, q
@@ -119,6 +127,11 @@ class Positioner:
         )
         self.road = RoadContractor(drivable, dims=(0, 1, 2)) if drivable is not None else None
         self.error_model = error_model
+        prior = self.config.clock_prior
+        self._clock_prior = (error_model is None) if prior is None else prior
+        check = self.config.prior_check
+        self._prior_check = (error_model is not None) if check is None else check
+        self.prior_cut = 0  # epochs solved again without the pose prior (it cut the solution)
         self.pose: PoseDomain | None = None
         self.clock: dict[str, _Clock] = {}
         self.last_q = config.q if config else 0
@@ -258,7 +271,7 @@ class Positioner:
                 self.clock = {}
                 return fix("inconsistent")
             wide.append(b)
-            last = self.clock.get(name)
+            last = self.clock.get(name) if self._clock_prior else None
             nb = b
             if last is not None and epoch.t >= last.t:
                 g = cfg.clock_drift_max_mps * (epoch.t - last.t) + cfg.clock_margin_m
@@ -267,8 +280,10 @@ class Positioner:
             narrow.append(nb)
         priors = [narrow] + ([wide] if narrow != wide else [])
         d = 3 + k
-        if q:
-            ranges: Contractor = QRelax(
+        if self.error_model is not None:  # wide, asymmetric bounds: test boxes with the clocks eliminated
+            ranges: Contractor = QRelaxedClockTest(sats, rho_lo, rho_hi, clock_of, q)
+        elif q:
+            ranges = QRelax(
                 [
                     PseudorangeKernel(
                         sats[i : i + 1],
@@ -305,6 +320,17 @@ class Positioner:
             if not sp.empty:
                 break
         assert sp is not None
+        if (
+            from_pose
+            and self._prior_check
+            and _cut_by(sp.hull if not sp.empty else None, en, self.region, eps)
+        ):
+            self.prior_cut += 1
+            held, self.pose = self.pose, None
+            try:
+                return self.on_epoch(epoch, budget_s=max(budget - (time.perf_counter() - t0), 1e-3))
+            finally:
+                self.pose = held
         if sp.empty:
             self.clock = {}
             return fix("inconsistent")
@@ -315,6 +341,19 @@ class Positioner:
         }
         en_boxes = _merge_en(sp.boxes[:, :2])
         return fix("timeout" if sp.timed_out else "ok", hull[:3], en_boxes.reshape(-1, 4))
+
+
+def _cut_by(hull: Array | None, en: Array, region: Array, eps: Array) -> bool:
+    """Whether a solution (hull) reaches an edge of the (e, n) prior that is not the region's edge
+    (within ε), or is empty: then the prior may have cut solutions away."""
+    if hull is None:
+        return True
+    for j in range(2):
+        if en[j, 0] > region[j, 0] and hull[j, 0] <= en[j, 0] + eps[j]:
+            return True
+        if en[j, 1] < region[j, 1] and hull[j, 1] >= en[j, 1] - eps[j]:
+            return True
+    return False
 
 
 def _merge_en(boxes: Array) -> Array:

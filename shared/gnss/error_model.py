@@ -43,8 +43,29 @@ from shared.protocol.messages import GnssEpoch, Odometry, Truth
 
 Array = np.ndarray
 FORMAT = "setloc-error-model/1"
-#: the shipped model (its sources say what it was learned from)
-DEFAULT_MODEL = Path(__file__).parent / "models" / "default.toml"
+#: the shipped models (their sources say what each was learned from); the default is the Berlin drive's
+MODELS = Path(__file__).parent / "models"
+DEFAULT_MODEL = MODELS / "berlin.toml"
+
+
+def shipped_models() -> list[str]:
+    return sorted(p.stem for p in MODELS.glob("*.toml"))
+
+
+def model_path(value: str) -> Path:
+    """A model file, ``default`` or the name of a shipped model (``hong-kong``, ``geonet-3040``, …)."""
+    if value == "default":
+        return DEFAULT_MODEL
+    if value in shipped_models():
+        return MODELS / f"{value}.toml"
+    path = Path(value)
+    if not path.is_file():
+        raise ErrorModelError(
+            f"error model {value}: no such file, nor a shipped model ({', '.join(shipped_models())})"
+        )
+    return path
+
+
 DEFAULT_RISKS = (0.2, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 0.001)
 DEFAULT_CN0_EDGES = (25.0, 30.0, 35.0, 40.0, 45.0)
 DEFAULT_ELEVATION_EDGES = (30.0,)

@@ -203,6 +203,78 @@ class PseudorangeKernel:
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel of this module on a tiny problem."""
     box = np.array([[[-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0]]])
+    QRelaxedClockTest(np.array([[0.0, 0.0, 2.0e7]]), [2.0e7 - 5.0], [2.0e7 + 5.0], [0], 0)(box)
     PseudorangeKernel(np.array([[0.0, 0.0, 2.0e7]]), [2.0e7 - 5.0], [2.0e7 + 5.0], [([0, 0, 1.0], -1, 1)])(
         box
     )
+
+
+@numba.njit(cache=True, parallel=True)
+def qrelaxed_clock_kernel(
+    boxes: Array, sats: Array, rho_lo: Array, rho_hi: Array, clock_of: Array, n_clocks: int, q: int
+) -> Array:  # pragma: no cover (compiled)
+    """The q-relaxed pseudorange test with the clocks eliminated. Over a box [x], satellite i allows
+    its clock ``b ∈ [ρᵢ] − |[x] − sᵢ|`` (Eq. 2, outward rounded), within the box's clock interval;
+    for each clock, the fewest of its satellites one b must leave out is m_c minus the deepest
+    overlap of those intervals (reached at one of their lower ends). A box whose total over the
+    clocks exceeds q holds no solution and comes back empty; any other comes back unchanged."""
+    out = boxes.copy()
+    k = boxes.shape[0]
+    m = sats.shape[0]
+    for j in numba.prange(k):
+        x = out[j]
+        lo_b = np.empty(m)
+        hi_b = np.empty(m)
+        for i in range(m):
+            dmin2, dmax2 = 0.0, 0.0
+            for c in range(3):
+                lo, hi = dn(x[c, 0] - sats[i, c]), up(x[c, 1] - sats[i, c])
+                a, b = lo * lo, hi * hi
+                near = 0.0 if lo <= 0.0 <= hi else max(dn(min(a, b)), 0.0)
+                dmin2 = dn(dmin2 + near)
+                dmax2 = up(dmax2 + up(max(a, b)))
+            dmin, dmax = max(dn(np.sqrt(max(dmin2, 0.0))), 0.0), up(np.sqrt(dmax2))
+            c = clock_of[i]
+            lo_b[i] = max(dn(rho_lo[i] - dmax), x[3 + c, 0])
+            hi_b[i] = min(up(rho_hi[i] - dmin), x[3 + c, 1])
+        left_out = 0
+        for c in range(n_clocks):
+            mc, best = 0, 0
+            for a in range(m):
+                if clock_of[a] != c:
+                    continue
+                mc += 1
+                if not lo_b[a] <= hi_b[a]:
+                    continue
+                depth = 0
+                for b in range(m):
+                    if clock_of[b] == c and lo_b[b] <= hi_b[b] and lo_b[b] <= lo_b[a] <= hi_b[b]:
+                        depth += 1
+                best = max(best, depth)
+            left_out += mc - best
+        if left_out > q:
+            for i in range(x.shape[0]):
+                x[i, 0], x[i, 1] = np.inf, -np.inf
+    return out
+
+
+class QRelaxedClockTest:
+    """Contractor (a test) of the q-relaxed pseudorange constraints with a clock per system: a box
+    none of whose points has a clock per system putting all but q pseudoranges in their intervals is
+    emptied (exactly, up to the interval evaluation of the distances over the box); the others are
+    kept whole. Bisection in (e, n, u) does the rest; the clocks need no bisection."""
+
+    def __init__(self, sats: Array, rho_lo: Array, rho_hi: Array, clock_of: Array, q: int) -> None:
+        self.sats = kernel_array(np.asarray(sats, dtype=float).reshape(-1, 3))
+        self.rho_lo = kernel_array(np.asarray(rho_lo, dtype=float).reshape(-1))
+        self.rho_hi = kernel_array(np.asarray(rho_hi, dtype=float).reshape(-1))
+        self.clock_of = kernel_array(np.asarray(clock_of).reshape(-1), dtype=np.int64)
+        if not (self.sats.shape[0] == self.rho_lo.size == self.rho_hi.size == self.clock_of.size):
+            raise ValueError("one satellite position, pseudorange interval and clock per satellite")
+        self.n_clocks = int(self.clock_of.max()) + 1 if self.clock_of.size else 1
+        self.q = int(q)
+
+    def __call__(self, boxes: Array) -> Array:
+        return qrelaxed_clock_kernel(
+            kernel_array(boxes), self.sats, self.rho_lo, self.rho_hi, self.clock_of, self.n_clocks, self.q
+        )

@@ -15,7 +15,7 @@ from typing import Protocol
 
 from pydantic import BaseModel, Field
 
-from shared.gnss.error_model import ErrorModel
+from shared.gnss.error_model import ErrorModel, model_path
 from shared.map.drivable import DrivableMap, MapError
 from shared.protocol import keys
 from shared.protocol.messages import MapData
@@ -54,7 +54,7 @@ class MapSource(BaseModel):
     error_model: str | None = None
 
     def load_error_model(self) -> ErrorModel | None:
-        return ErrorModel.load(self.error_model) if self.error_model else None
+        return ErrorModel.load(model_path(self.error_model)) if self.error_model else None
 
     def odometry_bounds(self) -> dict[str, float]:
         """The stated odometry bounds, the error model's, or the scenario's (else a clear error)."""
