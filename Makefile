@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 DEMO_DIR ?= runs/demo
 
-.PHONY: venv demo test test-multihost test-fast lint format bench clean
+.PHONY: venv demo test test-multihost test-real test-fast lint format bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "setloc needs Python >= 3.11"'
@@ -35,6 +35,11 @@ test-fast: $(STAMP)
 test-multihost: $(STAMP)
 	@$(PY) -m pytest -m multihost tests/multihost; code=$$?; \
 	if [ $$code -eq 5 ]; then echo "make test-multihost: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
+
+# the slower suite: integrity on the real drives, each with an error model learned on other data
+test-real: $(STAMP)
+	@$(PY) -m pytest -m realdata tests/test_real_integrity.py; code=$$?; \
+	if [ $$code -eq 5 ]; then echo "make test-real: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
 
 # ruff, then the import layering contracts of .importlinter (no cache directory left behind)
 lint: $(STAMP)

@@ -153,7 +153,7 @@ def read_smartloc(
     """Read a smartLoc input file and its ground truth. ``bounds``: the odometry error bounds
     (|Δv| ≤ dv_rel·|v| + dv_abs, |Δω| ≤ dw); by default 3.29 times the dataset's stated σ, as
     stated (not learned: the file's own claim). The run's ``region`` is the rough fixes' hull ±
-    ``margin_m`` (height ± 50 m, or the plane's); ``flat_height`` (H, DH): a horizontal plane at
+    ``margin_m`` (the height too, or the plane's); ``flat_height`` (H, DH): a horizontal plane at
     H ± DH m in the local frame over that region stands in for a map. ``duration_s``: keep this
     many seconds from the start."""
     input_path, truth_path = Path(input_path), Path(truth_path)
@@ -259,8 +259,8 @@ def _region(
     near = rough[np.linalg.norm(rough[:, :2] - med[:2], axis=1) < 2000.0]
     near = near if near.size else rough
     en = np.stack([near[:, :2].min(axis=0) - margin_m, near[:, :2].max(axis=0) + margin_m], axis=-1)
-    if flat_height is None:
-        return np.vstack([en, [[med[2] - 50.0, med[2] + 50.0]]]), None
+    if flat_height is None:  # reflected signals lift the rough fixes: their height gets the same margin
+        return np.vstack([en, [[near[:, 2].min() - margin_m, near[:, 2].max() + margin_m]]]), None
     h, dh = flat_height
     stem = re.sub(r"[^A-Za-z0-9_.-]", "_", stem)
     plane = flat_map(h, dh, en, map_id=f"flat-{stem}"[:64])

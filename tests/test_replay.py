@@ -6,12 +6,10 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from shared.integrity.risk import misses_allowed
 from shared.protocol import keys
 from shared.protocol.messages import GnssEpoch, MapData, Odometry, Truth
 from sim_feeder.record import read_recording
@@ -105,82 +103,6 @@ def test_eval_on_a_static_geonet_station(tmp_path):
     assert p["epochs"] == 120 and p["fix_availability"] == 1.0
     assert p["fix_misses"] <= p["misses_allowed_at_risk"]
     assert s["positioner"]["fix_containment"] == p["fix_containment"]
-
-
-@pytest.fixture(scope="module")
-def hong_kong_eval(tmp_path_factory) -> tuple[Path, dict]:
-    """``setloc eval`` of the SMHF (q = 1, a round per fix, as live) and the CPF on two minutes of the
-    real drive (odometry from the truth, a flat plane): its folder and summary, shared by the tests."""
-    hk = tmp_path_factory.mktemp("hk")
-    args = ["eval", *DRIVE_ARGS, "--duration", "120", "--q", "1", "--cpf", "--out", str(hk), "--quiet"]
-    out = run_cli(*args, timeout=400)
-    if out.returncode != 0:  # not an assertion: the xfail tests below must not take it for theirs
-        pytest.fail(f"setloc eval failed ({out.returncode}):\n{out.stderr}")
-    print(f"\n{out.stdout}")
-    return hk, json.loads((hk / "summary.json").read_text())
-
-
-@pytest.mark.slow
-def test_eval_on_the_hong_kong_drive(hong_kong_eval):
-    """What the pipeline achieves on the real drive today: a pose at every odometry sample from both
-    estimators, a domain at every one after initialization, the SMHF started from the real fixes
-    within the two minutes. Their containment is not asserted here (see the next two tests)."""
-    hk, s = hong_kong_eval
-    # the odometry derived from the truth at 10 Hz over 121 s: 1211 samples, each answered by a pose
-    assert s["duration_s"] == pytest.approx(121.0) and s["epochs"] == round(10 * s["duration_s"]) + 1
-    for name in ("smhf_q1", "cpf"):
-        f = s[name]
-        assert f["epochs"] + f["epochs_before_start"] == s["epochs"], f"{name} skipped odometry samples"
-        assert f["availability"] == 1.0, f"{name} lost its domain after initialization"
-    # the SMHF's first domain comes late on these signals (few fixes, wide ones, most overlapping the
-    # previous one; seen after 90 s: 306 epochs, 2 rounds); the CPF starts at the first
-    # least-squares fix (seen after 32 s: 891 epochs)
-    smhf = s["smhf_q1"]
-    assert smhf["robust_rounds"] >= 1 and smhf["epochs"] >= 200, "the SMHF did not start within 100 s"
-    assert s["cpf"]["epochs"] > 800
-    # a fix for each of the 121 epochs (1 Hz), a domain for about a third of them (seen: 38 of 121; most
-    # others have fewer than 4 satellites above the C/N0 mask)
-    pos = s["positioner"]
-    assert pos["epochs"] == 121 and pos["fix_availability"] > 0.25
-    assert "odometry derived from the ground truth" in " ".join(
-        json.loads((hk / "run.json").read_text())["notes"]
-    )
-    report = (hk / "report.md").read_text()
-    assert "Table I" in report and "SMHF (q=1)" in report and "CPF" in report
-    assert s["figures"] and all((hk / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in s["figures"])
-
-
-URBAN_ERRORS = (
-    "the receiver's reflected and blocked signals break the pseudorange error bounds the guarantees "
-    "rest on (seen: SMHF 275 misses of 306, 1 allowed; positioner 22 of 38, 2 allowed); bounds learned "
-    "from real drives are not there yet"
-)
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=URBAN_ERRORS)
-def test_hong_kong_smhf_containment_meets_its_risk(hong_kong_eval):
-    """The SMHF's domain holds the truth at 1 − R of its epochs, within the binomial bound."""
-    _, s = hong_kong_eval
-    f = s["smhf_q1"]
-    if not f["epochs"]:  # not the expected failure: the SMHF never started
-        pytest.fail("the SMHF has no epoch after initialization")
-    allowed = misses_allowed(f["epochs"], f["stated_risk"])
-    assert f["misses"] <= allowed, f"{f['misses']} misses of {f['epochs']}, {allowed} allowed"
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=URBAN_ERRORS)
-def test_hong_kong_positioner_containment_meets_its_risk(hong_kong_eval):
-    """The positioner's fixes hold the truth at 1 − r of the epochs with a domain, within the
-    binomial bound."""
-    _, s = hong_kong_eval
-    p = s["positioner"]
-    n = round(p["fix_availability"] * p["epochs"])
-    if not n:  # not the expected failure: no fix had a domain
-        pytest.fail("no fix with a domain")
-    allowed = misses_allowed(n, p["risk"])
-    assert p["fix_misses"] <= allowed, f"{p['fix_misses']} misses of {n}, {allowed} allowed"
 
 
 def test_odometry_file_and_its_bounds(tmp_path):

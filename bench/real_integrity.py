@@ -1,0 +1,257 @@
+"""Integrity on real streets, leave-one-drive-out: each recording evaluated with an error model learned
+from the *other* data (``setloc calibrate``, here into a scratch folder), then ``setloc eval``.
+
+- Hong Kong drive (GPS + BeiDou, odometry from the truth, a height plane) ← model of the Berlin drive;
+- Berlin drive (GPS + GLONASS, its own odometry, a height plane) ← model of the Hong Kong drive;
+- Hong Kong static point (map-less positioner) ← model of the Berlin drive;
+- GEONET 0759 ← model of 3040, and the reverse (open sky, map-less positioner).
+
+For each: the held-out exceedance rate of the model's bounds at the per-measurement risks (does the
+model overbound data it never saw?), the positioner's fix containment (with and without the pose
+prior) against 1 − r within its binomial bound, the SMHF (q = 1) containment after initialisation
+against 1 − R (R = 1e-3) within its binomial bound, its availability (after initialisation, and over
+all epochs), HPE median / p95 of the SMHF, weighted least squares and the CPF (same model), and the
+confidence radius. Targets as stated; where one is not met the table says by how much.
+
+    python bench/real_integrity.py [--data ../shared/data] [--duration S] [--out runs/real-integrity]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from deploy.calibrate import CalibrationSource, calibrate  # noqa: E402
+from shared.gnss.error_model import ErrorModel, run_residuals  # noqa: E402
+from shared.integrity.risk import misses_allowed  # noqa: E402
+
+R = 1e-3
+STATIONS = {
+    "0759": (-3976219.5082, 3382372.5671, 3652512.9849),
+    "3040": (-3978242.4348, 3382841.1715, 3649902.7667),
+}
+TARGET_BOX_M = 15.0
+TARGET_AVAILABILITY = 0.95
+
+
+def sources(data: Path) -> dict[str, CalibrationSource]:
+    g = data / "gnss"
+    hk, st, be, geo = g / "hk-tst-drive", g / "hk-tst-static", g / "berlin-potsdamer-platz", g / "rtklib-gsi"
+    out = {
+        "hong-kong": CalibrationSource(
+            "rinex", obs=hk / "COM3_190428_124409.obs", nav=[hk / "hksc1180.19n", hk / "hksc1180.19b"],
+            truth=hk / "groundTruth_TST.csv",
+        ),
+        "hong-kong-static": CalibrationSource(
+            "rinex", obs=st / "2020_06_03_TST_03.obs", nav=[st / "hksc155d.20n", st / "hksc155d.20b"],
+            truth=st / "groundTruth_TST.csv",
+        ),
+        "berlin": CalibrationSource(
+            "smartloc", smartloc=be / "Berlin_Potsdamer_Platz_Input.txt",
+            truth=be / "Berlin_Potsdamer_Platz_GT.txt",
+        ),
+    }  # fmt: skip
+    for name, ref in STATIONS.items():
+        out[f"geonet-{name}"] = CalibrationSource(
+            "rinex",
+            obs=geo / f"{name}0920.05o",
+            nav=[geo / f"{name}0920.05n"],
+            reference_ecef=ref,
+            systems=("G",),
+        )
+    return out
+
+
+#: (evaluated, model learned from, kind)
+CASES = [
+    ("hong-kong", "berlin", "drive"),
+    ("berlin", "hong-kong", "drive"),
+    ("hong-kong-static", "berlin", "static"),
+    ("geonet-0759", "geonet-3040", "static"),
+    ("geonet-3040", "geonet-0759", "static"),
+]
+
+
+def eval_args(name: str, src: CalibrationSource, duration: float | None) -> list[str]:
+    dur = ["--duration", f"{duration:g}"] if duration else []
+    if src.kind == "smartloc":
+        return ["--smartloc", str(src.smartloc), "--truth", str(src.truth), "--flat-height", "0", "5",
+                "--q", "1", "--cpf", "--wls", "--no-prior-fixes", *dur]  # fmt: skip
+    base = ["--obs", str(src.obs), *[x for n in src.nav for x in ("--nav", str(n))]]
+    if src.reference_ecef is not None:
+        return [*base, "--reference-ecef", *(f"{v}" for v in src.reference_ecef), "--no-map", "--q", "0"]
+    if name == "hong-kong-static":
+        return [*base, "--systems", "G,C", "--truth", str(src.truth), "--no-map", "--q", "0"]
+    return [*base, "--systems", "G,C", "--truth", str(src.truth), "--odometry-from-truth",
+            "--flat-height", "3", "6", "--q", "1", "--cpf", "--wls", *dur]  # fmt: skip
+
+
+def held_out_exceedance(
+    model: ErrorModel, src: CalibrationSource, risks=(0.1, 0.05, 0.01)
+) -> dict[str, float]:
+    """Share of the evaluated data's residuals (C/N0 ≥ 35 dB-Hz) outside the model's bounds at each risk."""
+    run = src.run()
+    res = run_residuals(run.epochs, run.truth)
+    used = res.cn0 >= 35.0
+    out = {}
+    for p in risks:
+        lo, hi = model.bounds(res.system, res.cn0, res.elevation, p)
+        ok = np.isfinite(lo) & used
+        out[f"{p:g}"] = float((((res.value < lo) | (res.value > hi)) & ok).sum() / max(ok.sum(), 1))
+    return out
+
+
+def fixes(p: dict | None) -> dict | None:
+    if not p:
+        return None
+    n = round(p["fix_availability"] * p["epochs"])
+    allowed = misses_allowed(n, p["risk"]) if n else 0
+    return {
+        "fixes": n,
+        "epochs": p["epochs"],
+        "containment": p["fix_containment"],
+        "misses": p["fix_misses"],
+        "allowed": allowed,
+        "box_median_m": p["fix_box_width_median_m"],
+        "met": bool(n) and p["fix_misses"] <= allowed,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    ap.add_argument("--duration", type=float, help="seconds of each drive (default: all of it)")
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "real-integrity")
+    args = ap.parse_args()
+    from rich.console import Console
+    from rich.table import Table
+
+    srcs = sources(args.data)
+    missing = [n for n, s in srcs.items() if not all(f.is_file() for f in s.measurement_files())]
+    if missing:
+        print(f"real_integrity: recordings missing under {args.data}: {', '.join(missing)}", file=sys.stderr)
+        return 2
+    console = Console()
+    results: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as scratch:
+        models: dict[str, Path] = {}
+        for learned in sorted({m for _, m, _ in CASES}):
+            path = Path(scratch) / f"{learned}.toml"
+            # a station's C/N0 is not in its file (all 45 dB-Hz): one bin, not two elevation bins
+            extra = {"elevation_edges": []} if learned.startswith("geonet") else {}
+            model, _ = calibrate([srcs[learned]], progress=lambda _msg: None, **extra)
+            model.save(path)
+            models[learned] = path
+            console.print(f"model {learned}: {len(model.bins)} bins, {model.describe()}")
+        for evaluated, learned, kind in CASES:
+            out = args.out / evaluated
+            t0 = time.perf_counter()
+            cmd = [
+                *(sys.executable, "-m", "deploy.cli", "eval"),
+                *eval_args(evaluated, srcs[evaluated], args.duration),
+                *("--error-model", str(models[learned]), "--out", str(out), "--quiet"),
+            ]
+            res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+            if res.returncode != 0:
+                console.print(f"[red]{evaluated}: setloc eval failed[/red]\n{res.stderr[-2000:]}")
+                results[evaluated] = {"model": learned, "failed": True, "met": False}
+                continue
+            s = json.loads((out / "summary.json").read_text())
+            row: dict = {"model": learned, "kind": kind, "seconds": round(time.perf_counter() - t0, 1)}
+            row["exceedance"] = held_out_exceedance(ErrorModel.load(models[learned]), srcs[evaluated])
+            static_key = next((k for k in s if k.startswith("positioner_q")), None)
+            row["fixes"] = fixes(s.get(static_key) if kind == "static" else s.get("positioner"))
+            row["fixes_without_prior"] = fixes(s.get("positioner_noprior"))
+            if kind == "drive":
+                f = s["smhf_q1"]
+                allowed = misses_allowed(f["epochs"], R) if f["epochs"] else 0
+                total = f["epochs"] + f["epochs_before_start"]
+                row["smhf"] = {
+                    "epochs": f["epochs"],
+                    "misses": f["misses"],
+                    "allowed": allowed,
+                    "containment": f["consistency"],
+                    "availability_after_init": f["availability"],
+                    "availability_all": f["epochs"] * f["availability"] / total if total else 0.0,
+                    "hpe_median_m": f["hpe_median_m"],
+                    "hpe_p95_m": f["hpe_p95_m"],
+                    "radius_median_m": f["hpl_median_m"],
+                    "radius_p95_m": f["conf_radius_p95_m"],
+                }
+                row["smhf"]["met"] = (
+                    bool(f["epochs"])
+                    and f["misses"] <= allowed
+                    and (row["smhf"]["availability_all"] >= TARGET_AVAILABILITY)
+                )
+                for b in ("wls", "cpf"):
+                    if b in s:
+                        row[b] = {"hpe_median_m": s[b]["hpe_median_m"], "hpe_p95_m": s[b]["hpe_p95_m"],
+                                  "containment": s[b]["consistency"]}  # fmt: skip
+            met = [x["met"] for x in (row["fixes"], row.get("smhf")) if x]
+            if evaluated.startswith("geonet") and row["fixes"]:
+                met.append(row["fixes"]["box_median_m"] <= TARGET_BOX_M)
+            row["met"] = bool(met) and all(met)
+            results[evaluated] = row
+
+    t = Table(title="Integrity on real data, each with a model learned elsewhere")
+    for col in ("data ← model", "exceed @.1/.05/.01", "fixes: in / n (allowed miss)", "box med",
+                "no prior", "SMHF in (miss/allowed)", "avail after/all", "HPE med/p95 SMHF · WLS · CPF",
+                "radius med/p95", "met"):  # fmt: skip
+        t.add_column(col)
+
+    def pct(x: float | None) -> str:
+        return "–" if x is None else f"{100 * x:.1f}%"
+
+    for name, r in results.items():
+        if r.get("failed"):
+            t.add_row(f"{name} ← {r['model']}", *["failed"] * 8, "no")
+            continue
+        ex = r["exceedance"]
+        fx, nf, sm = r["fixes"], r["fixes_without_prior"], r.get("smhf")
+        hpe = "–"
+        if sm:
+            parts = [f"{sm['hpe_median_m']:.0f}/{sm['hpe_p95_m']:.0f}"]
+            parts += [f"{r[b]['hpe_median_m']:.0f}/{r[b]['hpe_p95_m']:.0f}" for b in ("wls", "cpf") if b in r]
+            hpe = " · ".join(parts)
+        t.add_row(
+            f"{name} ← {r['model']}",
+            " / ".join(pct(ex[k]) for k in ("0.1", "0.05", "0.01")),
+            f"{pct(fx['containment'])} / {fx['fixes']} ({fx['misses']}/{fx['allowed']})" if fx else "–",
+            f"{fx['box_median_m']:.1f} m" if fx else "–",
+            f"{pct(nf['containment'])} ({nf['misses']}/{nf['allowed']}), {nf['box_median_m']:.0f} m"
+            if nf
+            else "–",
+            f"{pct(sm['containment'])} ({sm['misses']}/{sm['allowed']})" if sm else "–",
+            f"{pct(sm['availability_after_init'])} / {pct(sm['availability_all'])}" if sm else "–",
+            hpe,
+            f"{sm['radius_median_m']:.0f}/{sm['radius_p95_m']:.0f} m" if sm else "–",
+            "yes" if r["met"] else "no",
+        )
+    console.print(t)
+    summary = {
+        "bench": "real_integrity",
+        "results": results,
+        "targets": {
+            "fix_misses": "<= the binomial bound at the positioner's r",
+            "smhf_misses": f"<= the binomial bound at R = {R:g}",
+            "smhf_availability_all": TARGET_AVAILABILITY,
+            "geonet_box_median_m": TARGET_BOX_M,
+        },
+        "met": all(r["met"] for r in results.values()),
+    }
+    print(json.dumps(summary, separators=(",", ":")))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
