@@ -141,7 +141,7 @@ def main() -> int:
     if missing:
         print(f"real_integrity: recordings missing under {args.data}: {', '.join(missing)}", file=sys.stderr)
         return 2
-    console = Console()
+    console = Console(width=230)
     results: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as scratch:
         models: dict[str, Path] = {}

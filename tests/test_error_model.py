@@ -188,3 +188,25 @@ def test_positioner_tolerates_reflections_up_to_its_q():
     fix = pos.on_epoch(_epoch(x, {"G": 500.0, "R": 520.0}, errors), budget_s=5.0)
     h = np.asarray(fix.hull).reshape(3, 2)
     assert pos.last_q == 3 and ((h[:, 0] <= x) & (x <= h[:, 1])).all()
+
+
+def test_processes_take_the_model_for_their_odometry_bounds(tmp_path):
+    """Every process's map source: stated bounds win, else the model's odometry, else the scenario's;
+    the services say ``--error-model`` on their command line."""
+    from services.horizon.service import HorizonService
+    from shared.gnss.error_model import OdometryModel
+    from shared.transport.map_source import MapSource
+
+    m = _model(odometry=OdometryModel(dv_rel=0.02, dv_abs=0.3, dw=0.05))
+    m.save(tmp_path / "m.toml")
+    assert MapSource(error_model=str(tmp_path / "m.toml")).odometry_bounds() == {
+        "dv_rel": 0.02,
+        "dv_abs": 0.3,
+        "dw": 0.05,
+    }
+    stated = {"dv_rel": 0.01, "dv_abs": 0.1, "dw": 0.01}
+    assert MapSource(error_model=str(tmp_path / "m.toml"), bounds=stated).odometry_bounds() == stated
+    assert MapSource(error_model="hong-kong").load_error_model().sources  # a shipped model by name
+    with pytest.raises(ErrorModelError, match="nor a shipped model"):
+        MapSource(error_model=str(tmp_path / "none.toml")).load_error_model()
+    assert "--error-model" in HorizonService.arg_parser().format_help()
