@@ -219,7 +219,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         wls=args.wls,
         measurement_risk=args.measurement_risk,
         pose_prior=not args.no_pose_prior,
-        density=args.density if args.density is not None else (0.25 if model_path is not None else 2.0),
+        density=args.density if args.density is not None else (0.1 if model_path is not None else 2.0),
         no_map=bool(measured) and args.no_map,
         reference_tolerance_m=args.reference_tolerance if args.reference_ecef else 0.0,
         cn0_mask=args.cn0_mask,
@@ -847,7 +847,7 @@ def parser() -> argparse.ArgumentParser:
         "--density",
         type=_positive,
         help="the position buffer's spacing ratio: a fix whose box scaled by it meets the last one's is "
-        "not buffered (§V-A; default 2, the paper's, with the σ-bounds; 0.25 with a learned model, "
+        "not buffered (§V-A; default 2, the paper's, with the σ-bounds; 0.1 with a learned model, "
         "whose fixes are tens to hundreds of metres wide and would all meet)",
     )
     ev.add_argument(

@@ -120,3 +120,27 @@ def test_a_short_berlin_run_holds_the_truth_with_a_model_learned_in_hong_kong(tm
     assert p["fix_misses"] <= misses_allowed(n, p["risk"]), f"{p['fix_misses']} misses of {n}"
     assert s["self_evaluation"] is False and "COM3_190428_124409.obs" in s["error_model"]["describe"]
     assert "Error model: `hong-kong.toml`" in (out / "report.md").read_text()
+
+
+def test_replay_records_a_smartloc_drive_as_a_scenario(tmp_path):
+    """``setloc replay --smartloc``: the drive's epochs (GPS + GLONASS), its own odometry and the truth,
+    in data order, as the simulator's streams."""
+    from shared.protocol import keys
+    from sim_feeder.record import read_recording
+
+    rec = tmp_path / "b.mcap"
+    res = run_cli("replay", "--smartloc", str(INPUT), "--truth", str(TRUTH), "--duration", "10",
+                  "--offline", "--record", str(rec))  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "odometry bounds" in res.stdout and "recorded" in res.stdout
+    streams: dict[str, list] = {}
+    last = -1.0
+    for t, key, msg in read_recording(rec):
+        streams.setdefault(keys.parse(key)[1], []).append(msg)
+        assert t >= last
+        last = t
+    assert {"gnss/epoch", "odom", "truth"} <= set(streams)
+    assert len(streams["gnss/epoch"]) == len(streams["odom"]) >= 45  # 5 Hz for 10 s
+    assert {s.prn[0] for e in streams["gnss/epoch"] for s in e.sats} == {"G", "R"}
+    res = run_cli("replay", "--smartloc", str(INPUT), "--offline", "--record", str(rec))
+    assert res.returncode == 2 and "--truth" in res.stderr
