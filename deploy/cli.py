@@ -27,7 +27,16 @@ def _base_config(args: argparse.Namespace) -> ServiceConfig:
 
 def cmd_up(args: argparse.Namespace) -> int:
     from deploy.launcher import up
+    from shared.gnss.error_model import ErrorModel, ErrorModelError, model_path
 
+    if args.error_model:  # every process with an error_model key reads it from the environment
+        try:
+            path = model_path(args.error_model).resolve()
+            ErrorModel.load(path)
+        except ErrorModelError as err:
+            print(f"setloc up: {err}", file=sys.stderr)
+            return 2
+        os.environ["SETLOC_ERROR_MODEL"] = json.dumps(str(path))
     return up(
         args.stack,
         args.vehicle,
@@ -717,6 +726,11 @@ def parser() -> argparse.ArgumentParser:
         "--record", action="store_true", help="record the run into its folder (then: setloc report RUN_DIR)"
     )
     up.add_argument("--scenario", help="scenario for the stack's {scenario} (default: the stack's own)")
+    up.add_argument(
+        "--error-model",
+        metavar="M",
+        help="a learned error model (file or shipped name) for the positioner, horizon, predictor and CPF",
+    )
     up.set_defaults(fn=cmd_up)
 
     router = sub.add_parser("router", help="run a Zenoh router (Python process)", parents=[on_bus])

@@ -210,3 +210,49 @@ def test_processes_take_the_model_for_their_odometry_bounds(tmp_path):
     with pytest.raises(ErrorModelError, match="nor a shipped model"):
         MapSource(error_model=str(tmp_path / "none.toml")).load_error_model()
     assert "--error-model" in HorizonService.arg_parser().format_help()
+
+
+def test_up_checks_its_error_model_before_starting_anything(capsys, monkeypatch):
+    from deploy.cli import main
+
+    monkeypatch.delenv("SETLOC_ERROR_MODEL", raising=False)
+    assert main(["up", "--stack", "local", "--error-model", "no-such-model", "--duration", "1"]) == 2
+    assert "nor a shipped model" in capsys.readouterr().err
+
+
+def test_the_clock_eliminating_test_never_empties_a_box_holding_a_solution():
+    """Random problems (two clocks, intervals from errors of which up to q are gross): every box
+    around a feasible (x, b_G, b_R) survives the test; boxes it empties hold no point where all but
+    q of the pseudoranges fit one clock per system (checked on a sample of the box's points)."""
+    from shared.gnss.pseudorange_kernel import QRelaxedClockTest
+
+    rng = np.random.default_rng(11)
+    for _trial in range(30):
+        m, q = int(rng.integers(6, 12)), int(rng.integers(0, 3))
+        x = rng.uniform(-100, 100, 3)
+        clocks = np.array([rng.uniform(-1e3, 1e3), rng.uniform(-1e3, 1e3)])
+        clock_of = np.array([i % 2 for i in range(m)])
+        sats = rng.normal(size=(m, 3))
+        sats[:, 2] = np.abs(sats[:, 2]) + 0.3
+        sats = 2.2e7 * sats / np.linalg.norm(sats, axis=1, keepdims=True)
+        err = rng.uniform(-5, 5, m)
+        err[rng.choice(m, q, replace=False)] += rng.uniform(50, 200, q)  # q gross errors
+        rho = np.linalg.norm(sats - x, axis=1) + clocks[clock_of] + err
+        test = QRelaxedClockTest(sats, rho - 5.0, rho + 5.0, clock_of, q)
+        half = rng.uniform(0.01, 30.0, (50, 3))
+        shift = rng.uniform(-1, 1, (50, 3)) * half
+        boxes = np.zeros((50, 5, 2))
+        boxes[:, :3, 0], boxes[:, :3, 1] = x - half + shift, x + half + shift
+        boxes[:, 3:, 0], boxes[:, 3:, 1] = clocks - 2e3, clocks + 2e3
+        assert not (test(boxes)[:, 0, 0] > test(boxes)[:, 0, 1]).any(), "a box holding the solution emptied"
+        far = boxes.copy()
+        far[:, :3] += 3000.0  # 3 km away: no clock pair fits all but q there
+        out = test(far)
+        for k in np.flatnonzero(out[:, 0, 0] > out[:, 0, 1]):
+            for p in rng.uniform(far[k, :3, 0], far[k, :3, 1], (20, 3)):
+                b = rho - np.linalg.norm(sats - p, axis=1)  # each satellite's clock at p (± 5 m)
+                left = 0
+                for c in (0, 1):
+                    v = b[clock_of == c]
+                    left += v.size - max(((v >= u - 10.0) & (v <= u)).sum() for u in v)
+                assert left > q, "an emptied box held a solution"

@@ -31,6 +31,7 @@ independent errors; reflections off one facade are not, which the evaluation mea
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -76,10 +77,13 @@ class PositionerConfig(BaseModel):
     clock_margin_m: float = 5.0
     fixpoint_ratio: float = 0.05
     clock_per_system: bool = True  # one receiver clock per constellation in view (else one for all)
-    # with an error model: a fixed per-measurement risk (else the largest of the model's that fits)
-    measurement_risk: float | None = Field(None, gt=0.0, lt=1.0)
+    # with an error model: the per-measurement risk of its bounds (None: the largest of the model's that
+    # fits); 0.01 by default, the largest at which bounds learned on one drive held on another
+    measurement_risk: float | None = Field(0.01, gt=0.0, lt=1.0)
     q_max: int = Field(8, ge=0)  # with an error model: the most pseudoranges tolerated wrong
-    clock_eps: float | None = Field(None, gt=0.0)  # bisection width of the clocks (None: eps[3])
+    # bisection width of the clocks (None: eps[3], or not bisected with an error model: its test
+    # eliminates them)
+    clock_eps: float | None = Field(None, gt=0.0)
 
 
 def choose_risk(m_at: dict[float, int], r: float, need: int, q_max: int) -> tuple[float, int] | None:
@@ -311,7 +315,8 @@ class Positioner:
             )
         parts = [ranges] + ([self.road] if self.road is not None else [])
         ctc = Fixpoint(Chain(parts), ratio=cfg.fixpoint_ratio)
-        eps = np.array([*cfg.eps[:3], *([cfg.clock_eps or cfg.eps[3]] * k)])
+        clock_eps = cfg.clock_eps or (math.inf if self.error_model is not None else cfg.eps[3])
+        eps = np.array([*cfg.eps[:3], *([clock_eps] * k)])
         sp = None
         for clocks in priors:
             x0 = np.concatenate([box, np.array(clocks, dtype=float)])
