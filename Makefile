@@ -38,7 +38,7 @@ test-multihost: $(STAMP)
 
 # the slower suite: integrity on the real drives, each with an error model learned on other data
 test-real: $(STAMP)
-	@$(PY) -m pytest -m realdata tests/test_real_integrity.py; code=$$?; \
+	@$(PY) -m pytest -m realdata tests; code=$$?; \
 	if [ $$code -eq 5 ]; then echo "make test-real: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
 
 # ruff, then the import layering contracts of .importlinter (no cache directory left behind)

@@ -1,5 +1,6 @@
 """``setloc calibrate`` and the error model on real data: the model file, the refusal to judge a model
-on its own training data, and a short Berlin run whose fixes hold the truth within their risk."""
+on its own training data, and a short Berlin run whose fixes hold the truth within their risk (these
+two evaluations run in the slower suite, ``make test-real``)."""
 
 from __future__ import annotations
 
@@ -71,6 +72,7 @@ def test_calibrate_bad_input(tmp_path):
     assert res.returncode == 2 and "--force" in res.stderr
 
 
+@pytest.mark.realdata
 def test_eval_refuses_a_model_learned_from_the_data_it_evaluates(berlin_model, tmp_path):
     path, _ = berlin_model
     args = [
@@ -100,6 +102,7 @@ def test_eval_refuses_a_model_learned_from_the_data_it_evaluates(berlin_model, t
     assert "SELF-EVALUATION" in (tmp_path / "c" / "report.md").read_text()
 
 
+@pytest.mark.realdata
 def test_a_short_berlin_run_holds_the_truth_with_a_model_learned_in_hong_kong(tmp_path):
     """A minute of the Berlin drive, GPS + GLONASS with a clock each, the shipped model learned
     on the Hong Kong drive (not on this data): the fixes without a map (each from the drive's region,
