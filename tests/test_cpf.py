@@ -14,9 +14,9 @@ from shared.estimators.cpf import (
     CpfConfig,
     MapAltitude,
     RoadLikelihood,
-    gps_least_squares,
 )
 from shared.estimators.pipeline import cpf_stream
+from shared.gnss.pseudorange import least_squares
 from shared.map.drivable import DrivableMap
 
 
@@ -48,7 +48,7 @@ def test_map_altitude_and_least_squares_recover_the_position():
         sats.append(truth + 2.2e7 * u)
     sats = np.array(sats)
     rho = np.linalg.norm(sats - truth, axis=1) + clock + rng.normal(0, 0.01, 3)
-    x, cov = gps_least_squares(sats, rho, np.full(3, 1.0), alt, np.array([0.0, 0.0, 0.0, 0.0]), 0.5)
+    x, cov = least_squares(sats, rho, np.full(3, 1.0), np.zeros(3), altitude=alt, sigma_alt=0.5)
     assert np.linalg.norm(x[:2] - truth[:2]) < 0.5
     assert x[3] == pytest.approx(clock, abs=1.0)
     assert cov.shape == (4, 4) and np.all(np.linalg.eigvalsh(cov) > 0)

@@ -32,6 +32,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.gnss.error_model import ErrorModel, debiased_epoch
+from shared.gnss.pseudorange import least_squares
 from shared.map.drivable import DrivableMap
 from shared.map.raster import rasterize
 from shared.protocol.messages import GnssEpoch, Odometry, PoseDomain, ProtectionLevels
@@ -160,56 +161,6 @@ class MapAltitude:
 
 
 # ---------------------------------------------------------------------------------------------------
-# the GPS solver of Alg. 1 line 4
-
-
-def gps_least_squares(
-    sats: Array,
-    rho: Array,
-    sigma: Array,
-    altitude: MapAltitude | None,
-    x0: Array,
-    sigma_alt: float,
-    iters: int = 10,
-    clock_of: Array | None = None,
-) -> tuple[Array, Array] | None:
-    """Weighted least squares on (e, n, u, b₀, b₁, …) from pseudoranges ``rho`` of satellites at ENU
-    ``sats`` (m, 3), one receiver clock per value of ``clock_of`` (default: one for all), and the map
-    altitude as one more measurement (None: no map). (x, covariance), or None when the geometry is
-    singular or the iteration does not settle; the clocks start from the median residuals at ``x0``."""
-    m = sats.shape[0]
-    clock_of = np.zeros(m, dtype=int) if clock_of is None else np.asarray(clock_of, dtype=int)
-    k = int(clock_of.max()) + 1 if m else 1
-    r0 = np.linalg.norm(sats - np.asarray(x0[:3], dtype=float), axis=1)
-    clocks = [float(np.median((rho - r0)[clock_of == c])) if (clock_of == c).any() else 0.0 for c in range(k)]
-    x = np.concatenate([np.asarray(x0[:3], dtype=float), clocks])
-    rows = m + (altitude is not None)
-    w = 1.0 / sigma**2 if altitude is None else np.concatenate([1.0 / sigma**2, [1.0 / sigma_alt**2]])
-    for _ in range(iters):
-        d = sats - x[:3]
-        r = np.linalg.norm(d, axis=1)
-        h = np.zeros((rows, 3 + k))
-        h[:m, :3] = -d / r[:, None]
-        h[np.arange(m), 3 + clock_of] = 1.0
-        res = rho - (r + x[3 + clock_of])
-        if altitude is not None:
-            h[-1, 2] = 1.0
-            res = np.concatenate([res, [altitude(x[0], x[1]) - x[2]]])
-        hw = h.T * w
-        try:
-            cov = np.linalg.inv(hw @ h)
-        except np.linalg.LinAlgError:
-            return None
-        dx = cov @ (hw @ res)
-        x += dx
-        if not np.isfinite(x).all():
-            return None
-        if np.linalg.norm(dx) < 1e-3:
-            return x, cov
-    return None
-
-
-# ---------------------------------------------------------------------------------------------------
 # the filter
 
 
@@ -238,7 +189,7 @@ class ConstrainedParticleFilter:
         self.last_odo: Odometry | None = None
         self.last_gps_t: float | None = None
         self.prns: frozenset[str] = frozenset()
-        self.gps_x = np.concatenate([self.centre, [0.0]])  # the solver's next initial guess
+        self.gps_x = self.centre.copy()  # the solver's next initial guess (its clocks start afresh)
         self.counts = {
             "gps_updates": 0,
             "gps_skipped": 0,
@@ -251,7 +202,8 @@ class ConstrainedParticleFilter:
 
     # -- GPS ------------------------------------------------------------------------------------------
     def gps_fix(self, epoch: GnssEpoch) -> tuple[Array, Array, frozenset[str]] | None:
-        """(e, n), its 2×2 covariance and the PRNs used, or None (< min_sats, bad geometry)."""
+        """The GPS solver of Alg. 1 line 4: (e, n), its 2×2 covariance and the PRNs used, or None
+        (< min_sats, bad geometry); weighted least squares with the map altitude as a measurement."""
         cfg = self.config
         if self.error_model is not None:
             epoch = debiased_epoch(epoch, self.error_model)
@@ -265,15 +217,15 @@ class ConstrainedParticleFilter:
         clock_of = np.array([systems.index(s.prn[0]) for s in sats])
         if len(sats) < cfg.min_sats + len(systems) - 1:  # a clock per system: one more unknown each
             return None
-        sol = gps_least_squares(
-            pos, rho, sig, self.altitude, self.gps_x, cfg.altitude_sigma_m, clock_of=clock_of
+        sol = least_squares(
+            pos, rho, sig, self.gps_x, clock_of, self.altitude, cfg.altitude_sigma_m, tol=1e-3
         )
         if sol is None:
             return None
         x, cov = sol
         if math.sqrt(max(np.trace(cov[:3, :3]), 0.0)) / float(np.mean(sig)) > cfg.max_pdop:
             return None
-        self.gps_x = x
+        self.gps_x = x[:3]
         return x[:2], cov[:2, :2], frozenset(s.prn for s in sats)
 
     def on_epoch(self, epoch: GnssEpoch) -> bool:

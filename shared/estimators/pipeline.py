@@ -33,11 +33,12 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from shared.estimators.cpf import ConstrainedParticleFilter, CpfConfig, gps_least_squares
+from shared.estimators.cpf import ConstrainedParticleFilter, CpfConfig
 from shared.estimators.horizon import HorizonProblem, RobustConfig, RobustEstimator, Solver
 from shared.estimators.positioner import Positioner, PositionerConfig
 from shared.estimators.predictor import Predictor, PredictorConfig
 from shared.gnss.error_model import ErrorModel, debiased_epoch
+from shared.gnss.pseudorange import least_squares
 from shared.integrity.monitor import IntegrityMonitor, MonitorConfig
 from shared.intervals.interval import pose_contains
 from shared.map.drivable import DrivableMap
@@ -349,14 +350,9 @@ def wls_stream(
         if len(sats) < 3 + len(systems):
             continue
         pos = np.array([s.pos for s in sats])
-        sol = gps_least_squares(
-            pos,
-            np.array([s.rho for s in sats]),
-            np.array([s.sigma for s in sats]),
-            None,
-            x,
-            1.0,
-            clock_of=np.array([systems.index(s.prn[0]) for s in sats]),
+        clock_of = np.array([systems.index(s.prn[0]) for s in sats])
+        sol = least_squares(
+            pos, np.array([s.rho for s in sats]), np.array([s.sigma for s in sats]), x, clock_of
         )
         if sol is None:
             continue
@@ -391,7 +387,7 @@ def wls_stream(
                     cross=0.0,
                     heading=math.pi,
                 ),
-                R=math.erfc(k_sigma / math.sqrt(2.0)),
+                R=CpfConfig(k_sigma=k_sigma).risk,  # the ±k·σ ellipse's risk, judged as the CPF's
                 cov=c2.reshape(-1),
             ),
         )

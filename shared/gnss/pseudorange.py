@@ -12,6 +12,7 @@ least-squares single-point position (the baseline of the comparisons) on such ep
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -169,33 +170,67 @@ def to_message(ce: CorrectedEpoch, frame: LocalFrame, t: float | None = None) ->
     return GnssEpoch(t=ce.t if t is None else t, sats=sats)
 
 
+def least_squares(
+    sats: Array,
+    rho: Array,
+    sigma: Array,
+    x0: Array,
+    clock_of: Array | None = None,
+    altitude: Callable[[float, float], float] | None = None,
+    sigma_alt: float = 1.0,
+    iters: int = 10,
+    tol: float = 1e-4,
+) -> tuple[Array, Array] | None:
+    """Weighted least squares on (x, y, z, b₀, b₁, …) from pseudoranges ``rho`` of satellites at
+    ``sats`` (m, 3) in one Cartesian frame (ECEF or local ENU), one receiver clock per value of
+    ``clock_of`` (default: one for all), and optionally the height ``altitude(x, y)`` of a map as one
+    more measurement of the third coordinate (ENU). (x, covariance), or None when the geometry is
+    singular or the iteration does not settle; the clocks start from the median residuals at ``x0``."""
+    m = sats.shape[0]
+    clock_of = np.zeros(m, dtype=int) if clock_of is None else np.asarray(clock_of, dtype=int)
+    k = int(clock_of.max()) + 1 if m else 1
+    r0 = np.linalg.norm(sats - np.asarray(x0[:3], dtype=float), axis=1)
+    clocks = [float(np.median((rho - r0)[clock_of == c])) if (clock_of == c).any() else 0.0 for c in range(k)]
+    x = np.concatenate([np.asarray(x0[:3], dtype=float), clocks])
+    rows = m + (altitude is not None)
+    w = 1.0 / sigma**2 if altitude is None else np.concatenate([1.0 / sigma**2, [1.0 / sigma_alt**2]])
+    for _ in range(iters):
+        d = sats - x[:3]
+        r = np.linalg.norm(d, axis=1)
+        h = np.zeros((rows, 3 + k))
+        h[:m, :3] = -d / r[:, None]
+        h[np.arange(m), 3 + clock_of] = 1.0
+        res = rho - (r + x[3 + clock_of])
+        if altitude is not None:
+            h[-1, 2] = 1.0
+            res = np.concatenate([res, [altitude(x[0], x[1]) - x[2]]])
+        hw = h.T * w
+        try:
+            cov = np.linalg.inv(hw @ h)
+        except np.linalg.LinAlgError:
+            return None
+        dx = cov @ (hw @ res)
+        x += dx
+        if not np.isfinite(x).all():
+            return None
+        if np.linalg.norm(dx) < tol:
+            return x, cov
+    return None
+
+
 def single_point(
-    ce: CorrectedEpoch, x0: Array, clocks: int = 1, systems: list[str] | None = None, iters: int = 10
+    ce: CorrectedEpoch, x0: Array, systems: list[str] | None = None, iters: int = 10
 ) -> tuple[Array, Array, Array] | None:
-    """Weighted least squares on (x, y, z, one clock bias per constellation) from the corrected
-    pseudoranges: (position ECEF, clock biases (m), residuals), or None (too few satellites, no
+    """Weighted least squares (:func:`least_squares`) on the corrected pseudoranges, one clock per
+    constellation: (position ECEF, clock biases (m), residuals), or None (too few satellites, no
     convergence)."""
     systems = systems or sorted({p[0] for p in ce.prns})
     col = np.array([systems.index(p[0]) for p in ce.prns])
-    m = len(systems)
-    if len(ce.prns) < 3 + m:
+    if len(ce.prns) < 3 + len(systems):
         return None
-    x = np.concatenate([np.asarray(x0, dtype=float), np.zeros(m)])
-    w = 1.0 / ce.sigma**2
-    for _ in range(iters):
-        d = ce.sat_ecef - x[:3]
-        r = np.linalg.norm(d, axis=1)
-        h = np.zeros((r.size, 3 + m))
-        h[:, :3] = -d / r[:, None]
-        h[np.arange(r.size), 3 + col] = 1.0
-        res = ce.rho - (r + x[3 + col])
-        try:
-            dx = np.linalg.solve((h.T * w) @ h, (h.T * w) @ res)
-        except np.linalg.LinAlgError:
-            return None
-        x += dx
-        if np.linalg.norm(dx) < 1e-4:
-            d = ce.sat_ecef - x[:3]
-            res = ce.rho - (np.linalg.norm(d, axis=1) + x[3 + col])
-            return x[:3], x[3:], res
-    return None
+    sol = least_squares(ce.sat_ecef, ce.rho, ce.sigma, np.asarray(x0, dtype=float), col, iters=iters)
+    if sol is None:
+        return None
+    x = sol[0]
+    res = ce.rho - (np.linalg.norm(ce.sat_ecef - x[:3], axis=1) + x[3 + col])
+    return x[:3], x[3:], res
