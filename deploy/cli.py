@@ -422,14 +422,31 @@ def _replay_settings(args: argparse.Namespace, evaluating: bool = True):  # -> R
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    """Real receiver files (RINEX, or a smartLoc drive) as the simulator's streams: on the bus (a
+    feeder process with the files as its ``receiver`` or ``smartloc`` key), or into a recording."""
     from shared.gnss.rinex import RinexError
-    from sim_feeder.feeder import SimFeeder, record_offline
+    from sim_feeder.feeder import SimFeeder, SmartLocSource, record_offline
     from sim_feeder.receiver import ReplayError, build_replay
+    from sim_feeder.smartloc import SmartLocError
 
-    if args.smartloc:
-        return _replay_smartloc(args)
     try:
-        src = _replay_settings(args, evaluating=False)
+        if args.smartloc:
+            if not args.truth:
+                raise ValueError("--smartloc needs --truth (the drive's ground-truth file)")
+            for f in (args.smartloc, args.truth):
+                if not Path(f).is_file():
+                    raise ValueError(f"{f} does not exist")
+            key, src = (
+                "smartloc",
+                SmartLocSource(
+                    input=args.smartloc,
+                    truth=args.truth,
+                    flat_height=tuple(args.flat_height) if args.flat_height else None,
+                    duration_s=args.duration,
+                ),
+            )
+        else:
+            key, src = "receiver", _replay_settings(args, evaluating=False)
     except ValueError as err:
         print(f"setloc replay: {err}", file=sys.stderr)
         return 2
@@ -438,8 +455,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
             print("setloc replay: --offline needs --record FILE", file=sys.stderr)
             return 2
         try:
-            run = build_replay(src.settings())
-        except (ReplayError, RinexError) as err:
+            run = src.run() if key == "smartloc" else build_replay(src.settings())
+        except (ReplayError, RinexError, SmartLocError) as err:
             print(f"setloc replay: {err}", file=sys.stderr)
             return 2
         for note in run.notes:
@@ -450,52 +467,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return 0
     argv = [x for s in args.set for x in ("--set", s)]
     for k, v in src.model_dump(exclude_none=True).items():  # one TOML value per key
-        argv += ["--set", f"receiver.{k}={json.dumps(list(v) if isinstance(v, tuple) else v)}"]
-    argv += ["--set", f"speed={args.speed}"]
-    if args.vehicle:
-        argv += ["--vehicle", args.vehicle]
-    if args.record:
-        argv += ["--set", f"record={json.dumps(args.record)}"]
-    return SimFeeder.main(argv)
-
-
-def _replay_smartloc(args: argparse.Namespace) -> int:
-    """``setloc replay --smartloc F --truth F``: the drive's streams, on the bus or into a recording."""
-    from sim_feeder.feeder import SimFeeder, SmartLocSource, record_offline
-    from sim_feeder.smartloc import SmartLocError, read_smartloc
-
-    try:
-        src = SmartLocSource(
-            input=args.smartloc,
-            truth=args.truth or "",
-            flat_height=tuple(args.flat_height) if args.flat_height else None,
-            duration_s=args.duration,
-        )
-        if not args.truth:
-            raise ValueError("--smartloc needs --truth (the drive's ground-truth file)")
-        for f in (src.input, src.truth):
-            if not Path(f).is_file():
-                raise ValueError(f"{f} does not exist")
-    except ValueError as err:
-        print(f"setloc replay: {err}", file=sys.stderr)
-        return 2
-    if args.offline:
-        if not args.record:
-            print("setloc replay: --offline needs --record FILE", file=sys.stderr)
-            return 2
-        try:
-            run = read_smartloc(src.input, src.truth, flat_height=src.flat_height, duration_s=src.duration_s)
-        except SmartLocError as err:
-            print(f"setloc replay: {err}", file=sys.stderr)
-            return 2
-        for note in run.notes:
-            print(f"note: {note}")
-        n = record_offline(run, args.record, keys.check_vehicle(args.vehicle or _base_config(args).vehicle))
-        print(f"recorded {n} messages ({run.duration_s:.0f} s, {len(run.epochs)} epochs) to {args.record}")
-        return 0
-    argv = [x for s in args.set for x in ("--set", s)]
-    for k, v in src.model_dump(exclude_none=True).items():
-        argv += ["--set", f"smartloc.{k}={json.dumps(list(v) if isinstance(v, tuple) else v)}"]
+        argv += ["--set", f"{key}.{k}={json.dumps(list(v) if isinstance(v, tuple) else v)}"]
     argv += ["--set", f"speed={args.speed}"]
     if args.vehicle:
         argv += ["--vehicle", args.vehicle]

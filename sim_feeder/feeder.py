@@ -22,7 +22,7 @@ from sim_feeder.generate import SimRun, simulate
 from sim_feeder.receiver import ReceiverSource, build_replay
 from sim_feeder.record import McapRecorder, read_recording
 from sim_feeder.scenario import load_scenario
-from sim_feeder.smartloc import read_smartloc
+from sim_feeder.smartloc import SmartLocRun, read_smartloc
 
 
 class FeederConfig(ServiceConfig):
@@ -45,6 +45,9 @@ class SmartLocSource(BaseModel):
     truth: str
     flat_height: tuple[float, float] | None = None
     duration_s: float | None = Field(None, gt=0.0)
+
+    def run(self) -> SmartLocRun:
+        return read_smartloc(self.input, self.truth, flat_height=self.flat_height, duration_s=self.duration_s)
 
 
 def histogram_text(run: SimRun) -> str:
@@ -89,31 +92,30 @@ class SimFeeder(Service):
         if cfg.replay:
             self.events = [(t / 1e9, key, msg) for t, key, msg in read_recording(cfg.replay)]
             self.log.info("replaying %d messages from %s", len(self.events), cfg.replay)
-        elif cfg.smartloc is not None:
-            src = cfg.smartloc
-            run = read_smartloc(src.input, src.truth, flat_height=src.flat_height, duration_s=src.duration_s)
-            self.log.info("replaying %s: %d epochs, %.0f s", src.input, len(run.epochs), run.duration_s)
-            for note in run.notes:
-                self.log.warning("%s", note)
-            if run.drivable is not None:
-                self.map = run.map_data()
-                self.bus.queryable(keys.map_key(self.map.map_id), self._answer_map)
-            self.events = [(t, keys.stream(cfg.vehicle, s), m) for t, s, m in run.events()]
-        elif cfg.receiver is not None:
+        elif cfg.smartloc is not None or cfg.receiver is not None:
             t0 = time.perf_counter()
-            run = build_replay(cfg.receiver.settings())
+            if cfg.smartloc is not None:
+                src = cfg.smartloc
+                run = read_smartloc(
+                    src.input, src.truth, flat_height=src.flat_height, duration_s=src.duration_s
+                )
+                name = src.input
+            else:
+                run, name = build_replay(cfg.receiver.settings()), cfg.receiver.obs
+            drivable = run.drivable_map()
             self.log.info(
                 "replaying %s: %d epochs, %.0f s, map %s (read in %.1f s)",
-                cfg.receiver.obs,
+                name,
                 len(run.epochs),
                 run.duration_s,
-                run.drivable.map_id,
+                drivable.map_id if drivable is not None else "none",
                 time.perf_counter() - t0,
             )
             for note in run.notes:
                 self.log.warning("%s", note)
-            self.map = run.map_data()
-            self.bus.queryable(keys.map_key(self.map.map_id), self._answer_map)
+            if drivable is not None:
+                self.map = run.map_data()
+                self.bus.queryable(keys.map_key(self.map.map_id), self._answer_map)
             self.events = [(t, keys.stream(cfg.vehicle, s), m) for t, s, m in run.events()]
         else:
             scn = load_scenario(cfg.scenario)

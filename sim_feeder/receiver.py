@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import trimesh
 from pydantic import BaseModel, ConfigDict
 from pydantic import Field as PydField
 
@@ -181,15 +180,7 @@ class ReceiverRun:
         return self.bounds
 
     def map_data(self) -> MapData:
-        mesh = trimesh.Trimesh(self.drivable.vertices, self.drivable.faces, process=False)
-        return MapData(
-            t=0.0,
-            map_id=self.drivable.map_id,
-            origin=[self.frame.lat, self.frame.lon, self.frame.h],
-            drivable_ply=mesh.export(file_type="ply"),
-            vertex_sigma_h=self.drivable.sigma_h,
-            vertex_sigma_v=self.drivable.sigma_v,
-        )
+        return self.drivable.to_map_data([self.frame.lat, self.frame.lon, self.frame.h])
 
     def events(self) -> Iterator[tuple[float, str, Message]]:
         return merge_events(self.odometry, self.truth, self.epochs)

@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from shared.gnss.ephemeris import SYSTEMS, C, rotate_z
 from shared.gnss.geodesy import LocalFrame
@@ -97,7 +96,8 @@ def _replace(ce: CorrectedEpoch, **kw) -> CorrectedEpoch:
 
 @dataclass
 class SmartLocRun:
-    """A smartLoc drive as a :class:`shared.estimators.pipeline.Run` (no map: ``drivable_map`` is None)."""
+    """A smartLoc drive as a :class:`shared.estimators.pipeline.Run`; no map of it exists:
+    ``drivable_map`` is a height plane when one is asked for, else None."""
 
     name: str
     frame: LocalFrame
@@ -126,15 +126,7 @@ class SmartLocRun:
     def map_data(self) -> MapData:
         if self.drivable is None:
             raise SmartLocError(f"{self.name}: a smartLoc drive comes with no map (give a flat height)")
-        mesh = trimesh.Trimesh(self.drivable.vertices, self.drivable.faces, process=False)
-        return MapData(
-            t=0.0,
-            map_id=self.drivable.map_id,
-            origin=[self.frame.lat, self.frame.lon, self.frame.h],
-            drivable_ply=mesh.export(file_type="ply"),
-            vertex_sigma_h=self.drivable.sigma_h,
-            vertex_sigma_v=self.drivable.sigma_v,
-        )
+        return self.drivable.to_map_data([self.frame.lat, self.frame.lon, self.frame.h])
 
     def events(self) -> Iterator[tuple[float, str, Message]]:
         return merge_events(self.odometry, self.truth, self.epochs)
@@ -172,6 +164,8 @@ def read_smartloc(
     unrotated = 0  # epochs without a rough fix yet to rotate from
     rough: list[Array] = []
     for t in np.unique(pr[:, 0]):
+        if duration_s is not None and t > pr[0, 0] + duration_s:
+            break
         rows = pr[pr[:, 0] == t]
         keep, prns = [], []
         for i, row in enumerate(rows):
@@ -196,8 +190,6 @@ def read_smartloc(
             iono=np.zeros(len(prns)),
             tropo=np.zeros(len(prns)),
         )
-        if duration_s is not None and t > pr[0, 0] + duration_s:
-            break
         found = None
         if len(prns) >= 5:
             found = rough_fix(ce, rx if rx is not None else _above(ce.sat_ecef))

@@ -127,6 +127,19 @@ class DrivableMap:
             msg.drivable_ply, "ply", msg.map_id, sigma_h=msg.vertex_sigma_h, sigma_v=msg.vertex_sigma_v
         )
 
+    def to_map_data(self, origin: list[float]) -> MapData:
+        """The map as the bus serves it (the inverse of :meth:`from_map_data`); ``origin``: the local
+        frame's (lat, lon, h)."""
+        mesh = trimesh.Trimesh(self.vertices, self.faces, process=False)
+        return MapData(
+            t=0.0,
+            map_id=self.map_id,
+            origin=origin,
+            drivable_ply=mesh.export(file_type="ply"),
+            vertex_sigma_h=self.sigma_h,
+            vertex_sigma_v=self.sigma_v,
+        )
+
     def extract_facets(self, boxes: Array) -> list[Array]:
         """For each box (k, d ≥ 2, 2) in (e, n, …), the ids of the facets whose inflated bounding box meets
         its (e, n) part (Alg. 3, ``extract_facets``)."""
