@@ -164,7 +164,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     from pydantic import ValidationError
 
-    from deploy.evaluate import EvalError, EvalSettings, check_out, evaluate, self_evaluation
+    from deploy.evaluate import EvalError, EvalSettings, SelfEvaluation, check_out, evaluate
     from deploy.report import ReportError, table_markdown, write_report
     from shared.estimators.cpf import CpfConfig
     from shared.estimators.horizon import RobustConfig
@@ -207,23 +207,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
             err = explain(err)
         print(f"setloc eval: {err}", file=sys.stderr)
         return 2
-    reused = self_evaluation(model_path, measured) if model_path is not None else []
-    if reused and not args.allow_self_eval:
-        print(
-            f"setloc eval: the error model {model_path} was learned from {', '.join(reused)}, the data "
-            "evaluated here: an error model is judged on other data. Give a model learned elsewhere "
-            "(--error-model F), or --allow-self-eval to run anyway (marked in report.md and summary.json)",
-            file=sys.stderr,
-        )
-        return 2
     settings = EvalSettings(
         scenario=name,
         replay=replay,
         smartloc=smartloc,
         flat_height=tuple(args.flat_height) if args.flat_height is not None else None,
         error_model=model_path,
-        self_evaluation=bool(reused),
         measured_files=measured,
+        allow_self_eval=args.allow_self_eval,
         no_prior_fixes=args.no_prior_fixes,
         wls=args.wls,
         measurement_risk=args.measurement_risk,
@@ -254,6 +245,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     try:
         evaluate(settings, show_progress=not args.quiet)
         summary = write_report(settings.out, alert_limit=args.alert_limit)
+    except SelfEvaluation as err:  # refused before anything is written
+        print(f"setloc eval: {err}", file=sys.stderr)
+        return 2
     except (EvalError, ReportError, RunLogError) as err:
         print(f"setloc eval: {err}", file=sys.stderr)
         return 1

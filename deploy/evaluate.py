@@ -58,8 +58,8 @@ class EvalSettings:
     smartloc: tuple[Path, Path] | None = None  # a smartLoc drive (input, truth) instead of a scenario
     flat_height: tuple[float, float] | None = None  # a smartLoc drive's height plane (H, DH)
     error_model: Path | None = None  # learned pseudorange (and odometry) bounds; None: Eq. 6 with σ
-    self_evaluation: bool = False  # the model was learned from this run's files: allowed, marked
     measured_files: list[Path] = field(default_factory=list)  # the run's measurement and truth files
+    allow_self_eval: bool = False  # run even when the model was learned from them (marked loudly)
     no_prior_fixes: bool = False  # also the positioner without the pose prior (fix containment)
     wls: bool = False  # also weighted least squares per epoch (the baseline)
     pose_prior: bool = True  # the SMHF's positioner takes the predicted pose as its prior
@@ -70,6 +70,16 @@ class EvalSettings:
         from shared.gnss.error_model import ErrorModel
 
         return ErrorModel.load(self.error_model) if self.error_model is not None else None
+
+    def reused_files(self) -> list[str]:
+        """The run's files the error model was learned from (by content: SHA-256)."""
+        from shared.gnss.error_model import file_sha256
+
+        model = self.model()
+        if model is None:
+            return []
+        learned = model.source_hashes()
+        return [f.name for f in self.measured_files if f.is_file() and file_sha256(f) in learned]
 
     def variants(self) -> list[str]:
         extra = (["positioner_noprior"] if self.no_prior_fixes else []) + (["wls"] if self.wls else [])
@@ -188,14 +198,14 @@ class _Pool:
 
 
 def _positioner_config(settings: EvalSettings, model, horizon_q: int = 1, **kw):
-    """The positioner's settings: its risk for the horizon's (R, o, q); with a learned model, the
-    clocks are not bisected (the bounds are metres to tens of metres wide)."""
+    """The positioner's settings: its risk for the horizon's (R, o, q); with a learned model, its
+    per-measurement risk and coarser boxes."""
     from shared.estimators.positioner import PositionerConfig
     from shared.integrity.risk import position_risk_for
 
     extra = {}
-    if model is not None:  # bounds metres to tens of metres wide: boxes of 4 m, clocks not bisected
-        extra = {"clock_eps": 1e9, "measurement_risk": settings.measurement_risk}
+    if model is not None:  # bounds metres to tens of metres wide: boxes of 4 m
+        extra = {"measurement_risk": settings.measurement_risk}
         kw.setdefault("eps", (4.0, 4.0, 4.0, 4.0))
     return PositionerConfig(
         risk=position_risk_for(settings.R, settings.o, horizon_q), cn0_mask=settings.cn0_mask, **extra, **kw
@@ -277,7 +287,7 @@ def _first_t(run) -> float:
 def _static_fixes(run, settings: EvalSettings, q: int, progress, model=None):
     """A receiver without a map: the positioner's 4D problem (e, n, u, b…) in the header or
     reference position ± 50 m (a static station) or the run's region (a drive), ``q`` pseudoranges
-    tolerated (with a learned model: q from the binomial rule, at least this one); a ``fix`` per epoch,
+    tolerated (with a learned model q comes from the binomial rule instead); a ``fix`` per epoch,
     each from the region alone (no pose prior)."""
     import numpy as np
 
@@ -317,7 +327,7 @@ def _fixes_without_prior(run, settings: EvalSettings, progress, model=None):
         progress(ep.t)
 
 
-def _model_info(settings: EvalSettings) -> dict[str, Any] | None:
+def _model_info(settings: EvalSettings) -> dict[str, Any]:
     """What run.json (and so the report) says of the error model: file, sources, self-evaluation."""
     model = settings.model()
     if model is None:
@@ -326,17 +336,13 @@ def _model_info(settings: EvalSettings) -> dict[str, Any] | None:
         "name": settings.error_model.name if settings.error_model else None,
         "describe": model.describe(),
         "sources": [s.model_dump() for s in model.sources],
-        "self_evaluation": settings.self_evaluation,
+        "self_evaluation": bool(settings.reused_files()),
         "odometry": model.odometry.model_dump() if model.odometry is not None else None,
     }
 
 
-def self_evaluation(model_path: Path, files: list[Path]) -> list[str]:
-    """The files of the run that the model was learned from (by content: SHA-256)."""
-    from shared.gnss.error_model import ErrorModel, file_sha256
-
-    learned = ErrorModel.load(model_path).source_hashes()
-    return [f.name for f in files if f.is_file() and file_sha256(f) in learned]
+class SelfEvaluation(ValueError):
+    """An error model judged on the data it was learned from (refused unless allowed)."""
 
 
 class EvalError(RuntimeError):
@@ -367,6 +373,13 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
 
     out = settings.out
     check_out(out)
+    reused = settings.reused_files()
+    if reused and not settings.allow_self_eval:
+        raise SelfEvaluation(
+            f"the error model {settings.error_model} was learned from {', '.join(reused)}, the data "
+            "evaluated here: an error model is judged on other data. Give a model learned elsewhere "
+            "(--error-model F), or --allow-self-eval to run anyway (marked in report.md and summary.json)"
+        )
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("*.msgpack"):
         old.unlink()  # a re-run of an evaluation replaces its logs

@@ -20,13 +20,17 @@ fix, a clock jump), the epoch is solved again with b bounded from the pseudorang
 ``inconsistent``.
 
 Real receivers: the state holds one receiver clock per system in view, (e, n, u, b_G, b_R, …): the
-second clock is the first plus the inter-system bias, an interval state like the first, propagated
-from the last fix with its own drift bound. With a learned :class:`shared.gnss.error_model.ErrorModel`
-the pseudorange intervals are the model's asymmetric bounds ``[ρ − upper, ρ − lower]`` at a
-per-measurement risk ``p``, and ``q`` (the pseudoranges tolerated wrong) scales with the satellites:
-the smallest q whose binomial tail ``Pr(Binomial(m, p) > q)`` is ≤ the fix's risk ``r``, for the
-largest ``p`` of the model that leaves enough satellites (:func:`choose_risk`). That tail assumes
-independent errors; reflections off one facade are not, which the evaluation measures.
+second clock is the first plus the inter-system bias, an interval state like the first (propagated
+from the last fix with its own drift bound where the clock prior is on). With a learned
+:class:`shared.gnss.error_model.ErrorModel` the pseudorange intervals are the model's asymmetric
+bounds ``[ρ − upper, ρ − lower]`` at the per-measurement risk ``p`` (``measurement_risk``; None: the
+largest of the model's that leaves enough satellites), and ``q`` (the pseudoranges tolerated wrong)
+scales with the satellites: the smallest q whose binomial tail ``Pr(Binomial(m, p) > q)`` is ≤ the
+fix's risk ``r`` (:func:`choose_risk`). That tail assumes independent errors; reflections off one
+facade are not, which the evaluation measures. Boxes are then tested with the clocks eliminated
+(:class:`~shared.gnss.pseudorange_kernel.QRelaxedClockTest`), the clocks are not narrowed from the
+last fix (a real receiver's drift is not known), and a solution cut by the pose prior is solved
+again in the whole region, so that the fix does not merely confirm the predicted pose.
 """
 
 from __future__ import annotations
@@ -192,12 +196,14 @@ class Positioner:
     ) -> tuple[list, Array, Array, Array, int] | None:
         """The satellites kept, their positions and pseudorange intervals [ρ] and q: ``ρ ± α·σ``
         (Eq. 6) with the configured q, or the error model's bounds at the risk :func:`choose_risk`
-        picks. None: too few satellites for the risk."""
+        picks. ``need``: the satellites one clock needs; each further system kept needs one more.
+        None: too few satellites for the risk."""
         cfg = self.config
         rho = np.array([s.rho for s in used])
         model = self.error_model
         if model is None:
-            if len(used) < cfg.q + max(need, 1):  # q of them may be wrong: the others must still suffice
+            clocks = len({s.prn[0] for s in used}) if cfg.clock_per_system else 1
+            if len(used) < cfg.q + max(need, 1) + clocks - 1:  # q may be wrong: the others must suffice
                 return None
             half = pseudorange_alpha(cfg.risk, len(used)) * np.array([s.sigma for s in used])
             self.last_q, self.last_measurement_risk = cfg.q, None
@@ -206,15 +212,17 @@ class Positioner:
         el = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
         cn0 = np.array([s.cn0 for s in used])
         systems = [s.prn[0] for s in used]
-        risks = [cfg.measurement_risk] if cfg.measurement_risk is not None else model.usable_risks()
-        bounds = {p: model.bounds(systems, cn0, el, p) for p in risks}
-        m_at = {p: int(np.isfinite(lo).sum()) for p, (lo, _) in bounds.items()}
-        choice = choose_risk(m_at, cfg.risk, max(need, 1), cfg.q_max)
-        if choice is None:
+        risks = [cfg.measurement_risk] if cfg.measurement_risk is not None else model.risks
+        for p in sorted(risks, reverse=True):  # the narrowest bounds that leave enough satellites
+            lo, hi = model.bounds(systems, cn0, el, p)
+            keep = np.flatnonzero(np.isfinite(lo))
+            clocks = len({systems[k] for k in keep}) if cfg.clock_per_system else 1
+            choice = choose_risk({p: keep.size}, cfg.risk, max(need, 1) + max(clocks - 1, 0), cfg.q_max)
+            if choice is not None:
+                break
+        else:
             return None
         p, q = choice
-        lo, hi = bounds[p]
-        keep = np.flatnonzero(np.isfinite(lo))
         self.last_q, self.last_measurement_risk = q, p
         # residual e = ρ − |x − s| − b ∈ [lo, hi]  ⇔  |x − s| + b ∈ [ρ − hi, ρ − lo]
         return (
@@ -233,10 +241,8 @@ class Positioner:
         used = [s for s in epoch.sats if s.cn0 >= cfg.cn0_mask]
         en, from_pose = self._prior_en(epoch.t)
         need = cfg.min_sats_with_prior if from_pose else cfg.min_sats_without_prior
-        systems = sorted({s.prn[0] for s in used}) if cfg.clock_per_system else ["*"]
         if self.road is None:
             need = max(need, cfg.min_sats_without_map)
-        need += len(systems) - 1  # a clock per system: one more unknown each
         prns = [s.prn for s in used]
 
         def fix(status: str, hull: Array | None = None, boxes: Array | None = None) -> Fix:
@@ -266,11 +272,9 @@ class Positioner:
         wide, narrow = [], []
         for c, name in enumerate(systems):
             idx = np.flatnonzero(clock_of == c)
-            if idx.size > q:
-                b = self._clock_from_ranges(box, sats[idx], rho_lo[idx], rho_hi[idx], q)
-            else:  # all of them may be wrong: then any clock in their hull does as well as one outside
-                b = self._clock_from_ranges(box, sats[idx], rho_lo[idx], rho_hi[idx], idx.size - 1)
-                b = (min(b[0], b[1]), max(b[0], b[1]))
+            # all of them may be wrong (q ≥ their count): then any clock in the hull of their intervals
+            # does as well as one outside it
+            b = self._clock_from_ranges(box, sats[idx], rho_lo[idx], rho_hi[idx], min(q, idx.size - 1))
             if not b[0] <= b[1]:
                 self.clock = {}
                 return fix("inconsistent")

@@ -303,10 +303,6 @@ class ErrorModel(BaseModel):
                 lo[i], hi[i] = b.at(risk)  # type: ignore[misc]
         return lo, hi
 
-    def usable_risks(self) -> list[float]:
-        """The model's risks, largest (narrowest bounds) first."""
-        return sorted(self.risks, reverse=True)
-
 
 def file_sha256(path: str | Path) -> str:
     h = hashlib.sha256()
@@ -340,25 +336,30 @@ class Residuals:
         return int(self.value.size)
 
 
-def truth_at(truth: Sequence[Truth], t: float, tolerance_s: float = 0.05) -> Array | None:
-    """The true (e, n, u) at ``t``: the sample within ``tolerance_s``, or the linear interpolation
-    between samples at most 1.5 s apart; a single sample (a static point) holds everywhere."""
-    if not truth:
+class TruthTable:
+    """The true (e, n, u) of a run at any time (built once: the calibration asks at every epoch)."""
+
+    def __init__(self, truth: Sequence[Truth]) -> None:
+        self.t = np.array([m.t for m in truth])
+        self.enu = np.array([[m.e, m.n, m.u] for m in truth]).reshape(-1, 3)
+        self.static = self.t.size == 1 or bool(np.ptp(self.enu[:, 0]) + np.ptp(self.enu[:, 1]) < 1e-3)
+
+    def at(self, t: float, tolerance_s: float = 0.05) -> Array | None:
+        """The sample within ``tolerance_s``, or the linear interpolation between samples at most
+        1.5 s apart; a static point holds over its span ± 1 s; None elsewhere."""
+        ts = self.t
+        if not ts.size:
+            return None
+        if self.static:
+            return self.enu[0].copy() if ts[0] - 1.0 <= t <= ts[-1] + 1.0 else None
+        i = int(np.searchsorted(ts, t))
+        for j in (i - 1, i):
+            if 0 <= j < ts.size and abs(ts[j] - t) <= tolerance_s:
+                return self.enu[j].copy()
+        if 0 < i < ts.size and ts[i] - ts[i - 1] <= 1.5:
+            w = (t - ts[i - 1]) / (ts[i] - ts[i - 1])
+            return (1 - w) * self.enu[i - 1] + w * self.enu[i]
         return None
-    ts = np.array([m.t for m in truth])
-    if ts.size == 1 or (np.ptp([m.e for m in truth]) + np.ptp([m.n for m in truth]) < 1e-3):
-        m = truth[0]
-        return np.array([m.e, m.n, m.u]) if ts[0] - 1.0 <= t <= ts[-1] + 1.0 else None
-    i = int(np.searchsorted(ts, t))
-    for j in (i - 1, i):
-        if 0 <= j < ts.size and abs(ts[j] - t) <= tolerance_s:
-            m = truth[j]
-            return np.array([m.e, m.n, m.u])
-    if 0 < i < ts.size and ts[i] - ts[i - 1] <= 1.5:
-        a, b = truth[i - 1], truth[i]
-        w = (t - ts[i - 1]) / (ts[i] - ts[i - 1])
-        return (1 - w) * np.array([a.e, a.n, a.u]) + w * np.array([b.e, b.n, b.u])
-    return None
 
 
 def epoch_residuals(epoch: GnssEpoch, x: Array) -> Residuals:
@@ -389,9 +390,10 @@ def epoch_residuals(epoch: GnssEpoch, x: Array) -> Residuals:
 
 def run_residuals(epochs: Sequence[GnssEpoch], truth: Sequence[Truth]) -> Residuals:
     """The residuals of every epoch that has a true position."""
+    table = TruthTable(truth)
     parts = []
     for ep in epochs:
-        x = truth_at(truth, ep.t)
+        x = table.at(ep.t)
         if x is not None:
             parts.append(epoch_residuals(ep, x))
     return Residuals.concat(parts)
@@ -425,9 +427,9 @@ def learn_bins(
                     if k is None:
                         continue
                     lo, hi = narrowest_bound(v, k)
-                    b.risk.append(float(p))
-                    b.lower.append(round(lo - margin_m, 3))
-                    b.upper.append(round(hi + margin_m, 3))
+                    b.risk.append(float(p))  # written to the millimetre, rounded outward
+                    b.lower.append(math.floor((lo - margin_m) * 1e3) / 1e3)
+                    b.upper.append(math.ceil((hi + margin_m) * 1e3) / 1e3)
                 if b.n:
                     out.append(b)
     return out

@@ -228,11 +228,8 @@ def qrelaxed_clock_kernel(
         for i in range(m):
             dmin2, dmax2 = 0.0, 0.0
             for c in range(3):
-                lo, hi = dn(x[c, 0] - sats[i, c]), up(x[c, 1] - sats[i, c])
-                a, b = lo * lo, hi * hi
-                near = 0.0 if lo <= 0.0 <= hi else max(dn(min(a, b)), 0.0)
-                dmin2 = dn(dmin2 + near)
-                dmax2 = up(dmax2 + up(max(a, b)))
+                sl, sh = _sqr(dn(x[c, 0] - sats[i, c]), up(x[c, 1] - sats[i, c]))
+                dmin2, dmax2 = dn(dmin2 + sl), up(dmax2 + sh)
             dmin, dmax = max(dn(np.sqrt(max(dmin2, 0.0))), 0.0), up(np.sqrt(dmax2))
             c = clock_of[i]
             lo_b[i] = max(dn(rho_lo[i] - dmax), x[3 + c, 0])
