@@ -1,24 +1,29 @@
-"""Horizon rounds on paris-loop: round time in process and on a pool of 1 and 2 SIVIA workers (real
-processes over a real Zenoh router on loopback), vs the buffer size o, the pessimism curve (hull
-area vs time budget, relative to the unbudgeted result), and what the rotated macro-steps and the
-road raster cost in pessimism against the per-sample path.
+"""Horizon rounds on paris-loop: the converged round by heading slices against the paper's 3D SIVIA
+on the same rounds, live rounds on 2 SIVIA workers (real processes over a real Zenoh router on
+loopback), o, and what bounds a round's domain.
 
 Rounds are those the robust estimator (o = 15, q = 1) meets offline with the positioner's fixes,
 sampled along the run after initialization; o = 5 and 10 keep the newest fixes of the same rounds.
-"Unbudgeted" means SIVIA until ε or its box cap (20,000). Rounds use the service's configuration
-(rotated macro-steps of 10 samples, the road raster in the passes). Workers run their kernels on
-one thread each (a pool scales by processes); "in process" uses both cores.
+Rounds use the service's configuration (rotated macro-steps of 10 samples, the road raster in the
+passes, ε = 0.5 m, 0.5 m, 2°).
 
-Targets (o = 10, q = 1): with 2 workers every round meets a 500 ms deadline with a hull area
-≤ 1.25× the unbudgeted one; 2 workers ≥ 1.7× faster than 1 on unbudgeted rounds (the median ratio).
+- **converged**: by heading slices in process (both cores), no budget: every box narrower than ε or
+  settled, no cap reached (``stopped_by == "done"``);
+- **3D SIVIA** (the estimator before heading slices, ``--set horizon.method=sivia``): until ε or its
+  20,000-box cap, no time budget, same rounds, same process;
+- **live**: 2 workers, the 400 ms budget of a live round: hull area against the converged one.
 
-    python bench/horizon.py [--rounds 8]
+Targets (o = 10, q = 1): converged p95 ≤ 200 ms; live hull area ≤ 1.05× the converged one, every
+live round within its budget (+ 50 ms for the replies).
+
+    python bench/horizon.py [--rounds 8] [--figure docs/horizon_rounds.png]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from dataclasses import replace
@@ -29,6 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deploy.evaluate import worker_pool
+from shared.estimators.heading_slices import slice_offsets
 from shared.estimators.horizon import HorizonProblem, LocalSolver, RobustConfig
 from shared.estimators.pipeline import positioner_fixes, robust_rounds
 from shared.intervals import interval as iv
@@ -40,15 +46,21 @@ from shared.transport.pool import WorkerPool
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import load_scenario
 
-DEADLINE_S = 0.5
-TARGET_AREA = 1.25
-TARGET_SPEEDUP = 1.7
+LIVE_S = 0.4
+TARGET_CONVERGED_P95_MS = 200.0
+TARGET_LIVE_AREA = 1.05
+REPLY_MARGIN_S = 0.05
 UNBUDGETED = 60.0
 
 
 def area(boxes: np.ndarray) -> float:
     h = iv.box_hull(boxes)
     return float((h[0, 1] - h[0, 0]) * (h[1, 1] - h[1, 0])) if h is not None else 0.0
+
+
+def heading_width(boxes: np.ndarray) -> float:
+    h = iv.box_hull(boxes)
+    return float(h[2, 1] - h[2, 0]) if h is not None else 0.0
 
 
 def newest(p: HorizonProblem, o: int) -> HorizonProblem:
@@ -64,209 +76,275 @@ def timed(fn, *a):
     return r, time.perf_counter() - t0
 
 
+def capture(scenario: str, n: int, console):
+    """``n`` rounds (problem with o = 15, initial domain, truth) along an offline run of ``scenario``."""
+    run = simulate(load_scenario(scenario))
+    console.print(f"{scenario}: {len(run.epochs)} epochs; solving the fixes …")
+    fixes = positioner_fixes(run)
+    recs = list(robust_rounds(run, fixes, RobustConfig(o=15, q=1), every=8, budget_s=0.4))
+    captured = [(r.problem, r.x0, r.truth) for r in recs if r.problem is not None and r.pose.o == 15]
+    pick = np.linspace(0, len(captured) - 1, n).round().astype(int)
+    console.print(
+        f"{len(recs)} rounds offline, {len(captured)} with o = 15; benchmarking {len(pick)} of them"
+    )
+    return run, [captured[j] for j in pick]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--scenario", default="paris-loop")
+    ap.add_argument("--figure", type=Path, default=None, help="write the per-round figure (PNG) here")
     args = ap.parse_args()
     from rich.console import Console
-    from rich.table import Table
 
-    console = Console(width=150)
-    run = simulate(load_scenario(args.scenario))
-    console.print(f"{args.scenario}: {len(run.epochs)} epochs; solving the fixes …")
-    fixes = positioner_fixes(run)
-    # collect rounds from an o = 15 run (every 8th epoch, the service's budget)
-    cfg = RobustConfig(o=15, q=1)
-    rounds: list[tuple[HorizonProblem, np.ndarray, np.ndarray]] = []
-    recs = list(robust_rounds(run, fixes, cfg, every=8, budget_s=0.4))
-    captured = [(r.problem, r.x0) for r in recs if r.problem is not None and r.pose.o == 15]
-    pick = np.linspace(0, len(captured) - 1, args.rounds).round().astype(int)
-    tr = run.track
-    for j in pick:
-        p, x0 = captured[j]
-        k = round(p.t * run.scenario.odometry.rate_hz)
-        rounds.append((p, x0, np.array([tr.e[k], tr.n[k], tr.psi[k]])))
-    console.print(
-        f"{len(recs)} rounds offline, {len(captured)} with o = 15; benchmarking {len(rounds)} of them"
-    )
-
+    console = Console(width=160)
+    run, rounds = capture(args.scenario, args.rounds, console)
     dmap = DrivableMap.from_mesh(run.city.drivable, run.city.map_id)
-    road, raster = pose_road(dmap, cfg.raster_cell)
+    road, raster = pose_road(dmap, RobustConfig().raster_cell)
     road.warm_up()
-    if raster is not None:
-        raster.warm_up()
-    local = LocalSolver(road, raster)  # the service's configuration: the road raster in the passes
+    raster.warm_up()
+    local = LocalSolver(road, raster)
     from shared.estimators.horizon_contractor import warm_up
 
     warm_up()
+    local(newest(rounds[0][0], 10), rounds[0][1], UNBUDGETED)  # first call: caches
 
-    results: dict = {}
-    # a router and two workers on a private port
     with worker_pool(2, prefix="b") as ep, Bus(BusConfig(connect=[ep])) as bus:
         msg = run.map_data()
         bus.queryable(keys.map_key(msg.map_id), lambda _r: msg)
         bus.wait_alive("setloc/pool/alive/sivia_worker/*", timeout=120, count=2)
-        pool2 = WorkerPool(bus, "bench", local)
-        # one-worker pool: only b1
-        pool1 = WorkerPool(bus, "bench", local, max_workers=1)
-        for pool in (pool1, pool2):  # first jobs fetch the map: not timed
-            p, x0, _ = rounds[0]
+        pool = WorkerPool(bus, "bench", local)
+        p, x0, _ = rounds[0]
+        for _ in range(3):  # the first jobs fetch the map and compile: not timed
             pool(newest(p, 10), x0, 2.0)
-        results = measure(console, Table, rounds, local, pool1, pool2)
-        pool1.close()
-        pool2.close()
-    print(json.dumps(results))
+        rows = measure(console, rounds, local, pool)
+        pool.close()
+    why = bounds_of_a_round(console, rounds, road, raster, run.scenario.odometry.bounds())
+    if args.figure is not None:
+        figure(args.figure, rounds, local, raster)
+        console.print(f"figure: {args.figure}")
+    print(json.dumps(headline(rows, why)))
     return 0
 
 
-def measure(console, Table, rounds, local, pool1, pool2) -> dict:
+def measure(console, rounds, local, pool) -> list[dict]:
+    from rich.table import Table
+
     rows = []
-    for p15, x0, _truth in rounds:
-        row = {"t": p15.t}
+    for p15, x0, truth in rounds:
+        row: dict = {"t": p15.t}
         for o in (5, 10, 15):
             p = newest(p15, o)
-            ref, t_loc = timed(local, p, x0, UNBUDGETED)
-            row[f"o{o}_local_s"] = t_loc
-            row[f"o{o}_area"] = area(ref.boxes)
-            if o == 10:
-                _, t1 = timed(pool1, p, x0, UNBUDGETED)
-                _, t2 = timed(pool2, p, x0, UNBUDGETED)
-                d2, td = timed(pool2, p, x0, DEADLINE_S)
-                row.update(
-                    pool1_s=t1,
-                    pool2_s=t2,
-                    deadline_s=td,
-                    deadline_area_ratio=area(d2.boxes) / max(area(ref.boxes), 1e-9),
-                    deadline_lost=d2.workers_lost,
-                    deadline_used=d2.workers_used,
-                    ref=ref,
-                    p10=p,
-                )
+            conv, dt = timed(local, p, x0, UNBUDGETED)
+            row[f"o{o}_ms"] = dt * 1e3
+            if o != 10:
+                continue
+            ref, t_ref = timed(local, replace(p, method="sivia"), x0, UNBUDGETED)
+            live, t_live = timed(pool, p, x0, LIVE_S)
+            a = area(conv.boxes)
+            row.update(
+                converged_ms=dt * 1e3,
+                converged_done=not conv.timed_out,
+                converged_boxes=int(conv.boxes.shape[0]),
+                converged_judged=int(conv.n_processed),
+                converged_area=a,
+                converged_heading_deg=math.degrees(heading_width(conv.boxes)),
+                x0_area=area(iv.as_boxes(x0)),
+                sivia_ms=t_ref * 1e3,
+                sivia_capped=bool(ref.timed_out),
+                sivia_boxes=int(ref.boxes.shape[0]),
+                sivia_area_ratio=area(ref.boxes) / max(a, 1e-9),
+                live_ms=t_live * 1e3,
+                live_area_ratio=area(live.boxes) / max(a, 1e-9),
+                live_timed_out=bool(live.timed_out),
+                live_workers=live.workers_used,
+                truth_in=bool(iv.pose_contains(conv.boxes, truth)),
+            )
         rows.append(row)
 
-    t = Table(title="round time (unbudgeted: until ε or 20,000 boxes) and o")
-    for col in (
+    t = Table(
+        title="o = 10, q = 1: converged (heading slices) vs the 3D SIVIA, same rounds; live on 2 workers"
+    )
+    cols = (
         "data t",
-        "o=5 local",
-        "o=10 local",
-        "o=15 local",
-        "o=10 1 worker",
-        "o=10 2 workers",
-        "speed-up 2/1",
-        "2 workers @500 ms",
-        "area ratio",
-    ):
-        t.add_column(col, justify="right")
+        "converged",
+        "boxes",
+        "cells judged",
+        "hull area / initial",
+        "ψ width",
+        "3D SIVIA",
+        "its boxes",
+        "its hull / converged",
+        "live 400 ms",
+        "live hull / converged",
+        "o=5",
+        "o=15",
+    )
+    for c in cols:
+        t.add_column(c, justify="right")
     for r in rows:
         t.add_row(
             f"{r['t']:.0f}",
-            f"{r['o5_local_s'] * 1e3:.0f} ms",
-            f"{r['o10_local_s'] * 1e3:.0f} ms",
-            f"{r['o15_local_s'] * 1e3:.0f} ms",
-            f"{r['pool1_s'] * 1e3:.0f} ms",
-            f"{r['pool2_s'] * 1e3:.0f} ms",
-            f"{r['pool1_s'] / r['pool2_s']:.2f}×",
-            f"{r['deadline_s'] * 1e3:.0f} ms",
-            f"{r['deadline_area_ratio']:.3f}",
+            f"{r['converged_ms']:.0f} ms" + ("" if r["converged_done"] else " (cap)"),
+            f"{r['converged_boxes']}",
+            f"{r['converged_judged']}",
+            f"{r['converged_area'] / max(r['x0_area'], 1e-9):.3f}",
+            f"{r['converged_heading_deg']:.1f}°",
+            f"{r['sivia_ms']:.0f} ms" + (" (cap)" if r["sivia_capped"] else ""),
+            f"{r['sivia_boxes']}",
+            f"{r['sivia_area_ratio']:.3f}",
+            f"{r['live_ms']:.0f} ms",
+            f"{r['live_area_ratio']:.3f}",
+            f"{r['o5_ms']:.0f} ms",
+            f"{r['o15_ms']:.0f} ms",
         )
     console.print(t)
+    return rows
 
-    # the pessimism curve: in process, hull area and volume vs time budget, relative to unbudgeted;
-    # also with exact passes (no raster), relative to the same reference
-    budgets = (0.05, 0.1, 0.2, 0.4, 0.8)
-    curve = {(b, ras): [] for b in budgets for ras in (True, False)}
-    for r in rows:
-        ref = r["ref"].boxes
-        ref_area, ref_vol = area(ref), float(iv.box_volume(ref).sum())
-        x0 = next(x for (pp, x, _) in rounds if pp.t == r["t"])
-        for ras in (True, False):
-            p = replace(r["p10"], raster_cell=r["p10"].raster_cell if ras else None)
-            for b in budgets:
-                res = local(p, x0, b)
-                vol = float(iv.box_volume(res.boxes).sum())
-                curve[(b, ras)].append((area(res.boxes) / max(ref_area, 1e-9), vol / max(ref_vol, 1e-12)))
-    t2 = Table(title="pessimism curve (o = 10, in process): result / unbudgeted result")
-    for col in (
-        "budget",
-        "hull area p50",
-        "hull area max",
-        "volume p50",
-        "volume max",
-        "exact passes: volume p50",
-    ):
-        t2.add_column(col, justify="right")
-    for b in budgets:
-        a = np.array(curve[(b, True)])
-        ae = np.array(curve[(b, False)])
-        t2.add_row(
-            f"{b * 1e3:.0f} ms",
-            f"{np.median(a[:, 0]):.3f}",
-            f"{a[:, 0].max():.3f}",
-            f"{np.median(a[:, 1]):.3f}",
-            f"{a[:, 1].max():.3f}",
-            f"{np.median(ae[:, 1]):.3f}",
-        )
-    console.print(t2)
-    x0_share = [
-        area(r["ref"].boxes) / area(next(x for (pp, x, _) in rounds if pp.t == r["t"])[None]) for r in rows
-    ]
-    console.print(f"unbudgeted hull area / initial-domain area: median {np.median(x0_share):.3f}")
 
-    # the price of the shortcuts, on the first three rounds: macro-steps and the raster vs per sample
-    t3 = Table(title="pessimism of the shortcuts (o = 10, unbudgeted): vs the per-sample path (macro = 1)")
-    for col in ("variant", "time (sum)", "hull area (sum) ratio", "volume (sum) ratio"):
-        t3.add_column(col, justify="right")
-    variants = {
-        "per sample (macro = 1)": (1, False),
-        "rotated macro-steps m = 10": (10, False),
-        "m = 10 + raster road in the passes": (10, True),
-        "rotated macro-steps m = 20": (20, False),
+def bounds_of_a_round(console, rounds, road, raster, bounds) -> dict:
+    """What bounds the converged domain: the road (none / in the passes), the newest k fixes, and the
+    heading the gyro bound lets through over the horizon."""
+    from rich.table import Table
+
+    solver_road, solver_free = LocalSolver(road, raster), LocalSolver(None, None)
+    ratios = {k: [] for k in ("no_road", "newest_1", "newest_3")}
+    horizon_s, drift_deg, heading_deg = [], [], []
+    for p15, x0, _ in rounds:
+        p = newest(p15, 10)
+        base = area(solver_road(p, x0, UNBUDGETED).boxes)
+        ratios["no_road"].append(area(solver_free(p, x0, UNBUDGETED).boxes) / max(base, 1e-9))
+        for k in (1, 3):
+            pk = replace(newest(p, k), q=0)
+            ratios[f"newest_{k}"].append(area(solver_road(pk, x0, UNBUDGETED).boxes) / max(base, 1e-9))
+        span = p.t - p.fix_t[0]
+        horizon_s.append(span)
+        drift_deg.append(math.degrees(2 * bounds["dw"] * span))
+        heading_deg.append(math.degrees(heading_width(solver_road(p, x0, UNBUDGETED).boxes)))
+        # the offsets' growth: the oldest fix's reach for a 2° slice
+        hc = p.horizon(None)
+        j0 = int(hc.fix_node.min())
+        acc = slice_offsets(0.0, math.radians(2.0), hc.gam, hc.disp, j0)[j0]
+        ratios.setdefault("oldest_reach_m", []).append(float(max(acc[:, 1] - acc[:, 0])))
+    t = Table(title="what bounds a converged round (o = 10, q = 1; medians over the rounds)")
+    t.add_column("figure")
+    t.add_column("value", justify="right")
+    t.add_row("hull area without the road / with it", f"{np.median(ratios['no_road']):.2f}")
+    t.add_row("hull area from the newest fix alone (q = 0) / all 10", f"{np.median(ratios['newest_1']):.2f}")
+    t.add_row("hull area from the newest 3 fixes (q = 0) / all 10", f"{np.median(ratios['newest_3']):.2f}")
+    t.add_row("horizon (oldest fix to now)", f"{np.median(horizon_s):.0f} s")
+    t.add_row(
+        "the oldest fix's reach (2° slice, largest side)", f"{np.median(ratios['oldest_reach_m']):.0f} m"
+    )
+    t.add_row("heading spread the gyro bound allows over it (2·dw·T)", f"{np.median(drift_deg):.0f}°")
+    t.add_row("converged heading width", f"{np.median(heading_deg):.1f}°")
+    console.print(t)
+    return {
+        "no_road_area_ratio": round(float(np.median(ratios["no_road"])), 3),
+        "newest_1_area_ratio": round(float(np.median(ratios["newest_1"])), 3),
+        "newest_3_area_ratio": round(float(np.median(ratios["newest_3"])), 3),
+        "horizon_s_median": round(float(np.median(horizon_s)), 1),
+        "converged_heading_deg_median": round(float(np.median(heading_deg)), 1),
     }
-    sums = {}
-    raster = local.raster  # the service default has one (raster_cell = 0.25 m)
-    for name, (m, ras) in variants.items():
-        tot_t = tot_a = tot_v = 0.0
-        for r in rows[:3]:
-            x0 = next(x for (pp, x, _) in rounds if pp.t == r["t"])
-            p = replace(r["p10"], macro=m, raster_cell=raster.cell if ras else None)
-            solver = LocalSolver(local.road, raster)
-            res, dt = timed(solver, p, x0, UNBUDGETED)
-            tot_t += dt
-            tot_a += area(res.boxes)
-            tot_v += float(iv.box_volume(res.boxes).sum())
-        sums[name] = (tot_t, tot_a, tot_v)
-    base = sums["per sample (macro = 1)"]
-    for name, (tt, a, v) in sums.items():
-        t3.add_row(name, f"{tt:.2f} s", f"{a / base[1]:.3f}", f"{v / base[2]:.3f}")
-    console.print(t3)
 
-    speedups = [r["pool1_s"] / r["pool2_s"] for r in rows]
-    ratios = [r["deadline_area_ratio"] for r in rows]
-    deadline = [r["deadline_s"] for r in rows]
-    met_deadline = max(deadline) <= DEADLINE_S and max(ratios) <= TARGET_AREA
-    met_speed = float(np.median(speedups)) >= TARGET_SPEEDUP
+
+def figure(path: Path, rounds, local, raster) -> None:
+    """Per round: the initial domain, each fix's region for the truth's heading slice, the result."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    picks = rounds[:: max(1, len(rounds) // 4)][:4]
+    fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 4.4))
+    for ax, (p15, x0, truth) in zip(np.atleast_1d(axes), picks, strict=True):
+        p = newest(p15, 10)
+        res = local(p, x0, UNBUDGETED).boxes
+        h0 = iv.box_hull(iv.as_boxes(x0))
+        ax.add_patch(Rectangle((h0[0, 0], h0[1, 0]), *(h0[:2, 1] - h0[:2, 0]), fill=False, ec="0.5", ls="--"))
+        psi = truth[2] + 2 * math.pi * round((0.5 * (h0[2, 0] + h0[2, 1]) - truth[2]) / (2 * math.pi))
+        hc = p.horizon(None)
+        acc = slice_offsets(
+            psi - math.radians(1), psi + math.radians(1), hc.gam, hc.disp, int(hc.fix_node.min())
+        )
+        for k in range(p.o):
+            a = acc[hc.fix_node[k]]
+            lo, hi = p.fixes[k, :, 0] - a[:, 1], p.fixes[k, :, 1] - a[:, 0]
+            ax.add_patch(
+                Rectangle(lo, *(hi - lo), fill=False, ec=plt.cm.viridis(k / max(p.o - 1, 1)), lw=0.8)
+            )
+        for b in res[:: max(1, res.shape[0] // 3000)]:
+            ax.add_patch(
+                Rectangle(
+                    (b[0, 0], b[1, 0]),
+                    b[0, 1] - b[0, 0],
+                    b[1, 1] - b[1, 0],
+                    color="tab:red",
+                    alpha=0.15,
+                    lw=0,
+                )
+            )
+        ax.plot(truth[0], truth[1], "k+", ms=10)
+        pad = 8.0
+        ax.set_xlim(h0[0, 0] - pad, h0[0, 1] + pad)
+        ax.set_ylim(h0[1, 0] - pad, h0[1, 1] + pad)
+        ax.set_aspect("equal")
+        ax.set_title(f"t = {p.t:.0f} s: ψ {math.degrees(heading_width(res)):.0f}° wide", fontsize=9)
+        ax.set_xlabel("e (m)")
+    np.atleast_1d(axes)[0].set_ylabel("n (m)")
+    fig.suptitle(
+        "initial domain (dashed), each fix's region at the true heading (oldest violet → newest yellow), "
+        "domain (red)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def headline(rows: list[dict], why: dict) -> dict:
+    conv = np.array([r["converged_ms"] for r in rows])
+    live_ratio = max(r["live_area_ratio"] for r in rows)
+    live_ms = max(r["live_ms"] for r in rows)
+    all_done = all(r["converged_done"] for r in rows)
+    met = (
+        float(np.percentile(conv, 95)) <= TARGET_CONVERGED_P95_MS
+        and all_done
+        and live_ratio <= TARGET_LIVE_AREA
+        and live_ms <= (LIVE_S + REPLY_MARGIN_S) * 1e3
+        and all(r["truth_in"] for r in rows)
+    )
     return {
         "bench": "horizon",
         "rounds": len(rows),
-        "o10_local_ms_median": round(float(np.median([r["o10_local_s"] for r in rows])) * 1e3, 1),
-        "o5_local_ms_median": round(float(np.median([r["o5_local_s"] for r in rows])) * 1e3, 1),
-        "o15_local_ms_median": round(float(np.median([r["o15_local_s"] for r in rows])) * 1e3, 1),
-        "pool1_ms_median": round(float(np.median([r["pool1_s"] for r in rows])) * 1e3, 1),
-        "pool2_ms_median": round(float(np.median([r["pool2_s"] for r in rows])) * 1e3, 1),
-        "speedup_2_over_1_median": round(float(np.median(speedups)), 3),
-        "deadline_round_ms_max": round(max(deadline) * 1e3, 1),
-        "deadline_area_ratio_max": round(max(ratios), 4),
-        "macro10_area_ratio": round(sums["rotated macro-steps m = 10"][1] / base[1], 4),
-        "raster_area_ratio": round(sums["m = 10 + raster road in the passes"][1] / base[1], 4),
-        "volume_ratio_at_400ms": round(float(np.median(np.array(curve[(0.4, True)])[:, 1])), 4),
-        "volume_ratio_at_400ms_exact_passes": round(float(np.median(np.array(curve[(0.4, False)])[:, 1])), 4),
+        "converged_ms_p50": round(float(np.median(conv)), 1),
+        "converged_ms_p95": round(float(np.percentile(conv, 95)), 1),
+        "converged_all_done": all_done,
+        "converged_boxes_median": int(np.median([r["converged_boxes"] for r in rows])),
+        "converged_judged_median": int(np.median([r["converged_judged"] for r in rows])),
+        "converged_area_over_initial_median": round(
+            float(np.median([r["converged_area"] / max(r["x0_area"], 1e-9) for r in rows])), 3
+        ),
+        "sivia_ms_p50": round(float(np.median([r["sivia_ms"] for r in rows])), 1),
+        "sivia_capped_share": round(float(np.mean([r["sivia_capped"] for r in rows])), 3),
+        "sivia_area_over_converged_median": round(float(np.median([r["sivia_area_ratio"] for r in rows])), 3),
+        "speedup_converged_over_sivia_median": round(
+            float(np.median([r["sivia_ms"] / r["converged_ms"] for r in rows])), 1
+        ),
+        "live_area_ratio_max": round(live_ratio, 4),
+        "live_ms_max": round(live_ms, 1),
+        "o5_ms_median": round(float(np.median([r["o5_ms"] for r in rows])), 1),
+        "o15_ms_median": round(float(np.median([r["o15_ms"] for r in rows])), 1),
+        **why,
         "targets": {
-            "deadline_ms": DEADLINE_S * 1e3,
-            "deadline_area_ratio_max": TARGET_AREA,
-            "speedup_2_over_1": TARGET_SPEEDUP,
+            "converged_ms_p95_max": TARGET_CONVERGED_P95_MS,
+            "live_area_ratio_max": TARGET_LIVE_AREA,
+            "live_ms_max": (LIVE_S + REPLY_MARGIN_S) * 1e3,
         },
-        "met": bool(met_deadline and met_speed),
+        "met": bool(met),
     }
 
 

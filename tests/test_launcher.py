@@ -202,7 +202,8 @@ def test_unknown_stack_name() -> None:
         timeout=60,
     )
     assert (
-        proc.returncode == 2 and "known stacks: compute-host, demo, fleet, local, vehicle-host" in proc.stderr
+        proc.returncode == 2
+        and "known stacks: compute-host, demo, fast-sensors, fleet, local, vehicle-host" in proc.stderr
     )
 
 

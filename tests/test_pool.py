@@ -35,7 +35,9 @@ def serve_map(bus: Bus, run) -> None:
 EPS = (0.5, 0.5, np.radians(2.0))
 
 
-def problem_at(run, now: int, eps=EPS, macro: int = 10) -> tuple[HorizonProblem, np.ndarray]:
+def problem_at(
+    run, now: int, eps=EPS, macro: int = 10, method: str = "slices"
+) -> tuple[HorizonProblem, np.ndarray]:
     odo, fix_t, boxes, truth, _ = setup_round(run, now)
     p = HorizonProblem(
         t=float(odo[-1, 0]),
@@ -47,6 +49,7 @@ def problem_at(run, now: int, eps=EPS, macro: int = 10) -> tuple[HorizonProblem,
         eps=np.asarray(eps, dtype=float),
         macro=macro,
         map_id=run.city.map_id,
+        method=method,
     )
     return p, truth
 
@@ -107,8 +110,8 @@ def test_a_worker_killed_mid_round_loses_its_chunk_not_the_truth(bus, router, pr
     road = RoadContractor(dmap, dims=(0, 1), planar=True)
     pool = WorkerPool(bus, "car1", LocalSolver(road))
     try:
-        # a heavy round (fine ε, per-sample steps) so that the kill lands in the middle of it
-        p, truth = problem_at(run, 1000, eps=(0.05, 0.05, np.radians(0.2)), macro=1)
+        # a heavy round (the 3D SIVIA, fine ε, per-sample steps) so that the kill lands in the middle of it
+        p, truth = problem_at(run, 1000, eps=(0.05, 0.05, np.radians(0.2)), macro=1, method="sivia")
         budget = 4.0
         killer = threading.Timer(0.8, lambda: ps["w1"].send_signal(signal.SIGKILL))
         killer.start()

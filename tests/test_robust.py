@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from shared.estimators.horizon import RobustConfig, RobustEstimator, RoundResult, _wrap_heading
+from shared.estimators.horizon import RobustConfig, RobustEstimator, RoundResult, _heading_shift
 from shared.estimators.pipeline import robust_rounds
 from shared.integrity.risk import misses_allowed
 from shared.intervals.interval import pose_contains
@@ -103,10 +103,10 @@ def test_a_fix_at_another_risk_raises_an_alarm(offline_run):
 
 def test_heading_branches():
     box = np.array([[0.0, 1.0], [0.0, 1.0], [3.0 + 2 * math.pi, 3.4 + 2 * math.pi]])
-    w = _wrap_heading(box)
-    # midpoint 3.2 + 2π → 3.2 − 2π: the same headings, shifted by 4π, rounded outward
-    assert -math.pi <= 0.5 * (w[2, 0] + w[2, 1]) < math.pi
-    assert w[2, 0] <= 3.0 - 2 * math.pi <= 3.4 - 2 * math.pi <= w[2, 1] and w[2, 1] - w[2, 0] < 0.4 + 1e-9
+    shift = _heading_shift(box)
+    # midpoint 3.2 + 2π → 3.2 − 2π: the same headings, shifted by 4π
+    assert shift == -4 * math.pi
+    assert -math.pi <= 0.5 * (box[2, 0] + box[2, 1]) + shift < math.pi
     boxes = np.array([[[0.0, 1.0], [0.0, 1.0], [3.0, 3.4]]])
     assert pose_contains(boxes, np.array([0.5, 0.5, 3.2 - 2 * math.pi]))  # the same heading, other branch
     assert not pose_contains(boxes, np.array([0.5, 0.5, 0.0]))

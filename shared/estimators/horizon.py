@@ -30,10 +30,12 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from shared.estimators.heading_slices import heading_slices, solve_slices
 from shared.estimators.history import OdometryBuffer, PositionBuffer
 from shared.estimators.horizon_contractor import HorizonContractor, propagate
 from shared.integrity.risk import pose_risk, position_risk_for
@@ -61,6 +63,9 @@ class RobustConfig(BaseModel):
     budget_s: float = Field(0.4, gt=0.0)
     max_boxes: int = Field(20000, ge=16, le=20000)
     macro: int = Field(10, ge=1, le=1000)  # odometry samples per rotated macro-step (1: per sample)
+    #: how a round is solved: by heading slices (2D per slice, converges to ε; the default) or by the
+    #: paper's 3D SIVIA on (e, n, ψ) (Alg. 2, the reference)
+    method: Literal["slices", "sivia"] = "slices"
     raster_cell: float | None = Field(0.25, gt=0.0)  # road raster inside the passes (None: off)
     min_fixes: int = Field(3, ge=1)  # no domain from fewer buffered fixes (nor from ≤ q)
     prior: bool = True  # use the previous domain, propagated, as the prior
@@ -90,6 +95,7 @@ class HorizonProblem:
     macro: int = 10
     raster_cell: float | None = None
     map_id: str | None = None
+    method: str = "slices"
 
     @property
     def o(self) -> int:
@@ -112,8 +118,11 @@ class HorizonProblem:
         budget_s: float | None = None,
         max_boxes: int | None = None,
     ) -> Subpaving:
-        """SIVIA (Alg. 2) of boxes (k, 3, 2) under C_relax and the road, heading first, largest first."""
+        """The round on boxes (k, 3, 2): by heading slices (:mod:`shared.estimators.heading_slices`), or
+        SIVIA (Alg. 2) under C_relax and the road, heading first, largest first."""
         eps = np.asarray(self.eps, dtype=float)
+        if self.method == "slices":
+            return solve_slices(self, boxes, road, raster, budget_s, max_boxes)
         return sivia(
             boxes,
             self.contractor(road, raster),
@@ -122,6 +131,21 @@ class HorizonProblem:
             time_budget_s=budget_s,
             max_boxes=max_boxes,
         )
+
+    def split(self, x0: Array, n: int) -> list[Array]:
+        """The initial domain cut into at most ``n`` chunks for the worker pool: one box (3, 2) into
+        heading pieces, each a whole number of ε_ψ-wide slices; boxes (k, 3, 2) (one per heading
+        slice, from a prior) into groups of consecutive boxes."""
+        if np.ndim(x0) == 3:
+            return [g for g in np.array_split(np.asarray(x0, dtype=float), min(n, len(x0))) if len(g)]
+        lo, hi = float(x0[2, 0]), float(x0[2, 1])
+        m = max(1, math.ceil((hi - lo) / float(self.eps[2]) * (1.0 - 1e-12)))
+        edges = [*heading_slices(lo, hi, (hi - lo) / m)[:, 0].tolist(), hi]
+        cut = np.unique(np.linspace(0, m, min(n, m) + 1).round().astype(int))
+        out = np.repeat(np.asarray(x0, dtype=float)[None], cut.size - 1, axis=0)
+        out[:, 2, 0] = [edges[i] for i in cut[:-1]]
+        out[:, 2, 1] = [edges[i] for i in cut[1:]]
+        return [b[None] for b in out]
 
     def job(self, job_id: str, vehicle: str, boxes: Array, budget_s: float, max_boxes: int) -> SiviaJob:
         return SiviaJob(
@@ -141,6 +165,7 @@ class HorizonProblem:
             macro=self.macro,
             heading_first_below=self.heading_first_below,
             raster_cell=self.raster_cell,
+            method=self.method,
         )
 
     @classmethod
@@ -162,6 +187,7 @@ class HorizonProblem:
             macro=job.macro,
             raster_cell=job.raster_cell,
             map_id=job.map_id,
+            method=job.method,
         )
 
 
@@ -193,15 +219,10 @@ class LocalSolver:
         return RoundResult(sp.boxes, sp.timed_out, sp.n_processed)
 
 
-def _wrap_heading(box: Array) -> Array:
-    """Shift the heading interval by a multiple of 2π so that its midpoint lies in [−π, π)."""
-    out = box.copy()
-    mid = 0.5 * (out[2, 0] + out[2, 1])
-    k = math.floor((mid + math.pi) / (2 * math.pi))
-    if k:
-        out[2] -= k * 2 * math.pi  # exact for these magnitudes; widened below
-        out[2, 0], out[2, 1] = iv.down(out[2, 0]), iv.up(out[2, 1])
-    return out
+def _heading_shift(box: Array) -> float:
+    """The multiple of 2π that brings the midpoint of the box's heading interval into [−π, π)."""
+    mid = 0.5 * (box[2, 0] + box[2, 1])
+    return -math.floor((mid + math.pi) / (2 * math.pi)) * 2 * math.pi
 
 
 class RobustEstimator:
@@ -289,6 +310,7 @@ class RobustEstimator:
             macro=cfg.macro,
             raster_cell=cfg.raster_cell,
             map_id=self.map_id,
+            method=cfg.method,
         )
 
     def _wide_x0(self, p: HorizonProblem, i: int = -1) -> Array:
@@ -311,17 +333,37 @@ class RobustEstimator:
         x0[:2, 0], x0[:2, 1] = iv.down(x0[:2, 0]), iv.up(x0[:2, 1])
         return x0
 
-    def _prior(self, p: HorizonProblem) -> Array | None:
-        """The last domain's hull propagated to now (Eq. 1), or None."""
+    def _prior(self, p: HorizonProblem, wide: Array) -> Array | None:
+        """The last domain propagated to now (Eq. 1), box by box, as one initial box per heading
+        slice: the (e, n) hull of the propagated boxes whose heading meets the slice, ∩ ``wide``
+        (k, 3, 2; k = 0 when none meets it), in the heading branch of the propagated hull; None
+        without a usable last domain.
+
+        Per slice rather than one hull: the heading and the position of a domain are coupled (a path
+        rotated one way ends on one side), and the hull would forget it."""
         last = self.last
         if not self.config.prior or last is None or last.hull is None:
             return None
         if not (p.odom[0, 0] <= last.t <= p.t):
             return None
-        box = propagate(last.hull.reshape(3, 2), p.odom, self.bounds, last.t, p.macro)
-        if box[2, 1] - box[2, 0] >= 2 * math.pi:
+        boxes = propagate(last.boxes.reshape(-1, 3, 2), p.odom, self.bounds, last.t, p.macro)
+        hull = iv.box_hull(boxes)
+        if hull[2, 1] - hull[2, 0] >= 2 * math.pi:
             return None
-        return _wrap_heading(box)
+        shift = _heading_shift(hull)
+        if shift:
+            boxes[:, 2] += shift  # exact for these magnitudes; widened below
+            boxes[:, 2, 0], boxes[:, 2, 1] = iv.down(boxes[:, 2, 0]), iv.up(boxes[:, 2, 1])
+            hull = iv.box_hull(boxes)
+        sl = heading_slices(hull[2, 0], hull[2, 1], float(p.eps[2]))
+        meet = (boxes[:, 2, 0][:, None] <= sl[None, :, 1]) & (sl[None, :, 0] <= boxes[:, 2, 1][:, None])
+        lo = np.where(meet[..., None], boxes[:, None, :2, 0], np.inf).min(axis=0)  # (m, 2)
+        hi = np.where(meet[..., None], boxes[:, None, :2, 1], -np.inf).max(axis=0)
+        roots = np.empty((sl.shape[0], 3, 2))
+        roots[:, :2, 0] = np.maximum(lo, wide[:2, 0])
+        roots[:, :2, 1] = np.minimum(hi, wide[:2, 1])
+        roots[:, 2] = sl
+        return roots[~iv.box_empty(roots)]  # none left: the prior disagrees with the history
 
     def estimate(self, budget_s: float | None = None, solver: Solver | None = None) -> PoseDomain | None:
         """One round: the robust pose domain at the last odometry time, or None while the history is
@@ -341,16 +383,13 @@ class RobustEstimator:
             return None
         self.counts["rounds"] += 1
         wide = self._wide_x0(p)
-        prior = self._prior(p)
-        x0 = wide
-        if prior is not None:
-            # (e, n) from both; the heading from the prior alone: the wide box's [−π, π] is the whole
-            # circle, and cutting the prior at ±π would lose the poses in its other branch
-            x0 = iv.box_inter(wide[None], prior[None])[0]
-            x0[2] = prior[2]
-            if iv.box_empty(x0[None])[0]:
-                x0, prior = wide, None
-                self.counts["prior_rejected"] += 1
+        # (e, n) from both; the heading from the prior alone: the wide box's [−π, π] is the whole
+        # circle, and cutting the prior at ±π would lose the poses in its other branch
+        prior = self._prior(p, wide)
+        if prior is not None and not prior.shape[0]:
+            prior = None
+            self.counts["prior_rejected"] += 1
+        x0 = wide if prior is None else prior
         dropped: list[float] = []
         used = lost = 0
         escalated = False

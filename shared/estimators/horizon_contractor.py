@@ -155,6 +155,29 @@ def _road(x: Array, use: bool, s: Array, x0: float, y0: float, cell: float) -> b
     return raster_contract(s, x0, y0, cell, x) if use else True
 
 
+@numba.njit(cache=True)
+def relaxed_bounds(lo: Array, hi: Array, need: int) -> tuple[float, float]:  # pragma: no cover (compiled)
+    """The q-relaxed intersection of intervals [loᵢ, hiᵢ] on one axis (Appendix A): the hull of the
+    points inside at least ``need`` of them, (inf, −inf) when none is."""
+    los, his = np.sort(lo), np.sort(hi)
+    # sweep: the count of intervals containing x; lower bound where it first reaches `need`
+    lo_v, hi_v = np.inf, -np.inf
+    ia, ib, count = 0, 0, 0
+    m = los.shape[0]
+    while ia < m or ib < m:
+        if ia < m and (ib >= m or los[ia] <= his[ib]):
+            count += 1
+            if count >= need and lo_v == np.inf:
+                lo_v = los[ia]
+            ia += 1
+        else:
+            if count >= need:
+                hi_v = his[ib]  # the count falls below `need` here (the last time wins)
+            count -= 1
+            ib += 1
+    return lo_v, hi_v
+
+
 @numba.njit(cache=True, parallel=True)
 def horizon_kernel(
     boxes: Array,
@@ -238,23 +261,11 @@ def horizon_kernel(
         # q-relaxed intersection, axis by axis (Appendix A)
         empty = False
         for a in range(3):
-            los = np.sort(np.array([res[f, a, 0] for f in range(o) if not failed[b, f]]))
-            his = np.sort(np.array([res[f, a, 1] for f in range(o) if not failed[b, f]]))
-            # sweep: the count of intervals containing x; lower bound where it first reaches `need`
-            lo_v, hi_v = np.inf, -np.inf
-            ia, ib, count = 0, 0, 0
-            m = los.shape[0]
-            while ia < m or ib < m:
-                if ia < m and (ib >= m or los[ia] <= his[ib]):
-                    count += 1
-                    if count >= need and lo_v == np.inf:
-                        lo_v = los[ia]
-                    ia += 1
-                else:
-                    if count >= need:
-                        hi_v = his[ib]  # the count falls below `need` here (the last time wins)
-                    count -= 1
-                    ib += 1
+            lo_v, hi_v = relaxed_bounds(
+                np.array([res[f, a, 0] for f in range(o) if not failed[b, f]]),
+                np.array([res[f, a, 1] for f in range(o) if not failed[b, f]]),
+                need,
+            )
             lo_v, hi_v = max(lo_v, boxes[b, a, 0]), min(hi_v, boxes[b, a, 1])
             if not (lo_v <= hi_v):
                 empty = True
@@ -361,6 +372,9 @@ def warm_up() -> None:
         q=1,
     )
     hc(np.array([[[-2.0, 2.0], [-2.0, 2.0], [-3.2, 3.2]]]))
+    from shared.estimators.heading_slices import warm_up as warm_up_slices
+
+    warm_up_slices(hc)
     propagate(
         np.array([[-1.0, 1.0], [-1.0, 1.0], [-0.1, 0.1]]),
         odo,
@@ -370,16 +384,21 @@ def warm_up() -> None:
 
 
 @numba.njit(cache=True)
-def _propagate(box: Array, gam: Array, disp: Array) -> Array:  # pragma: no cover (compiled)
-    x = box.copy()
-    for i in range(gam.shape[0]):
-        _segment(x, gam[i], disp[i], False)
-    return x
+def propagate_boxes(boxes: Array, gam: Array, disp: Array) -> Array:  # pragma: no cover (compiled)
+    """Every box (k, 3, 2) forward through the rotated macro-steps ``gam``/``disp`` (Eq. 1)."""
+    out = boxes.copy()
+    for b in range(out.shape[0]):  # serial: a parallel launch costs more than a few boxes
+        for i in range(gam.shape[0]):
+            _segment(out[b], gam[i], disp[i], False)
+    return out
 
 
 def propagate(box: Array, odometry: Array, bounds: dict[str, float], t_from: float, macro: int = 10) -> Array:
-    """Enclosure at the last odometry time of every pose reachable from ``box`` (3, 2) at ``t_from``
-    (Eq. 1 forward over rotated macro-steps); ``t_from`` must lie within the odometry span."""
+    """Enclosure at the last odometry time of every pose reachable from ``box`` (3, 2) — or from each
+    of boxes (k, 3, 2) — at ``t_from`` (Eq. 1 forward over rotated macro-steps); ``t_from`` must lie
+    within the odometry span."""
     hc = HorizonContractor(odometry, bounds, np.array([t_from]), np.zeros((1, 2, 2)), q=0, macro=macro)
     j = int(hc.fix_node[0])
-    return _propagate(kernel_array(box), hc.gam[j:], hc.disp[j:])
+    boxes = kernel_array(np.asarray(box, dtype=float).reshape(-1, 3, 2))
+    out = propagate_boxes(boxes, hc.gam[j:], hc.disp[j:])
+    return out.reshape(np.shape(box))

@@ -24,7 +24,7 @@ import numba
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.estimators.horizon_contractor import _segment, macro_segments
+from shared.estimators.horizon_contractor import macro_segments, propagate_boxes
 from shared.intervals import interval as iv
 from shared.intervals.compiled import dn, kernel_array, up
 from shared.map.drivable import DrivableMap
@@ -44,16 +44,6 @@ class PredictorConfig(BaseModel):
     road: bool = True  # contract with the road after every step
     raster_cell: float | None = Field(0.25, gt=0.0)  # the road raster's cell (m); None: exact road only
     exact_road: bool = False  # also with the exact facet contractor after the raster (slower, tighter)
-
-
-@numba.njit(cache=True)
-def propagate_boxes(boxes: Array, gam: Array, disp: Array) -> Array:  # pragma: no cover (compiled)
-    """Every box (k, 3, 2) forward through the rotated macro-steps ``gam``/``disp`` (Eq. 1)."""
-    out = boxes.copy()
-    for b in range(out.shape[0]):  # serial: tens of boxes, one step; a parallel launch costs more
-        for i in range(gam.shape[0]):
-            _segment(out[b], gam[i], disp[i], False)
-    return out
 
 
 def protection_levels(boxes: Array, point: Array) -> ProtectionLevels:

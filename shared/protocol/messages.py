@@ -353,6 +353,7 @@ class SiviaJob(Message):
     macro: Annotated[int, Field(ge=1, le=1000)] = 10
     heading_first_below: Annotated[float, Field(gt=0.0)] = 0.0873
     raster_cell: Annotated[float, Field(gt=0.0)] | None = None
+    method: Literal["slices", "sivia"] = "slices"  # heading slices or the 3D SIVIA (Alg. 2)
     # the sender's wall-clock deadline (Unix seconds): a job still queued past it is answered at
     # once, unprocessed (on one host or NTP-synchronised hosts)
     deadline: Annotated[float, Field(gt=0.0)] | None = None

@@ -151,24 +151,31 @@ class WorkerPool:
             return self.local(problem, x0, budget_s)
         # the frontier: a few levels in this process, stopped at about chunks_per_worker jobs per worker
         n_chunks = self.chunks_per_worker * len(workers)
-        pre = problem.solve(
-            x0, self.local.road, self.local.raster, budget_s=0.25 * budget_s, max_boxes=4 * n_chunks
-        )
-        done = [pre.solution]
-        frontier = pre.pending
-        if frontier.shape[0] == 0:  # solved (or empty) already
-            return RoundResult(pre.boxes, pre.timed_out, pre.n_processed)
-        order = np.argsort(-iv.box_max_width(frontier / np.asarray(problem.eps)[:, None]))
-        frontier = frontier[order]
-        n_jobs = min(n_chunks, frontier.shape[0])
+        if problem.method == "slices":  # the chunks are heading slices: nothing to solve first
+            done: list[Array] = []
+            chunks = problem.split(x0, n_chunks)
+            n_pre = n_pre_processed = 0
+        else:
+            pre = problem.solve(
+                x0, self.local.road, self.local.raster, budget_s=0.25 * budget_s, max_boxes=4 * n_chunks
+            )
+            done, frontier, n_pre = [pre.solution], pre.pending, pre.n_solution
+            n_pre_processed = pre.n_processed
+            if frontier.shape[0] == 0:  # solved (or empty) already
+                return RoundResult(pre.boxes, pre.timed_out, pre.n_processed)
+            order = np.argsort(-iv.box_max_width(frontier / np.asarray(problem.eps)[:, None]))
+            frontier = frontier[order]
+            n = min(n_chunks, frontier.shape[0])  # interleaved: each job gets large and small boxes alike
+            chunks = [frontier[j::n] for j in range(n)]
+        n_jobs = len(chunks)
         jobs: queue.SimpleQueue[Array] = queue.SimpleQueue()  # each job's boxes
-        for j in range(n_jobs):  # interleaved: each job gets large and small boxes alike
-            jobs.put(frontier[j::n_jobs])
-        share = max(16, (self.local.max_boxes - pre.n_solution) // n_jobs)
+        for chunk in chunks:
+            jobs.put(chunk)
+        share = max(16, (self.local.max_boxes - n_pre) // n_jobs)
         results: list[Array] = []
         used: set[str] = set()
         lost: set[str] = set()
-        stats = {"processed": pre.n_processed, "timed_out": 0}
+        stats = {"processed": n_pre_processed, "timed_out": 0}
         lock = threading.Lock()
 
         def run(worker: str) -> None:

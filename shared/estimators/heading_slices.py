@@ -1,0 +1,445 @@
+"""A horizon round by heading slices: the q-relaxed set of Alg. 5–6 computed in 2D per heading.
+
+The structure the 3D SIVIA of Alg. 2 does not use: for a heading interval [ψ] at tₙ, the backward
+pass of Alg. 6 moves the position by an *offset* that does not depend on the position. Going back
+one rotated macro-step, ψ ← ψ − Γ and (e, n) ← (e, n) − R(ψ)·D, so the position at node j is
+p(tⱼ) ∈ p(tₙ) + [aⱼ], with [aⱼ] = −Σ R([ψᵢ])·[Dᵢ] computed once per slice from odometry alone. Hence,
+for every pose with ψ ∈ [ψ]:
+
+- fix k (at node jₖ, box [fₖ]) is consistent only if p(tₙ) ∈ [fₖ] − [a_jₖ] — its *region*, a box;
+- the road holds at node j only if the box p(tₙ) + [aⱼ] meets the drivable footprint (the road
+  raster's occupied cells, Alg. 6 lines 4 and 11); a node where it fails rejects every fix older
+  than it, as the shared backward chain of Alg. 6 does;
+- at least o − q fixes must be consistent (Eq. 4).
+
+Per slice, a quadtree over the (e, n) of the initial domain keeps the cells that pass these tests
+(outer tests: a cell is dropped only when no pose in it can pass), stops refining a cell that is
+*settled* (≥ o − q regions contain it and the road test holds for every sub-cell — bisecting would
+remove nothing) and bisects the others down to ε. The slices are ε_ψ wide. The union of the
+cells × slices is an outer approximation of the same q-relaxed set as the 3D SIVIA's, reached
+without bisecting the heading below ε_ψ nor the position where nothing changes — a *converged*
+round: every box either narrower than ε or settled.
+
+Every bound is rounded outward as in the horizon kernel (its `_segment` is the step used here);
+cells and slices share their computed boundaries, so their union covers the initial domain.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numba
+import numpy as np
+
+from shared.estimators.horizon_contractor import _segment, relaxed_bounds
+from shared.intervals import interval as iv
+from shared.intervals.compiled import dn, kernel_array, up
+from shared.intervals.sivia import Subpaving
+from shared.map.raster import RoadRaster
+from shared.map.road import RoadContractor
+
+Array = np.ndarray
+
+_NO_RASTER = np.zeros((2, 2), dtype=np.int64)
+
+#: cells a slice's quadtree may hold (kept and pending); beyond it, the rest of its stack is kept
+#: whole (a coarser domain, never a wrong one)
+SLICE_CAP = 4096
+
+
+@numba.njit(cache=True, inline="always")
+def _road_any(
+    s: Array, x0: float, y0: float, cell: float, lo0: float, hi0: float, lo1: float, hi1: float
+) -> bool:
+    """Whether the box meets an occupied raster cell (searched one cell wider, as ``raster_contract``)."""
+    nx, ny = s.shape[0] - 1, s.shape[1] - 1
+    fi0 = math.floor((lo0 - x0) / cell) - 1.0
+    fi1 = math.floor((hi0 - x0) / cell) + 1.0
+    fj0 = math.floor((lo1 - y0) / cell) - 1.0
+    fj1 = math.floor((hi1 - y0) / cell) + 1.0
+    if fi1 < 0.0 or fj1 < 0.0 or fi0 > nx - 1.0 or fj0 > ny - 1.0:
+        return False
+    i0, i1 = int(max(fi0, 0.0)), int(min(fi1, nx - 1.0))
+    j0, j1 = int(max(fj0, 0.0)), int(min(fj1, ny - 1.0))
+    return s[i1 + 1, j1 + 1] - s[i0, j1 + 1] - s[i1 + 1, j0] + s[i0, j0] > 0
+
+
+@numba.njit(cache=True, inline="always")
+def _road_settled(
+    s: Array,
+    x0: float,
+    y0: float,
+    cell: float,
+    c: Array,
+    a_lo0: float,
+    a_hi0: float,
+    a_lo1: float,
+    a_hi1: float,
+) -> bool:
+    """Whether every sub-cell of ``c`` passes :func:`_road_any` at the node of offset [a]: every raster
+    cell the translated box meets is occupied, or an occupied cell lies in ∩_{p ∈ c} (p + [a]).
+    Only a refinement stopper: soundness never depends on it."""
+    nx, ny = s.shape[0] - 1, s.shape[1] - 1
+    lo0, hi0 = c[0, 0] + a_lo0, c[0, 1] + a_hi0
+    lo1, hi1 = c[1, 0] + a_lo1, c[1, 1] + a_hi1
+    i0, i1 = math.floor((lo0 - x0) / cell), math.floor((hi0 - x0) / cell)
+    j0, j1 = math.floor((lo1 - y0) / cell), math.floor((hi1 - y0) / cell)
+    if i0 >= 0 and i1 <= nx - 1 and j0 >= 0 and j1 <= ny - 1:
+        n = (i1 - i0 + 1) * (j1 - j0 + 1)
+        if s[i1 + 1, j1 + 1] - s[i0, j1 + 1] - s[i1 + 1, j0] + s[i0, j0] == n:
+            return True
+    # the box every sub-cell's translate contains: [c.hi + a.lo, c.lo + a.hi]
+    k_lo0, k_hi0 = c[0, 1] + a_lo0, c[0, 0] + a_hi0
+    k_lo1, k_hi1 = c[1, 1] + a_lo1, c[1, 0] + a_hi1
+    i0, i1 = math.ceil((k_lo0 - x0) / cell) + 1, math.floor((k_hi0 - x0) / cell) - 2
+    j0, j1 = math.ceil((k_lo1 - y0) / cell) + 1, math.floor((k_hi1 - y0) / cell) - 2
+    i0, j0 = max(i0, 0), max(j0, 0)
+    i1, j1 = min(i1, nx - 1), min(j1, ny - 1)
+    if i0 > i1 or j0 > j1:
+        return False
+    return s[i1 + 1, j1 + 1] - s[i0, j1 + 1] - s[i1 + 1, j0] + s[i0, j0] > 0
+
+
+@numba.njit(cache=True)
+def slice_offsets(lo: float, hi: float, gam: Array, disp: Array, j_min: int) -> Array:  # pragma: no cover
+    """Offsets [aⱼ] (S + 1, 2, 2) of the position at node j from the position now, for ψ(tₙ) ∈ [lo, hi]
+    (rows below ``j_min`` unused): the backward pass of Alg. 6 from the box {0} × [lo, hi]."""
+    n_seg = gam.shape[0]
+    acc = np.zeros((n_seg + 1, 2, 2))
+    x = np.zeros((3, 2))
+    x[2, 0], x[2, 1] = lo, hi
+    for i in range(n_seg - 1, j_min - 1, -1):
+        _segment(x, gam[i], disp[i], True)
+        acc[i] = x[:2]
+    return acc
+
+
+@numba.njit(cache=True)
+def _judge(
+    c: Array,
+    reg: Array,
+    fix_node: Array,
+    acc: Array,
+    need: int,
+    use_road: bool,
+    s: Array,
+    x0: float,
+    y0: float,
+    cell: float,
+    j_min: int,
+) -> int:  # pragma: no cover
+    """-1: no pose of cell ``c`` (with the slice's heading) can be consistent; 1: settled; 0: undecided."""
+    n_seg = acc.shape[0] - 1
+    o = fix_node.shape[0]
+    j_out, j_in = -1, -1  # the newest node where the road test fails (outer, settled)
+    if use_road:
+        for j in range(n_seg, j_min - 1, -1):
+            a = acc[j]
+            if not _road_any(
+                s,
+                x0,
+                y0,
+                cell,
+                dn(c[0, 0] + a[0, 0]),
+                up(c[0, 1] + a[0, 1]),
+                dn(c[1, 0] + a[1, 0]),
+                up(c[1, 1] + a[1, 1]),
+            ):
+                j_out = j
+                break
+        if j_out == n_seg:
+            return -1
+        for j in range(n_seg, j_min - 1, -1):
+            if j <= j_out:
+                j_in = j
+                break
+            a = acc[j]
+            if not _road_settled(s, x0, y0, cell, c, a[0, 0], a[0, 1], a[1, 0], a[1, 1]):
+                j_in = j
+                break
+    n_out, n_in = 0, 0
+    for k in range(o):
+        if fix_node[k] <= j_out:
+            continue
+        if (
+            reg[k, 0, 0] <= c[0, 1]
+            and c[0, 0] <= reg[k, 0, 1]
+            and reg[k, 1, 0] <= c[1, 1]
+            and c[1, 0] <= reg[k, 1, 1]
+        ):
+            n_out += 1
+            if (
+                fix_node[k] > j_in
+                and reg[k, 0, 0] <= c[0, 0]
+                and c[0, 1] <= reg[k, 0, 1]
+                and reg[k, 1, 0] <= c[1, 0]
+                and c[1, 1] <= reg[k, 1, 1]
+            ):
+                n_in += 1
+    if n_out < need:
+        return -1
+    return 1 if n_in >= need else 0
+
+
+@numba.njit(cache=True)
+def _one_slice(
+    root: Array,
+    lo: float,
+    hi: float,
+    gam: Array,
+    disp: Array,
+    fix_node: Array,
+    fix_box: Array,
+    q: int,
+    eps0: float,
+    eps1: float,
+    use_road: bool,
+    s: Array,
+    x0: float,
+    y0: float,
+    cell: float,
+    out: Array,
+) -> tuple[int, int, int]:  # pragma: no cover
+    """The quadtree of one slice into ``out`` (cap, 2, 2): returns (cells kept, of which pending,
+    cells judged)."""
+    o = fix_node.shape[0]
+    need = o - q
+    j_min = fix_node.min()
+    acc = slice_offsets(lo, hi, gam, disp, j_min)
+    reg = np.empty((o, 2, 2))
+    for k in range(o):
+        a = acc[fix_node[k]]
+        for d in range(2):
+            reg[k, d, 0] = dn(fix_box[k, d, 0] - a[d, 1])
+            reg[k, d, 1] = up(fix_box[k, d, 1] - a[d, 0])
+    # the root cut to the axis-projection q-relaxed intersection of the regions (Appendix A)
+    r = root.copy()
+    for d in range(2):
+        rlo, rhi = relaxed_bounds(reg[:, d, 0], reg[:, d, 1], need)
+        r[d, 0], r[d, 1] = max(r[d, 0], rlo), min(r[d, 1], rhi)
+        if not (r[d, 0] <= r[d, 1]):
+            return 0, 0, 0
+    cap = out.shape[0]
+    stack = np.empty((cap, 2, 2))
+    stack[0] = r
+    n_stack, n_out, judged = 1, 0, 0
+    while n_stack:
+        if n_out + n_stack + 2 > cap:  # full: keep every pending cell whole
+            for i in range(n_stack):
+                out[n_out] = stack[i]
+                n_out += 1
+            return n_out, n_stack, judged
+        n_stack -= 1
+        c = stack[n_stack].copy()
+        judged += 1
+        v = _judge(c, reg, fix_node, acc, need, use_road, s, x0, y0, cell, j_min)
+        if v < 0:
+            continue
+        w0, w1 = c[0, 1] - c[0, 0], c[1, 1] - c[1, 0]
+        if v > 0 or (w0 < eps0 and w1 < eps1):
+            out[n_out] = c
+            n_out += 1
+            continue
+        d = 0 if w0 / eps0 >= w1 / eps1 else 1
+        mid = c[d, 0] + 0.5 * (c[d, 1] - c[d, 0])
+        stack[n_stack] = c
+        stack[n_stack, d, 1] = mid
+        stack[n_stack + 1] = c
+        stack[n_stack + 1, d, 0] = mid
+        n_stack += 2
+    return n_out, 0, judged
+
+
+@numba.njit(cache=True, parallel=True)
+def slices_kernel(
+    root: Array,
+    psi: Array,
+    gam: Array,
+    disp: Array,
+    fix_node: Array,
+    fix_box: Array,
+    q: int,
+    eps0: float,
+    eps1: float,
+    use_road: bool,
+    s: Array,
+    x0: float,
+    y0: float,
+    cell: float,
+    cap: int,
+) -> tuple[Array, Array, Array, Array]:  # pragma: no cover
+    """Every slice ``psi`` (m, 2) of the root (2, 2) in parallel: cells (m, cap, 2, 2), their counts,
+    the pending among them and the cells judged, per slice."""
+    m = psi.shape[0]
+    out = np.empty((m, cap, 2, 2))
+    count = np.zeros(m, dtype=np.int64)
+    pending = np.zeros(m, dtype=np.int64)
+    judged = np.zeros(m, dtype=np.int64)
+    for i in numba.prange(m):
+        n, p, j = _one_slice(
+            root,
+            psi[i, 0],
+            psi[i, 1],
+            gam,
+            disp,
+            fix_node,
+            fix_box,
+            q,
+            eps0,
+            eps1,
+            use_road,
+            s,
+            x0,
+            y0,
+            cell,
+            out[i],
+        )
+        count[i], pending[i], judged[i] = n, p, j
+    return out, count, pending, judged
+
+
+def warm_up(hc) -> None:
+    """Compile (or load) the slices kernel on the tiny round of a :class:`HorizonContractor` ``hc``."""
+    slices_kernel(
+        np.array([[-2.0, 2.0], [-2.0, 2.0]]),
+        np.array([[-0.1, 0.1]]),
+        hc.gam,
+        hc.disp,
+        hc.fix_node,
+        hc.fix_boxes,
+        hc.q,
+        0.5,
+        0.5,
+        False,
+        _NO_RASTER,
+        0.0,
+        0.0,
+        1.0,
+        16,
+    )
+
+
+def heading_slices(lo: float, hi: float, width: float) -> Array:
+    """[lo, hi] cut into slices (m, 2) at most ``width`` wide; neighbours share their computed bound."""
+    m = max(1, math.ceil((hi - lo) / width * (1.0 - 1e-12)))
+    edges = lo + (hi - lo) * (np.arange(m + 1) / m)
+    edges[0], edges[-1] = lo, hi
+    return np.column_stack([edges[:-1], edges[1:]])
+
+
+def merge_slices(boxes: Array) -> Array:
+    """Boxes (k, 3, 2) with the same (e, n) cell merged into one with the hull of their headings."""
+    if boxes.shape[0] < 2:
+        return boxes
+    keys = boxes[:, :2, :].reshape(-1, 4)
+    _, first, inv = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
+    out = boxes[first].copy()
+    lo = np.full(first.size, np.inf)
+    hi = np.full(first.size, -np.inf)
+    np.minimum.at(lo, inv, boxes[:, 2, 0])
+    np.maximum.at(hi, inv, boxes[:, 2, 1])
+    out[:, 2, 0], out[:, 2, 1] = lo, hi
+    return out
+
+
+def solve_slices(
+    problem,
+    x0: Array,
+    road: RoadContractor | None,
+    raster: RoadRaster | None,
+    budget_s: float | None = None,
+    max_boxes: int | None = None,
+    chunk: int = 16,
+) -> Subpaving:
+    """The round of ``problem`` (a :class:`~shared.estimators.horizon.HorizonProblem`) on the initial
+    domain ``x0`` (3, 2) or boxes (k, 3, 2), by heading slices of width ε_ψ, as a :class:`Subpaving`.
+
+    Slices are solved ``chunk`` at a time (in parallel); a budget that runs out leaves the unsolved
+    slices whole (pending). The road raster serves the tests along the path; the exact road
+    contractor then contracts the result. Cells of one (e, n) cell in several slices are merged
+    (their headings hulled). With ``max_boxes``, a result holding more is merged further (coarser).
+    """
+    t0 = time.perf_counter()
+    eps = np.asarray(problem.eps, dtype=float)
+    hc = problem.horizon(None)
+    use_road = raster is not None
+    s, rx0, ry0, rcell = (
+        (raster.s, raster.x0, raster.y0, raster.cell) if use_road else (_NO_RASTER, 0.0, 0.0, 1.0)
+    )
+    roots = iv.as_boxes(x0)
+    roots = roots[~iv.box_empty(roots)]
+    work = [(r, sl) for r in roots for sl in heading_slices(r[2, 0], r[2, 1], eps[2])]
+    kept: list[Array] = []
+    pending: list[Array] = []
+    judged = 0
+    stopped = "done"
+    i = 0
+    while i < len(work):
+        if budget_s is not None and time.perf_counter() - t0 >= budget_s:
+            stopped = "time"
+            break
+        part = work[i : i + chunk]
+        i += len(part)
+        # slices of one root share it; a chunk may span roots: group by root
+        for r in {id(p[0]): p[0] for p in part}.values():
+            psi = np.array([sl for rr, sl in part if rr is r])
+            out, count, pend, jd = slices_kernel(
+                kernel_array(r[:2]),
+                kernel_array(psi),
+                hc.gam,
+                hc.disp,
+                hc.fix_node,
+                hc.fix_boxes,
+                problem.q,
+                float(eps[0]),
+                float(eps[1]),
+                use_road,
+                s,
+                rx0,
+                ry0,
+                rcell,
+                SLICE_CAP,
+            )
+            judged += int(jd.sum())
+            for k in range(psi.shape[0]):
+                n, p = int(count[k]), int(pend[k])
+                if not n:
+                    continue
+                cells = out[k, :n]
+                b = np.empty((n, 3, 2))
+                b[:, :2] = cells
+                b[:, 2] = psi[k]
+                if p:
+                    kept.append(b[: n - p])
+                    pending.append(b[n - p :])
+                else:
+                    kept.append(b)
+    for r, sl in work[i:]:
+        b = r.copy()
+        b[2] = sl
+        pending.append(b[None])
+    sol = np.concatenate(kept) if kept else np.empty((0, 3, 2))
+    pen = np.concatenate(pending) if pending else np.empty((0, 3, 2))
+    if stopped == "done" and pen.shape[0]:
+        stopped = "boxes"
+    if road is not None and sol.shape[0]:
+        sol = road(sol)
+        sol = sol[~iv.box_empty(sol)]
+    sol = merge_slices(sol)
+    boxes = np.concatenate([sol, pen]) if pen.shape[0] else sol
+    n_sol = sol.shape[0]
+    if max_boxes is not None and boxes.shape[0] > max_boxes:
+        boxes = iv.merge_boxes(boxes, max_boxes)
+        n_sol = boxes.shape[0] if not pen.shape[0] else 0
+        stopped = "boxes" if stopped == "done" else stopped
+    return Subpaving(
+        boxes=boxes,
+        n_solution=n_sol,
+        n_pending=boxes.shape[0] - n_sol,
+        n_processed=judged,
+        stopped_by=stopped,  # type: ignore[arg-type]
+        elapsed_s=time.perf_counter() - t0,
+        eps=eps,
+    )

@@ -1,0 +1,171 @@
+"""Rounds by heading slices (shared/estimators/heading_slices.py): every pose a brute-force sampler
+finds consistent with a round lies in the domain; never empty where the paper's 3D SIVIA (per
+sample, fine ε) finds a solution; budgets and caps keep the pending slices whole."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.estimators import heading_slices as hs
+from shared.estimators.horizon import HorizonProblem
+from shared.intervals import interval as iv
+from shared.intervals.interval import pose_contains
+from shared.map.drivable import DrivableMap
+from shared.map.pose_road import pose_road
+from sim_feeder.generate import simulate
+from sim_feeder.scenario import load_scenario
+from tests.test_horizon import setup_round, x0_around
+
+EPS = np.array([0.5, 0.5, math.radians(2.0)])
+
+
+@pytest.fixture(scope="module")
+def run():
+    return simulate(load_scenario("paris-short"))
+
+
+@pytest.fixture(scope="module")
+def road(run):
+    road, raster = pose_road(DrivableMap.from_mesh(run.city.drivable, run.city.map_id), 0.25)
+    return road, raster
+
+
+def problem(run, now, seed, wrong=(), q=1, macro=10, eps=EPS, every=30, span=300):
+    odo, fix_t, boxes, truth, _ = setup_round(run, now, span=span, every=every, seed=seed)
+    rng = np.random.default_rng(seed + 100)
+    for k in wrong:  # a fix moved off the truth by 8–20 m
+        boxes[k] += rng.choice([-1.0, 1.0], 2)[:, None] * rng.uniform(8.0, 20.0, 2)[:, None]
+    p = HorizonProblem(
+        t=float(odo[-1, 0]),
+        odom=odo,
+        bounds=run.scenario.odometry.bounds(),
+        fix_t=fix_t,
+        fixes=boxes,
+        q=q,
+        eps=eps,
+        macro=macro,
+        raster_cell=0.25,
+    )
+    return p, truth
+
+
+def sample_consistent(p: HorizonProblem, truth, n, rng, occupied=None):
+    """Poses now near the truth whose odometry (drawn within its bounds, integrated backward with the
+    model of Eq. 1: position along the heading at the sample's start) meets ≥ o − q fix boxes, every
+    position since the oldest fix on an occupied raster cell when ``occupied`` is given."""
+    t, v, w = p.odom[:, 0], p.odom[:-1, 1], p.odom[:-1, 2]
+    T = np.diff(t)
+    b = p.bounds
+    dv = b["dv_rel"] * np.abs(v) + b["dv_abs"]
+    vs = v + rng.uniform(-1.0, 1.0, (n, v.size)) * dv
+    ws = w + rng.uniform(-1.0, 1.0, (n, w.size)) * b["dw"]
+    st = np.empty((t.size, n, 3))
+    st[-1, :, :2] = truth[:2] + rng.uniform(-4.0, 4.0, (n, 2))
+    st[-1, :, 2] = truth[2] + rng.uniform(-0.15, 0.15, n)
+    for i in range(T.size - 1, -1, -1):
+        psi = st[i + 1, :, 2] - T[i] * ws[:, i]
+        st[i, :, 0] = st[i + 1, :, 0] - T[i] * vs[:, i] * np.cos(psi)
+        st[i, :, 1] = st[i + 1, :, 1] - T[i] * vs[:, i] * np.sin(psi)
+        st[i, :, 2] = psi
+    met = np.zeros(n, dtype=int)
+    for tk, box in zip(p.fix_t, p.fixes, strict=True):
+        j = min(int(np.searchsorted(t, tk, side="right")) - 1, t.size - 2)
+        dt = tk - t[j]
+        e = st[j, :, 0] + dt * vs[:, j] * np.cos(st[j, :, 2])
+        nn = st[j, :, 1] + dt * vs[:, j] * np.sin(st[j, :, 2])
+        met += (box[0, 0] <= e) & (e <= box[0, 1]) & (box[1, 0] <= nn) & (nn <= box[1, 1])
+    ok = met >= p.o - p.q
+    if occupied is not None:
+        occ, x0, y0, cell = occupied
+        i = np.floor((st[..., 0] - x0) / cell).astype(int)
+        j = np.floor((st[..., 1] - y0) / cell).astype(int)
+        inside = (i >= 0) & (i < occ.shape[0]) & (j >= 0) & (j < occ.shape[1])
+        on = np.zeros(inside.shape, dtype=bool)
+        on[inside] = occ[i[inside], j[inside]]
+        ok &= on.all(axis=0)
+    return st[-1, ok]
+
+
+@pytest.mark.parametrize("now,seed,wrong", [(600, 0, ()), (1000, 1, (3,)), (1150, 2, (0,)), (800, 3, (5,))])
+@pytest.mark.parametrize("with_road", [False, True])
+def test_every_pose_the_sampler_finds_consistent_is_in_the_domain(run, road, now, seed, wrong, with_road):
+    p, truth = problem(run, now, seed, wrong)
+    contractor, raster = road if with_road else (None, None)
+    sp = hs.solve_slices(p, x0_around(truth), contractor, raster)
+    assert sp.stopped_by == "done"
+    rng = np.random.default_rng(seed)
+    occ = (raster.occupancy, raster.x0, raster.y0, raster.cell) if with_road else None
+    poses = np.concatenate([sample_consistent(p, truth, 4000, rng, occ) for _ in range(3)])
+    assert poses.shape[0] >= 20, "the sampler found too few consistent poses to say anything"
+    missed = [x for x in poses if not pose_contains(sp.boxes, x)]
+    assert not missed, f"{len(missed)} of {poses.shape[0]} consistent poses lost, e.g. {missed[0]}"
+    assert pose_contains(sp.boxes, truth)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_never_empty_where_the_per_sample_sivia_finds_a_solution(run, road, seed):
+    rng = np.random.default_rng(seed)
+    now = int(rng.integers(500, 1200))
+    wrong = tuple(rng.choice(11, size=int(rng.integers(0, 4)), replace=False))
+    p, truth = problem(run, now, seed, wrong)
+    contractor, raster = road
+    fast = hs.solve_slices(p, x0_around(truth), contractor, raster)
+    ref_p = HorizonProblem(
+        **{**p.__dict__, "macro": 1, "method": "sivia", "eps": np.array([0.3, 0.3, math.radians(1.0)])}
+    )
+    ref = ref_p.solve(x0_around(truth), contractor, raster, max_boxes=20000)
+    if ref.boxes.shape[0]:
+        assert fast.boxes.shape[0], (
+            f"{len(wrong)} wrong fixes: the 3D SIVIA keeps {ref.boxes.shape[0]} boxes, the slices none"
+        )
+    if len(wrong) <= p.q:
+        assert pose_contains(fast.boxes, truth)
+
+
+def test_a_budget_keeps_the_unsolved_slices_whole(run, road):
+    p, truth = problem(run, 1000, 1)
+    contractor, raster = road
+    sp = hs.solve_slices(p, x0_around(truth), contractor, raster, budget_s=1e-9, chunk=4)
+    assert sp.stopped_by == "time" and sp.n_pending > 0
+    assert pose_contains(sp.boxes, truth)
+    # every slice of the initial domain is there, solved or whole
+    pend = sp.pending
+    assert np.isclose(pend[:, 2, 1] - pend[:, 2, 0], pend[0, 2, 1] - pend[0, 2, 0]).all()
+
+
+def test_a_full_slice_keeps_its_pending_cells(run, road, monkeypatch):
+    p, truth = problem(run, 1000, 1)
+    x0 = x0_around(truth)
+    x0[2] = [truth[2] - 0.03, truth[2] + 0.03]
+    monkeypatch.setattr(hs, "SLICE_CAP", 8)
+    sp = hs.solve_slices(p, x0, None, None)
+    assert sp.stopped_by == "boxes" and sp.n_pending > 0
+    assert pose_contains(sp.boxes, truth)
+
+
+def test_slices_share_their_bounds_and_merge_by_cell():
+    sl = hs.heading_slices(-math.pi, math.pi, math.radians(2.0))
+    assert sl[0, 0] == -math.pi and sl[-1, 1] == math.pi
+    assert (sl[1:, 0] == sl[:-1, 1]).all() and sl.shape[0] == 180
+    cell = np.array([[0.0, 1.0], [2.0, 3.0]])
+    boxes = np.stack(
+        [np.vstack([cell, [a, b]]) for a, b in sl[:3]] + [np.array([[1.0, 2.0], [2.0, 3.0], [0.0, 0.1]])]
+    )
+    m = hs.merge_slices(boxes)
+    assert m.shape[0] == 2
+    merged = m[(m[:, 0, 0] == 0.0)][0]
+    assert merged[2, 0] == sl[0, 0] and merged[2, 1] == sl[2, 1]
+
+
+def test_a_converged_round_is_narrower_than_eps_or_settled(run, road):
+    p, truth = problem(run, 600, 0)
+    _, raster = road
+    sp = hs.solve_slices(p, x0_around(truth), None, raster)
+    assert sp.stopped_by == "done" and sp.n_pending == 0
+    w = iv.box_width(sp.boxes)
+    # cells wider than ε are settled: they hold ≥ o − q whole regions, so they are few and large
+    wide = (w[:, :2] >= EPS[:2]).any(axis=1)
+    assert wide.any() and (~wide).any()
