@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 import time
@@ -78,6 +79,7 @@ def timed(fn, *a):
 
 def capture(scenario: str, n: int, console):
     """``n`` rounds (problem with o = 15, initial domain, truth) along an offline run of ``scenario``."""
+    logging.getLogger("setloc.horizon").setLevel(logging.ERROR)  # fixes at o = 10's risk, rounds at 15
     run = simulate(load_scenario(scenario))
     console.print(f"{scenario}: {len(run.epochs)} epochs; solving the fixes …")
     fixes = positioner_fixes(run)
@@ -209,13 +211,13 @@ def bounds_of_a_round(console, rounds, road, raster, bounds) -> dict:
     from rich.table import Table
 
     solver_road, solver_free = LocalSolver(road, raster), LocalSolver(None, None)
-    ratios = {k: [] for k in ("no_road", "newest_1", "newest_3")}
+    ratios = {k: [] for k in ("no_road", "newest_2", "newest_3")}
     horizon_s, drift_deg, heading_deg = [], [], []
     for p15, x0, _ in rounds:
         p = newest(p15, 10)
         base = area(solver_road(p, x0, UNBUDGETED).boxes)
         ratios["no_road"].append(area(solver_free(p, x0, UNBUDGETED).boxes) / max(base, 1e-9))
-        for k in (1, 3):
+        for k in (2, 3):
             pk = replace(newest(p, k), q=0)
             ratios[f"newest_{k}"].append(area(solver_road(pk, x0, UNBUDGETED).boxes) / max(base, 1e-9))
         span = p.t - p.fix_t[0]
@@ -231,7 +233,7 @@ def bounds_of_a_round(console, rounds, road, raster, bounds) -> dict:
     t.add_column("figure")
     t.add_column("value", justify="right")
     t.add_row("hull area without the road / with it", f"{np.median(ratios['no_road']):.2f}")
-    t.add_row("hull area from the newest fix alone (q = 0) / all 10", f"{np.median(ratios['newest_1']):.2f}")
+    t.add_row("hull area from the newest 2 fixes (q = 0) / all 10", f"{np.median(ratios['newest_2']):.2f}")
     t.add_row("hull area from the newest 3 fixes (q = 0) / all 10", f"{np.median(ratios['newest_3']):.2f}")
     t.add_row("horizon (oldest fix to now)", f"{np.median(horizon_s):.0f} s")
     t.add_row(
@@ -242,7 +244,7 @@ def bounds_of_a_round(console, rounds, road, raster, bounds) -> dict:
     console.print(t)
     return {
         "no_road_area_ratio": round(float(np.median(ratios["no_road"])), 3),
-        "newest_1_area_ratio": round(float(np.median(ratios["newest_1"])), 3),
+        "newest_2_area_ratio": round(float(np.median(ratios["newest_2"])), 3),
         "newest_3_area_ratio": round(float(np.median(ratios["newest_3"])), 3),
         "horizon_s_median": round(float(np.median(horizon_s)), 1),
         "converged_heading_deg_median": round(float(np.median(heading_deg)), 1),

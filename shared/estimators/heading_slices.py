@@ -36,7 +36,7 @@ from shared.estimators.horizon_contractor import _segment, relaxed_bounds
 from shared.intervals import interval as iv
 from shared.intervals.compiled import dn, kernel_array, up
 from shared.intervals.sivia import Subpaving
-from shared.map.raster import RoadRaster
+from shared.map.raster import RoadRaster, raster_contract
 from shared.map.road import RoadContractor
 
 Array = np.ndarray
@@ -113,6 +113,66 @@ def slice_offsets(lo: float, hi: float, gam: Array, disp: Array, j_min: int) -> 
         _segment(x, gam[i], disp[i], True)
         acc[i] = x[:2]
     return acc
+
+
+@numba.njit(cache=True)
+def slice_steps(lo: float, hi: float, gam: Array, disp: Array, j_min: int) -> Array:  # pragma: no cover
+    """Per macro-step j (rows ``j_min`` … S − 1), the offset [δⱼ] (S, 2, 2) of the position at node j
+    from the position at node j + 1 for ψ(tₙ) ∈ [lo, hi]: one inverse step of Alg. 6 from {0}."""
+    n_seg = gam.shape[0]
+    inc = np.zeros((n_seg, 2, 2))
+    x = np.zeros((3, 2))
+    x[2, 0], x[2, 1] = lo, hi
+    y = np.zeros((3, 2))
+    for i in range(n_seg - 1, j_min - 1, -1):
+        y[:2] = 0.0
+        y[2] = x[2]
+        _segment(y, gam[i], disp[i], True)
+        inc[i] = y[:2]
+        x[2] = y[2]
+    return inc
+
+
+@numba.njit(cache=True)
+def _chain_holds(
+    c: Array,
+    inc: Array,
+    fix_node: Array,
+    fix_box: Array,
+    q: int,
+    s: Array,
+    x0: float,
+    y0: float,
+    cell: float,
+    j_min: int,
+) -> bool:  # pragma: no cover
+    """The backward chain of Alg. 6 from cell ``c``, contracted by the road raster at every node (so
+    that a narrow street at node j narrows every older node), met by at least o − q fixes: the
+    coupling that the per-node tests of :func:`_judge` leave out. False: no pose of the cell can hold."""
+    n_seg = inc.shape[0]
+    o = fix_node.shape[0]
+    ch = c.copy()
+    if not raster_contract(s, x0, y0, cell, ch):
+        return False
+    fails = 0
+    k = o - 1  # fixes in time order: the newest sits on the highest node
+    j = n_seg
+    while True:
+        while k >= 0 and fix_node[k] == j:
+            f = fix_box[k]
+            if not (f[0, 0] <= ch[0, 1] and ch[0, 0] <= f[0, 1] and f[1, 0] <= ch[1, 1] and ch[1, 0] <= f[1, 1]):
+                fails += 1
+            k -= 1
+        if fails > q:
+            return False
+        if (o - 1 - k) - fails >= o - q or j <= j_min or k < 0:
+            return True  # o − q fixes met: the older ones cannot undo it
+        j -= 1
+        for d in range(2):
+            ch[d, 0] = dn(ch[d, 0] + inc[j, d, 0])
+            ch[d, 1] = up(ch[d, 1] + inc[j, d, 1])
+        if not raster_contract(s, x0, y0, cell, ch):
+            return fails + k + 1 <= q  # every fix at or before this node fails
 
 
 @numba.njit(cache=True)
@@ -248,6 +308,14 @@ def _one_slice(
         stack[n_stack + 1] = c
         stack[n_stack + 1, d, 0] = mid
         n_stack += 2
+    if use_road:  # the coupled chain on what is kept
+        inc = slice_steps(lo, hi, gam, disp, j_min)
+        m = 0
+        for i in range(n_out):
+            if _chain_holds(out[i], inc, fix_node, fix_box, q, s, x0, y0, cell, j_min):
+                out[m] = out[i]
+                m += 1
+        n_out = m
     return n_out, 0, judged
 
 
