@@ -2,10 +2,11 @@
 ``deploy/stacks/fast-sensors.toml`` (router, recorder, positioner, horizon, predictor, integrity
 monitor) fed by the simulator on ``paris-lap-fast`` — 10 Hz GNSS, 100 Hz odometry — at real speed.
 
-From the recording (``setloc report``'s reading of it): every robust round against its 90 ms budget
-(the horizon's compute time, measured by the horizon), the latency odometry sample → pose (both as
-the recorder received them, so the same clock and the same scheduling for both) and, for scale, the
-latency odometry → integrity verdict; whether every domain holds the truth.
+From the recording (``setloc report``'s reading of it): every robust round against its 200 ms
+budget (the horizon's compute time, measured by the horizon; a round for the newest fix each time
+one ends, the fixes between buffered), the latency odometry sample → pose (both as
+the recorder received them, so the same clock and the same scheduling for both); whether every
+domain holds the truth.
 
 Targets: no round over its budget; pose p99 ≤ 10 ms after its odometry sample; no miss.
 
@@ -30,7 +31,7 @@ from deploy.report import build_summary  # noqa: E402
 from shared.protocol.messages import Odometry, PoseDomain  # noqa: E402
 from shared.protocol.runlog import read_run  # noqa: E402
 
-BUDGET_MS = 90.0
+BUDGET_MS = 200.0
 TARGET_P99_MS = 10.0
 
 

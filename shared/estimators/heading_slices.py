@@ -12,10 +12,14 @@ for every pose with ψ ∈ [ψ]:
   than it, as the shared backward chain of Alg. 6 does;
 - at least o − q fixes must be consistent (Eq. 4).
 
-Per slice, a quadtree over the (e, n) of the initial domain keeps the cells that pass these tests
-(outer tests: a cell is dropped only when no pose in it can pass), stops refining a cell that is
-*settled* (≥ o − q regions contain it and the road test holds for every sub-cell — bisecting would
-remove nothing) and bisects the others down to ε. The slices are ε_ψ wide. The union of the
+Per slice, the root's backward chain is contracted by the road at every node (Alg. 6, lines 2–5:
+a narrow street at one node narrows every older one) and cuts the regions; a quadtree over the
+(e, n) of the root keeps the cells that pass the tests (outer tests: a cell is dropped only when no
+pose in it can pass), stops refining a cell that is *settled* (≥ o − q regions contain it and the
+road test holds for every sub-cell — bisecting would remove nothing) and bisects the others down to
+ε; each kept cell then runs its own chain, contracted by the road at every node where its box is
+narrower than ``WIDE_CHAIN_M`` (tested against it elsewhere), and must meet o − q fixes on the way.
+The slices are ε_ψ wide. The union of the
 cells × slices is an outer approximation of the same q-relaxed set as the 3D SIVIA's, reached
 without bisecting the heading below ε_ψ nor the position where nothing changes — a *converged*
 round: every box either narrower than ε or settled.
@@ -43,9 +47,25 @@ Array = np.ndarray
 
 _NO_RASTER = np.zeros((2, 2), dtype=np.int64)
 
+#: a chain box wider than this (m) is only tested against the road, not contracted: the streets
+#: fill such a box, and contracting it costs most of a round
+WIDE_CHAIN_M = 15.0
+
 #: cells a slice's quadtree may hold (kept and pending); beyond it, the rest of its stack is kept
 #: whole (a coarser domain, never a wrong one)
 SLICE_CAP = 4096
+
+
+@numba.njit(cache=True, inline="always")
+def _meets(a: Array, b: Array) -> bool:
+    """Whether the (e, n) boxes ``a`` and ``b`` (2, 2) meet."""
+    return a[0, 0] <= b[0, 1] and b[0, 0] <= a[0, 1] and a[1, 0] <= b[1, 1] and b[1, 0] <= a[1, 1]
+
+
+@numba.njit(cache=True, inline="always")
+def _inside(a: Array, b: Array) -> bool:
+    """Whether the (e, n) box ``a`` lies in ``b``."""
+    return b[0, 0] <= a[0, 0] and a[0, 1] <= b[0, 1] and b[1, 0] <= a[1, 0] and a[1, 1] <= b[1, 1]
 
 
 @numba.njit(cache=True, inline="always")
@@ -66,32 +86,24 @@ def _road_any(
 
 
 @numba.njit(cache=True, inline="always")
-def _road_settled(
-    s: Array,
-    x0: float,
-    y0: float,
-    cell: float,
-    c: Array,
-    a_lo0: float,
-    a_hi0: float,
-    a_lo1: float,
-    a_hi1: float,
-) -> bool:
-    """Whether every sub-cell of ``c`` passes :func:`_road_any` at the node of offset [a]: every raster
-    cell the translated box meets is occupied, or an occupied cell lies in ∩_{p ∈ c} (p + [a]).
-    Only a refinement stopper: soundness never depends on it."""
+def _road_settled(s: Array, x0: float, y0: float, cell: float, c: Array, a: Array, ch: Array) -> bool:
+    """Whether every sub-cell of ``c`` passes the road test at the node of offset [a] and root
+    chain box ``ch``: the translated cell lies in ``ch`` and every raster cell it meets is occupied,
+    or an occupied cell lies in ch ∩ (∩_{p ∈ c} (p + [a])). Only a refinement stopper: soundness
+    never depends on it."""
     nx, ny = s.shape[0] - 1, s.shape[1] - 1
-    lo0, hi0 = c[0, 0] + a_lo0, c[0, 1] + a_hi0
-    lo1, hi1 = c[1, 0] + a_lo1, c[1, 1] + a_hi1
-    i0, i1 = math.floor((lo0 - x0) / cell), math.floor((hi0 - x0) / cell)
-    j0, j1 = math.floor((lo1 - y0) / cell), math.floor((hi1 - y0) / cell)
-    if i0 >= 0 and i1 <= nx - 1 and j0 >= 0 and j1 <= ny - 1:
-        n = (i1 - i0 + 1) * (j1 - j0 + 1)
-        if s[i1 + 1, j1 + 1] - s[i0, j1 + 1] - s[i1 + 1, j0] + s[i0, j0] == n:
-            return True
-    # the box every sub-cell's translate contains: [c.hi + a.lo, c.lo + a.hi]
-    k_lo0, k_hi0 = c[0, 1] + a_lo0, c[0, 0] + a_hi0
-    k_lo1, k_hi1 = c[1, 1] + a_lo1, c[1, 0] + a_hi1
+    lo0, hi0 = c[0, 0] + a[0, 0], c[0, 1] + a[0, 1]
+    lo1, hi1 = c[1, 0] + a[1, 0], c[1, 1] + a[1, 1]
+    if ch[0, 0] <= lo0 and hi0 <= ch[0, 1] and ch[1, 0] <= lo1 and hi1 <= ch[1, 1]:
+        i0, i1 = math.floor((lo0 - x0) / cell), math.floor((hi0 - x0) / cell)
+        j0, j1 = math.floor((lo1 - y0) / cell), math.floor((hi1 - y0) / cell)
+        if i0 >= 0 and i1 <= nx - 1 and j0 >= 0 and j1 <= ny - 1:
+            n = (i1 - i0 + 1) * (j1 - j0 + 1)
+            if s[i1 + 1, j1 + 1] - s[i0, j1 + 1] - s[i1 + 1, j0] + s[i0, j0] == n:
+                return True
+    # the box every sub-cell's translate contains: [c.hi + a.lo, c.lo + a.hi], within the chain
+    k_lo0, k_hi0 = max(c[0, 1] + a[0, 0], ch[0, 0]), min(c[0, 0] + a[0, 1], ch[0, 1])
+    k_lo1, k_hi1 = max(c[1, 1] + a[1, 0], ch[1, 0]), min(c[1, 0] + a[1, 1], ch[1, 1])
     i0, i1 = math.ceil((k_lo0 - x0) / cell) + 1, math.floor((k_hi0 - x0) / cell) - 2
     j0, j1 = math.ceil((k_lo1 - y0) / cell) + 1, math.floor((k_hi1 - y0) / cell) - 2
     i0, j0 = max(i0, 0), max(j0, 0)
@@ -159,9 +171,7 @@ def _chain_holds(
     j = n_seg
     while True:
         while k >= 0 and fix_node[k] == j:
-            f = fix_box[k]
-            if not (f[0, 0] <= ch[0, 1] and ch[0, 0] <= f[0, 1] and f[1, 0] <= ch[1, 1] and ch[1, 0] <= f[1, 1]):
-                fails += 1
+            fails += 0 if _meets(fix_box[k], ch) else 1
             k -= 1
         if fails > q:
             return False
@@ -171,7 +181,11 @@ def _chain_holds(
         for d in range(2):
             ch[d, 0] = dn(ch[d, 0] + inc[j, d, 0])
             ch[d, 1] = up(ch[d, 1] + inc[j, d, 1])
-        if not raster_contract(s, x0, y0, cell, ch):
+        if max(ch[0, 1] - ch[0, 0], ch[1, 1] - ch[1, 0]) > WIDE_CHAIN_M:
+            ok = _road_any(s, x0, y0, cell, ch[0, 0], ch[0, 1], ch[1, 0], ch[1, 1])
+        else:
+            ok = raster_contract(s, x0, y0, cell, ch)
+        if not ok:
             return fails + k + 1 <= q  # every fix at or before this node fails
 
 
@@ -181,6 +195,8 @@ def _judge(
     reg: Array,
     fix_node: Array,
     acc: Array,
+    ch: Array,
+    j_dead: int,
     need: int,
     use_road: bool,
     s: Array,
@@ -189,23 +205,20 @@ def _judge(
     cell: float,
     j_min: int,
 ) -> int:  # pragma: no cover
-    """-1: no pose of cell ``c`` (with the slice's heading) can be consistent; 1: settled; 0: undecided."""
+    """-1: no pose of cell ``c`` (with the slice's heading) can be consistent; 1: settled; 0: undecided.
+
+    ``ch`` is the root's backward chain contracted by the road (every cell's chain lies in it) and
+    ``j_dead`` the newest node where it left the road (−1: never); ``reg`` the fixes' regions,
+    already cut to it."""
     n_seg = acc.shape[0] - 1
     o = fix_node.shape[0]
-    j_out, j_in = -1, -1  # the newest node where the road test fails (outer, settled)
+    j_out, j_in = j_dead, j_dead  # the newest node where the road test fails (outer, settled)
     if use_road:
-        for j in range(n_seg, j_min - 1, -1):
+        for j in range(n_seg, max(j_min, j_dead + 1) - 1, -1):
             a = acc[j]
-            if not _road_any(
-                s,
-                x0,
-                y0,
-                cell,
-                dn(c[0, 0] + a[0, 0]),
-                up(c[0, 1] + a[0, 1]),
-                dn(c[1, 0] + a[1, 0]),
-                up(c[1, 1] + a[1, 1]),
-            ):
+            lo0, hi0 = max(dn(c[0, 0] + a[0, 0]), ch[j, 0, 0]), min(up(c[0, 1] + a[0, 1]), ch[j, 0, 1])
+            lo1, hi1 = max(dn(c[1, 0] + a[1, 0]), ch[j, 1, 0]), min(up(c[1, 1] + a[1, 1]), ch[j, 1, 1])
+            if not (lo0 <= hi0 and lo1 <= hi1 and _road_any(s, x0, y0, cell, lo0, hi0, lo1, hi1)):
                 j_out = j
                 break
         if j_out == n_seg:
@@ -214,28 +227,16 @@ def _judge(
             if j <= j_out:
                 j_in = j
                 break
-            a = acc[j]
-            if not _road_settled(s, x0, y0, cell, c, a[0, 0], a[0, 1], a[1, 0], a[1, 1]):
+            if not _road_settled(s, x0, y0, cell, c, acc[j], ch[j]):
                 j_in = j
                 break
     n_out, n_in = 0, 0
     for k in range(o):
         if fix_node[k] <= j_out:
             continue
-        if (
-            reg[k, 0, 0] <= c[0, 1]
-            and c[0, 0] <= reg[k, 0, 1]
-            and reg[k, 1, 0] <= c[1, 1]
-            and c[1, 0] <= reg[k, 1, 1]
-        ):
+        if _meets(reg[k], c):
             n_out += 1
-            if (
-                fix_node[k] > j_in
-                and reg[k, 0, 0] <= c[0, 0]
-                and c[0, 1] <= reg[k, 0, 1]
-                and reg[k, 1, 0] <= c[1, 0]
-                and c[1, 1] <= reg[k, 1, 1]
-            ):
+            if fix_node[k] > j_in and _inside(c, reg[k]):
                 n_in += 1
     if n_out < need:
         return -1
@@ -260,6 +261,7 @@ def _one_slice(
     y0: float,
     cell: float,
     out: Array,
+    couple: bool,
 ) -> tuple[int, int, int]:  # pragma: no cover
     """The quadtree of one slice into ``out`` (cap, 2, 2): returns (cells kept, of which pending,
     cells judged)."""
@@ -280,6 +282,35 @@ def _one_slice(
         r[d, 0], r[d, 1] = max(r[d, 0], rlo), min(r[d, 1], rhi)
         if not (r[d, 0] <= r[d, 1]):
             return 0, 0, 0
+    # the root's backward chain, contracted by the road at every node (Alg. 6, lines 2-5): every
+    # cell's chain lies in it, so a narrow street at one node narrows every older node for all
+    inc = slice_steps(lo, hi, gam, disp, j_min)
+    n_seg = gam.shape[0]
+    ch = np.empty((n_seg + 1, 2, 2))
+    ch[:] = 0.0
+    ch[n_seg] = r
+    j_dead = -1
+    if use_road:
+        if not raster_contract(s, x0, y0, cell, ch[n_seg]):
+            return 0, 0, 0
+        for j in range(n_seg - 1, j_min - 1, -1):
+            for d in range(2):
+                ch[j, d, 0] = dn(ch[j + 1, d, 0] + inc[j, d, 0])
+                ch[j, d, 1] = up(ch[j + 1, d, 1] + inc[j, d, 1])
+            if not raster_contract(s, x0, y0, cell, ch[j]):
+                j_dead = j
+                break
+        r[0], r[1] = ch[n_seg, 0], ch[n_seg, 1]
+        # each fix's region cut to the chain at its node: (fix ∩ chain) − offset
+        for k in range(o):
+            j = fix_node[k]
+            if j <= j_dead:
+                continue
+            a = acc[j]
+            for d in range(2):
+                flo, fhi = max(fix_box[k, d, 0], ch[j, d, 0]), min(fix_box[k, d, 1], ch[j, d, 1])
+                reg[k, d, 0] = dn(flo - a[d, 1])
+                reg[k, d, 1] = up(fhi - a[d, 0])
     cap = out.shape[0]
     stack = np.empty((cap, 2, 2))
     stack[0] = r
@@ -293,7 +324,7 @@ def _one_slice(
         n_stack -= 1
         c = stack[n_stack].copy()
         judged += 1
-        v = _judge(c, reg, fix_node, acc, need, use_road, s, x0, y0, cell, j_min)
+        v = _judge(c, reg, fix_node, acc, ch, j_dead, need, use_road, s, x0, y0, cell, j_min)
         if v < 0:
             continue
         w0, w1 = c[0, 1] - c[0, 0], c[1, 1] - c[1, 0]
@@ -308,8 +339,7 @@ def _one_slice(
         stack[n_stack + 1] = c
         stack[n_stack + 1, d, 0] = mid
         n_stack += 2
-    if use_road:  # the coupled chain on what is kept
-        inc = slice_steps(lo, hi, gam, disp, j_min)
+    if use_road and couple:  # each kept cell's own chain
         m = 0
         for i in range(n_out):
             if _chain_holds(out[i], inc, fix_node, fix_box, q, s, x0, y0, cell, j_min):
@@ -336,6 +366,7 @@ def slices_kernel(
     y0: float,
     cell: float,
     cap: int,
+    couple: bool = False,
 ) -> tuple[Array, Array, Array, Array]:  # pragma: no cover
     """Every slice ``psi`` (m, 2) of the root (2, 2) in parallel: cells (m, cap, 2, 2), their counts,
     the pending among them and the cells judged, per slice."""
@@ -362,6 +393,7 @@ def slices_kernel(
             y0,
             cell,
             out[i],
+            couple,
         )
         count[i], pending[i], judged[i] = n, p, j
     return out, count, pending, judged
@@ -419,12 +451,13 @@ def solve_slices(
     raster: RoadRaster | None,
     budget_s: float | None = None,
     max_boxes: int | None = None,
-    chunk: int = 16,
+    chunk: int = 4,
 ) -> Subpaving:
     """The round of ``problem`` (a :class:`~shared.estimators.horizon.HorizonProblem`) on the initial
     domain ``x0`` (3, 2) or boxes (k, 3, 2), by heading slices of width ε_ψ, as a :class:`Subpaving`.
 
-    Slices are solved ``chunk`` at a time (in parallel); a budget that runs out leaves the unsolved
+    Slices are solved ``chunk`` at a time (in parallel; a few, so that the budget is checked often),
+    the next only if the slowest so far still fits; a budget that runs out leaves the unsolved
     slices whole (pending). The road raster serves the tests along the path; the exact road
     contractor then contracts the result. Cells of one (e, n) cell in several slices are merged
     (their headings hulled). With ``max_boxes``, a result holding more is merged further (coarser).
@@ -444,10 +477,12 @@ def solve_slices(
     judged = 0
     stopped = "done"
     i = 0
+    slowest = 0.0  # the longest chunk so far: the next one must fit in what is left
     while i < len(work):
-        if budget_s is not None and time.perf_counter() - t0 >= budget_s:
+        if budget_s is not None and time.perf_counter() - t0 + slowest >= budget_s:
             stopped = "time"
             break
+        tc = time.perf_counter()
         part = work[i : i + chunk]
         i += len(part)
         # slices of one root share it; a chunk may span roots: group by root
@@ -469,6 +504,7 @@ def solve_slices(
                 ry0,
                 rcell,
                 SLICE_CAP,
+                True,
             )
             judged += int(jd.sum())
             for k in range(psi.shape[0]):
@@ -484,6 +520,7 @@ def solve_slices(
                     pending.append(b[n - p :])
                 else:
                     kept.append(b)
+        slowest = max(slowest, time.perf_counter() - tc)
     for r, sl in work[i:]:
         b = r.copy()
         b[2] = sl
