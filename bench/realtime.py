@@ -67,6 +67,7 @@ def main() -> int:
         "round_ms_p50": round(float(np.median(compute)), 1) if compute.size else None,
         "round_ms_max": round(float(compute.max()), 1) if compute.size else None,
         "deadline_misses": int((compute > BUDGET_MS).sum()),
+        "rounds_timed_out": int(sum(p.timed_out for p in rounds)),
         "pose_latency_ms_p50": round(float(np.median(lat)), 2) if lat.size else None,
         "pose_latency_ms_p99": round(float(np.percentile(lat, 99)), 2) if lat.size else None,
         "pose_latency_ms_max": round(float(lat.max()), 2) if lat.size else None,

@@ -171,7 +171,9 @@ class WorkerPool:
         jobs: queue.SimpleQueue[Array] = queue.SimpleQueue()  # each job's boxes
         for chunk in chunks:
             jobs.put(chunk)
-        share = max(16, (self.local.max_boxes - n_pre) // n_jobs)
+        # a SIVIA job's box cap keeps the union within a message; slices converge to few boxes, and
+        # a cap would only merge a converged result (the union is merged below if need be)
+        share = MAX_BOXES if problem.method == "slices" else max(16, (self.local.max_boxes - n_pre) // n_jobs)
         results: list[Array] = []
         used: set[str] = set()
         lost: set[str] = set()
