@@ -1,14 +1,15 @@
 """Robust pose estimation on the data horizon (PAPER §V, Alg. 5–6, §VI-B): the estimator core.
 
 A small state machine: ``on_fix`` feeds the position buffer (spatial policy, §V-A), ``on_odometry``
-the odometry buffer, and ``estimate(budget_s)`` runs one *round*: SIVIA on (e, n, ψ) at the time of
-the last odometry sample with the q-relaxed horizon contractor (Alg. 5 over Alg. 6), then the planar
-road contractor, bisecting the heading first.
+the odometry buffer, and ``estimate(budget_s)`` runs one *round* at the time of the last odometry
+sample: the q-relaxed set of Alg. 5 over Alg. 6 and the road, by heading slices
+(:mod:`shared.estimators.heading_slices`, the default) or by the paper's SIVIA on (e, n, ψ) with the
+horizon contractor then the planar road contractor, bisecting the heading first (``method="sivia"``).
 
 The initial domain is the newest fix box grown by the farthest the odometry allows since its time,
 with ψ ∈ [−π, π] (the heading is not measured: the history makes it observable). Once a domain
-exists, the previous domain propagated to now (Eq. 1) is the prior and the initial domain is its
-intersection with the former. When a round comes out empty the prior is dropped first; if it is
+exists, the previous domain propagated to now box by box (Eq. 1) is the prior, one box per heading
+slice, each intersected with the former. When a round comes out empty the prior is dropped first; if it is
 still empty more than q buffered fixes are wrong (the q-relaxed set is empty, §V-B): a round relaxed
 by one or two more names the fixes that reject its whole domain (fault exclusion), or else the
 oldest fix is dropped; the round is retried, and the pose says which fixes went. Fixes that reject the whole
