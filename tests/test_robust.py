@@ -147,3 +147,28 @@ def test_rounds_that_overrun_teach_the_next_ones_to_end_in_time(offline_run):
     assert len(late) == 12 and est.counts["overruns"] >= 1
     assert not any(late[3:]), f"rounds still late after learning: {late}"
     assert est.counts["overruns"] <= 3 and 0.04 < est.reserve_s <= 0.3 * 0.15
+
+
+def test_a_wrong_new_fix_excluded_at_q0_keeps_the_prior(offline_run):
+    """The last domain was built before the wrong fix came: after the fault exclusion names it, the
+    round starts again from that domain propagated, not from the wide one."""
+    run, _ = offline_run("paris-short")
+    cfg = RobustConfig(q=0)
+    fixes = clean_fixes(run, cfg.r, half=8.0)  # boxes wider than the domain the history makes
+    ok_t = [f.t for f in fixes if f.status == "ok"]
+    bad_t = ok_t[len(ok_t) * 3 // 4]
+
+    def inject(i, fix):
+        if fix.t == bad_t:
+            h = fix.hull.copy()
+            h[:4] += 25.0  # 25 m off in e and n
+            return fix.model_copy(update={"hull": h})
+        return fix
+
+    recs = list(robust_rounds(run, fixes, cfg, every=1, budget_s=2.0, fix_filter=inject))
+    i = next(k for k, r in enumerate(recs) if bad_t in r.pose.dropped_t)
+    before, after = recs[i - 1], recs[i]
+    assert after.inside and not after.empty
+    area = [float(np.prod(r.widths[:2])) for r in (before, after)]
+    # from the prior: about the last domain (+3 % here); from the wide domain it would be +23 %
+    assert area[1] <= 1.1 * area[0], f"the round after the exclusion started wide: {area}"

@@ -420,6 +420,11 @@ class RobustEstimator:
                     if p is None:
                         break
                     wide = x0 = self._wide_x0(p)
+                    # a last domain older than every named fix was built without them: its prior holds
+                    if self.last is not None and min(named) > self.last.t:
+                        kept = self._prior(p, wide)
+                        if kept is not None and kept.shape[0]:
+                            x0 = prior = kept
                     continue
             # none named: drop the oldest and try again
             dropped.append(float(p.fix_t[0]))
