@@ -32,16 +32,20 @@ from __future__ import annotations
 
 import math
 import time
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 
-from shared.estimators.horizon_contractor import _segment, relaxed_bounds
+from shared.estimators.horizon_contractor import HorizonContractor, _segment, relaxed_bounds
 from shared.intervals import interval as iv
 from shared.intervals.compiled import dn, kernel_array, up
 from shared.intervals.sivia import Subpaving
 from shared.map.raster import RoadRaster, raster_contract
 from shared.map.road import RoadContractor
+
+if TYPE_CHECKING:  # the problem imports this module
+    from shared.estimators.horizon import HorizonProblem
 
 Array = np.ndarray
 
@@ -399,7 +403,7 @@ def slices_kernel(
     return out, count, pending, judged
 
 
-def warm_up(hc) -> None:
+def warm_up(hc: HorizonContractor) -> None:
     """Compile (or load) the slices kernel on the tiny round of a :class:`HorizonContractor` ``hc``."""
     slices_kernel(
         np.array([[-2.0, 2.0], [-2.0, 2.0]]),
@@ -445,7 +449,7 @@ def merge_slices(boxes: Array) -> Array:
 
 
 def solve_slices(
-    problem,
+    problem: HorizonProblem,
     x0: Array,
     road: RoadContractor | None,
     raster: RoadRaster | None,
