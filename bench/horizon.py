@@ -215,7 +215,8 @@ def bounds_of_a_round(console, rounds, road, raster, bounds) -> dict:
     horizon_s, drift_deg, heading_deg = [], [], []
     for p15, x0, _ in rounds:
         p = newest(p15, 10)
-        base = area(solver_road(p, x0, UNBUDGETED).boxes)
+        res = solver_road(p, x0, UNBUDGETED).boxes
+        base = area(res)
         ratios["no_road"].append(area(solver_free(p, x0, UNBUDGETED).boxes) / max(base, 1e-9))
         for k in (2, 3):
             pk = replace(newest(p, k), q=0)
@@ -223,11 +224,12 @@ def bounds_of_a_round(console, rounds, road, raster, bounds) -> dict:
         span = p.t - p.fix_t[0]
         horizon_s.append(span)
         drift_deg.append(math.degrees(2 * bounds["dw"] * span))
-        heading_deg.append(math.degrees(heading_width(solver_road(p, x0, UNBUDGETED).boxes)))
+        heading_deg.append(math.degrees(heading_width(res)))
         # the offsets' growth: the oldest fix's reach for a 2° slice
         hc = p.horizon(None)
         j0 = int(hc.fix_node.min())
-        acc = slice_offsets(0.0, math.radians(2.0), hc.gam, hc.disp, j0)[j0]
+        _, acc = slice_offsets(0.0, math.radians(2.0), hc.gam, hc.disp, j0)
+        acc = acc[j0]
         ratios.setdefault("oldest_reach_m", []).append(float(max(acc[:, 1] - acc[:, 0])))
     t = Table(title="what bounds a converged round (o = 10, q = 1; medians over the rounds)")
     t.add_column("figure")
@@ -268,7 +270,7 @@ def figure(path: Path, rounds, local, raster) -> None:
         ax.add_patch(Rectangle((h0[0, 0], h0[1, 0]), *(h0[:2, 1] - h0[:2, 0]), fill=False, ec="0.5", ls="--"))
         psi = truth[2] + 2 * math.pi * round((0.5 * (h0[2, 0] + h0[2, 1]) - truth[2]) / (2 * math.pi))
         hc = p.horizon(None)
-        acc = slice_offsets(
+        _, acc = slice_offsets(
             psi - math.radians(1), psi + math.radians(1), hc.gam, hc.disp, int(hc.fix_node.min())
         )
         for k in range(p.o):

@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING
 import numba
 import numpy as np
 
-from shared.estimators.horizon_contractor import HorizonContractor, _segment, relaxed_bounds
+from shared.estimators.horizon_contractor import _NO_RASTER, HorizonContractor, _segment, relaxed_bounds
 from shared.intervals import interval as iv
 from shared.intervals.compiled import dn, kernel_array, up
 from shared.intervals.sivia import Subpaving
@@ -48,8 +48,6 @@ if TYPE_CHECKING:  # the problem imports this module
     from shared.estimators.horizon import HorizonProblem
 
 Array = np.ndarray
-
-_NO_RASTER = np.zeros((2, 2), dtype=np.int64)
 
 #: a chain box wider than this (m) is only tested against the road, not contracted: the streets
 #: fill such a box, and contracting it costs most of a round
@@ -118,35 +116,25 @@ def _road_settled(s: Array, x0: float, y0: float, cell: float, c: Array, a: Arra
 
 
 @numba.njit(cache=True)
-def slice_offsets(lo: float, hi: float, gam: Array, disp: Array, j_min: int) -> Array:  # pragma: no cover
-    """Offsets [aⱼ] (S + 1, 2, 2) of the position at node j from the position now, for ψ(tₙ) ∈ [lo, hi]
-    (rows below ``j_min`` unused): the backward pass of Alg. 6 from the box {0} × [lo, hi]."""
-    n_seg = gam.shape[0]
-    acc = np.zeros((n_seg + 1, 2, 2))
-    x = np.zeros((3, 2))
-    x[2, 0], x[2, 1] = lo, hi
-    for i in range(n_seg - 1, j_min - 1, -1):
-        _segment(x, gam[i], disp[i], True)
-        acc[i] = x[:2]
-    return acc
-
-
-@numba.njit(cache=True)
-def slice_steps(lo: float, hi: float, gam: Array, disp: Array, j_min: int) -> Array:  # pragma: no cover
-    """Per macro-step j (rows ``j_min`` … S − 1), the offset [δⱼ] (S, 2, 2) of the position at node j
-    from the position at node j + 1 for ψ(tₙ) ∈ [lo, hi]: one inverse step of Alg. 6 from {0}."""
+def slice_offsets(
+    lo: float, hi: float, gam: Array, disp: Array, j_min: int
+) -> tuple[Array, Array]:  # pragma: no cover
+    """The backward pass of Alg. 6 for ψ(tₙ) ∈ [lo, hi], from the position alone: per macro-step j
+    (rows ``j_min`` … S − 1) the offset [δⱼ] (S, 2, 2) of the position at node j from the one at
+    node j + 1, and their outward sums [aⱼ] (S + 1, 2, 2), the offset from the position now."""
     n_seg = gam.shape[0]
     inc = np.zeros((n_seg, 2, 2))
-    x = np.zeros((3, 2))
-    x[2, 0], x[2, 1] = lo, hi
+    acc = np.zeros((n_seg + 1, 2, 2))
     y = np.zeros((3, 2))
+    y[2, 0], y[2, 1] = lo, hi
     for i in range(n_seg - 1, j_min - 1, -1):
         y[:2] = 0.0
-        y[2] = x[2]
-        _segment(y, gam[i], disp[i], True)
+        _segment(y, gam[i], disp[i], True)  # the heading steps back; the position moves from {0}
         inc[i] = y[:2]
-        x[2] = y[2]
-    return inc
+        for d in range(2):
+            acc[i, d, 0] = dn(acc[i + 1, d, 0] + inc[i, d, 0])
+            acc[i, d, 1] = up(acc[i + 1, d, 1] + inc[i, d, 1])
+    return inc, acc
 
 
 @numba.njit(cache=True)
@@ -265,14 +253,13 @@ def _one_slice(
     y0: float,
     cell: float,
     out: Array,
-    couple: bool,
 ) -> tuple[int, int, int]:  # pragma: no cover
     """The quadtree of one slice into ``out`` (cap, 2, 2): returns (cells kept, of which pending,
     cells judged)."""
     o = fix_node.shape[0]
     need = o - q
     j_min = fix_node.min()
-    acc = slice_offsets(lo, hi, gam, disp, j_min)
+    inc, acc = slice_offsets(lo, hi, gam, disp, j_min)
     reg = np.empty((o, 2, 2))
     for k in range(o):
         a = acc[fix_node[k]]
@@ -288,10 +275,8 @@ def _one_slice(
             return 0, 0, 0
     # the root's backward chain, contracted by the road at every node (Alg. 6, lines 2-5): every
     # cell's chain lies in it, so a narrow street at one node narrows every older node for all
-    inc = slice_steps(lo, hi, gam, disp, j_min)
     n_seg = gam.shape[0]
-    ch = np.empty((n_seg + 1, 2, 2))
-    ch[:] = 0.0
+    ch = np.zeros((n_seg + 1, 2, 2))
     ch[n_seg] = r
     j_dead = -1
     if use_road:
@@ -326,7 +311,7 @@ def _one_slice(
                 n_out += 1
             return n_out, n_stack, judged
         n_stack -= 1
-        c = stack[n_stack].copy()
+        c = stack[n_stack]  # a view: the children are written below, the second first
         judged += 1
         v = _judge(c, reg, fix_node, acc, ch, j_dead, need, use_road, s, x0, y0, cell, j_min)
         if v < 0:
@@ -338,12 +323,11 @@ def _one_slice(
             continue
         d = 0 if w0 / eps0 >= w1 / eps1 else 1
         mid = c[d, 0] + 0.5 * (c[d, 1] - c[d, 0])
-        stack[n_stack] = c
-        stack[n_stack, d, 1] = mid
         stack[n_stack + 1] = c
         stack[n_stack + 1, d, 0] = mid
+        stack[n_stack, d, 1] = mid  # c itself becomes the first child
         n_stack += 2
-    if use_road and couple:  # each kept cell's own chain
+    if use_road:  # each kept cell's own chain
         m = 0
         for i in range(n_out):
             if _chain_holds(out[i], inc, fix_node, fix_box, q, s, x0, y0, cell, j_min):
@@ -355,7 +339,7 @@ def _one_slice(
 
 @numba.njit(cache=True, parallel=True)
 def slices_kernel(
-    root: Array,
+    roots: Array,
     psi: Array,
     gam: Array,
     disp: Array,
@@ -370,10 +354,9 @@ def slices_kernel(
     y0: float,
     cell: float,
     cap: int,
-    couple: bool = False,
 ) -> tuple[Array, Array, Array, Array]:  # pragma: no cover
-    """Every slice ``psi`` (m, 2) of the root (2, 2) in parallel: cells (m, cap, 2, 2), their counts,
-    the pending among them and the cells judged, per slice."""
+    """Every slice ``psi`` (m, 2) of its root (m, 2, 2) in parallel: cells (m, cap, 2, 2), their
+    counts, the pending among them and the cells judged, per slice."""
     m = psi.shape[0]
     out = np.empty((m, cap, 2, 2))
     count = np.zeros(m, dtype=np.int64)
@@ -381,7 +364,7 @@ def slices_kernel(
     judged = np.zeros(m, dtype=np.int64)
     for i in numba.prange(m):
         n, p, j = _one_slice(
-            root,
+            roots[i],
             psi[i, 0],
             psi[i, 1],
             gam,
@@ -397,7 +380,6 @@ def slices_kernel(
             y0,
             cell,
             out[i],
-            couple,
         )
         count[i], pending[i], judged[i] = n, p, j
     return out, count, pending, judged
@@ -406,7 +388,7 @@ def slices_kernel(
 def warm_up(hc: HorizonContractor) -> None:
     """Compile (or load) the slices kernel on the tiny round of a :class:`HorizonContractor` ``hc``."""
     slices_kernel(
-        np.array([[-2.0, 2.0], [-2.0, 2.0]]),
+        np.array([[[-2.0, 2.0], [-2.0, 2.0]]]),
         np.array([[-0.1, 0.1]]),
         hc.gam,
         hc.disp,
@@ -489,41 +471,36 @@ def solve_slices(
         tc = time.perf_counter()
         part = work[i : i + chunk]
         i += len(part)
-        # slices of one root share it; a chunk may span roots: group by root
-        for r in {id(p[0]): p[0] for p in part}.values():
-            psi = np.array([sl for rr, sl in part if rr is r])
-            out, count, pend, jd = slices_kernel(
-                kernel_array(r[:2]),
-                kernel_array(psi),
-                hc.gam,
-                hc.disp,
-                hc.fix_node,
-                hc.fix_boxes,
-                problem.q,
-                float(eps[0]),
-                float(eps[1]),
-                use_road,
-                s,
-                rx0,
-                ry0,
-                rcell,
-                SLICE_CAP,
-                True,
-            )
-            judged += int(jd.sum())
-            for k in range(psi.shape[0]):
-                n, p = int(count[k]), int(pend[k])
-                if not n:
-                    continue
-                cells = out[k, :n]
-                b = np.empty((n, 3, 2))
-                b[:, :2] = cells
-                b[:, 2] = psi[k]
-                if p:
-                    kept.append(b[: n - p])
-                    pending.append(b[n - p :])
-                else:
-                    kept.append(b)
+        roots_k = np.stack([r[:2] for r, _ in part])
+        psi = np.array([sl for _, sl in part])
+        out, count, pend, jd = slices_kernel(
+            kernel_array(roots_k),
+            kernel_array(psi),
+            hc.gam,
+            hc.disp,
+            hc.fix_node,
+            hc.fix_boxes,
+            problem.q,
+            float(eps[0]),
+            float(eps[1]),
+            use_road,
+            s,
+            rx0,
+            ry0,
+            rcell,
+            SLICE_CAP,
+        )
+        judged += int(jd.sum())
+        for k in range(psi.shape[0]):
+            n, p = int(count[k]), int(pend[k])
+            if not n:
+                continue
+            b = np.empty((n, 3, 2))
+            b[:, :2] = out[k, :n]
+            b[:, 2] = psi[k]
+            kept.append(b[: n - p])
+            if p:
+                pending.append(b[n - p :])
         slowest = max(slowest, time.perf_counter() - tc)
     for r, sl in work[i:]:
         b = r.copy()

@@ -134,19 +134,14 @@ class HorizonProblem:
         )
 
     def split(self, x0: Array, n: int) -> list[Array]:
-        """The initial domain cut into at most ``n`` chunks for the worker pool: one box (3, 2) into
-        heading pieces, each a whole number of ε_ψ-wide slices; boxes (k, 3, 2) (one per heading
-        slice, from a prior) into groups of consecutive boxes."""
-        if np.ndim(x0) == 3:
-            return [g for g in np.array_split(np.asarray(x0, dtype=float), min(n, len(x0))) if len(g)]
-        lo, hi = float(x0[2, 0]), float(x0[2, 1])
-        m = max(1, math.ceil((hi - lo) / float(self.eps[2]) * (1.0 - 1e-12)))
-        edges = [*heading_slices(lo, hi, (hi - lo) / m)[:, 0].tolist(), hi]
-        cut = np.unique(np.linspace(0, m, min(n, m) + 1).round().astype(int))
-        out = np.repeat(np.asarray(x0, dtype=float)[None], cut.size - 1, axis=0)
-        out[:, 2, 0] = [edges[i] for i in cut[:-1]]
-        out[:, 2, 1] = [edges[i] for i in cut[1:]]
-        return [b[None] for b in out]
+        """The initial domain (3, 2), or boxes (k, 3, 2) one per heading slice from a prior, as at most
+        ``n`` chunks for the worker pool: its ε_ψ-wide heading slices in groups of consecutive ones."""
+        boxes = iv.as_boxes(np.asarray(x0, dtype=float))
+        if boxes.shape[0] == 1:
+            sl = heading_slices(boxes[0, 2, 0], boxes[0, 2, 1], float(self.eps[2]))
+            boxes = np.repeat(boxes, sl.shape[0], axis=0)
+            boxes[:, 2] = sl
+        return [g for g in np.array_split(boxes, min(n, boxes.shape[0]))]
 
     def job(self, job_id: str, vehicle: str, boxes: Array, budget_s: float, max_boxes: int) -> SiviaJob:
         return SiviaJob(
