@@ -17,9 +17,7 @@ from shared.map.drivable import DrivableMap
 from shared.map.pose_road import pose_road
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import load_scenario
-from tests.test_horizon import setup_round, x0_around
-
-EPS = np.array([0.5, 0.5, math.radians(2.0)])
+from tests.test_horizon import EPS, round_problem, x0_around
 
 
 @pytest.fixture(scope="module")
@@ -33,22 +31,12 @@ def road(run):
     return road, raster
 
 
-def problem(run, now, seed, wrong=(), q=1, macro=10, eps=EPS, every=30, span=300):
-    odo, fix_t, boxes, truth, _ = setup_round(run, now, span=span, every=every, seed=seed)
+def problem(run, now, seed, wrong=()):
+    """A round of paris-short (the road raster in it) with the fixes ``wrong`` moved 8–20 m off."""
+    p, truth = round_problem(run, now, seed, raster_cell=0.25)
     rng = np.random.default_rng(seed + 100)
-    for k in wrong:  # a fix moved off the truth by 8–20 m
-        boxes[k] += rng.choice([-1.0, 1.0], 2)[:, None] * rng.uniform(8.0, 20.0, 2)[:, None]
-    p = HorizonProblem(
-        t=float(odo[-1, 0]),
-        odom=odo,
-        bounds=run.scenario.odometry.bounds(),
-        fix_t=fix_t,
-        fixes=boxes,
-        q=q,
-        eps=eps,
-        macro=macro,
-        raster_cell=0.25,
-    )
+    for k in wrong:
+        p.fixes[k] += rng.choice([-1.0, 1.0], 2)[:, None] * rng.uniform(8.0, 20.0, 2)[:, None]
     return p, truth
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from shared.estimators.horizon import HorizonProblem
 from shared.estimators.horizon_contractor import HorizonContractor
 from shared.intervals import interval as iv
 from shared.intervals.sivia import DimensionFirst, LargestFirst, sivia
@@ -27,6 +28,22 @@ def setup_round(run, now: int, span: int = 300, every: int = 30, half: float = 3
     boxes = np.stack([centre - half, centre + half], axis=-1)
     truth = np.array([tr.e[now], tr.n[now], tr.psi[now]])
     return odo[idx[0] : now + 1], tr.t[idx], boxes, truth, idx
+
+
+def round_problem(run, now: int, seed: int = 0, **fields) -> tuple[HorizonProblem, np.ndarray]:
+    """The round of :func:`setup_round` (q = 1, ε 0.5 m / 2°) as a :class:`HorizonProblem`, with
+    ``fields`` overriding its defaults; and the true pose."""
+    odo, fix_t, boxes, truth, _ = setup_round(run, now, seed=seed)
+    base = {"q": 1, "eps": EPS}
+    p = HorizonProblem(
+        t=float(odo[-1, 0]),
+        odom=odo,
+        bounds=run.scenario.odometry.bounds(),
+        fix_t=fix_t,
+        fixes=boxes,
+        **{**base, **fields},
+    )
+    return p, truth
 
 
 def x0_around(truth, half=20.0):

@@ -19,7 +19,7 @@ from shared.transport.bus import Bus, BusError
 from shared.transport.pool import WorkerPool
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import load_scenario
-from tests.test_horizon import setup_round, x0_around
+from tests.test_horizon import EPS, round_problem, x0_around
 
 
 @pytest.fixture(scope="module")
@@ -32,26 +32,12 @@ def serve_map(bus: Bus, run) -> None:
     bus.queryable(keys.map_key(msg.map_id), lambda _req: msg)
 
 
-EPS = (0.5, 0.5, np.radians(2.0))
-
-
 def problem_at(
     run, now: int, eps=EPS, macro: int = 10, method: str = "slices"
 ) -> tuple[HorizonProblem, np.ndarray]:
-    odo, fix_t, boxes, truth, _ = setup_round(run, now)
-    p = HorizonProblem(
-        t=float(odo[-1, 0]),
-        odom=odo,
-        bounds=run.scenario.odometry.bounds(),
-        fix_t=fix_t,
-        fixes=boxes,
-        q=1,
-        eps=np.asarray(eps, dtype=float),
-        macro=macro,
-        map_id=run.city.map_id,
-        method=method,
+    return round_problem(
+        run, now, eps=np.asarray(eps, dtype=float), macro=macro, map_id=run.city.map_id, method=method
     )
-    return p, truth
 
 
 def covers(boxes: np.ndarray, truth: np.ndarray) -> bool:

@@ -66,16 +66,23 @@ def clean_fixes(run, r: float, every: int = 30, half: float = 3.0, seed: int = 4
     return out
 
 
+def moved(bad_t: float, by: float = 25.0):
+    """A fix filter that moves the fix of time ``bad_t`` ``by`` metres off in e and n."""
+
+    def inject(_i: int, fix: Fix) -> Fix:
+        if fix.t != bad_t:
+            return fix
+        h = fix.hull.copy()
+        h[:4] += by
+        return fix.model_copy(update={"hull": h})
+
+    return inject
+
+
 def test_one_wrong_fix_q1_keeps_the_truth_and_names_it_q0_excludes_it(offline_run):
     run, _ = offline_run("paris-short")
     bad_t = run.epochs[96].t  # a fix in the middle of the buffer at the last round
-
-    def inject(i, fix):
-        if fix.t == bad_t:
-            h = fix.hull.copy()
-            h[:4] += 25.0  # 25 m off in e and n
-            return fix.model_copy(update={"hull": h})
-        return fix
+    inject = moved(bad_t)
 
     first = {}
     for q in (0, 1):
@@ -157,13 +164,7 @@ def test_a_wrong_new_fix_excluded_at_q0_keeps_the_prior(offline_run):
     fixes = clean_fixes(run, cfg.r, half=8.0)  # boxes wider than the domain the history makes
     ok_t = [f.t for f in fixes if f.status == "ok"]
     bad_t = ok_t[len(ok_t) * 3 // 4]
-
-    def inject(i, fix):
-        if fix.t == bad_t:
-            h = fix.hull.copy()
-            h[:4] += 25.0  # 25 m off in e and n
-            return fix.model_copy(update={"hull": h})
-        return fix
+    inject = moved(bad_t)
 
     recs = list(robust_rounds(run, fixes, cfg, every=1, budget_s=2.0, fix_filter=inject))
     i = next(k for k, r in enumerate(recs) if bad_t in r.pose.dropped_t)
