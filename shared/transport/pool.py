@@ -149,13 +149,12 @@ class WorkerPool:
         if not workers:
             self.counts["local_rounds"] += 1
             return self.local(problem, x0, budget_s)
-        # the frontier: a few levels in this process, stopped at about chunks_per_worker jobs per worker
         n_chunks = self.chunks_per_worker * len(workers)
         if problem.method == "slices":  # the chunks are heading slices: nothing to solve first
             done: list[Array] = []
             chunks = problem.split(x0, n_chunks)
             n_pre = n_pre_processed = 0
-        else:
+        else:  # the frontier: a few levels in this process, stopped at about n_chunks boxes
             pre = problem.solve(
                 x0, self.local.road, self.local.raster, budget_s=0.25 * budget_s, max_boxes=4 * n_chunks
             )
