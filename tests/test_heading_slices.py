@@ -88,9 +88,12 @@ def test_every_pose_the_sampler_finds_consistent_is_in_the_domain(run, road, now
     occ = (raster.occupancy, raster.x0, raster.y0, raster.cell) if with_road else None
     poses = np.concatenate([sample_consistent(p, truth, 4000, rng, occ) for _ in range(3)])
     assert poses.shape[0] >= 20, "the sampler found too few consistent poses to say anything"
-    missed = [x for x in poses if not pose_contains(sp.boxes, x)]
-    assert not missed, f"{len(missed)} of {poses.shape[0]} consistent poses lost, e.g. {missed[0]}"
-    assert pose_contains(sp.boxes, truth)
+    # the same domain given as one initial box per slice, as a prior gives it
+    per_slice = hs.solve_slices(p, np.concatenate(p.split(x0_around(truth), 10**6)), contractor, raster)
+    for boxes in (sp.boxes, per_slice.boxes):
+        missed = [x for x in poses if not pose_contains(boxes, x)]
+        assert not missed, f"{len(missed)} of {poses.shape[0]} consistent poses lost, e.g. {missed[0]}"
+        assert pose_contains(boxes, truth)
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -119,9 +122,10 @@ def test_a_budget_keeps_the_unsolved_slices_whole(run, road):
     sp = hs.solve_slices(p, x0_around(truth), contractor, raster, budget_s=1e-9, chunk=4)
     assert sp.stopped_by == "time" and sp.n_pending > 0
     assert pose_contains(sp.boxes, truth)
-    # every slice of the initial domain is there, solved or whole
-    pend = sp.pending
-    assert np.isclose(pend[:, 2, 1] - pend[:, 2, 0], pend[0, 2, 1] - pend[0, 2, 0]).all()
+    # every slice of the initial domain is there, whole: 180 of 2°, covering [ψ − π, ψ + π]
+    pend = sp.pending[np.argsort(sp.pending[:, 2, 0])]
+    assert sp.n_pending == 180 and (pend[1:, 2, 0] == pend[:-1, 2, 1]).all()
+    assert pend[0, 2, 0] == truth[2] - np.pi and pend[-1, 2, 1] == truth[2] + np.pi
 
 
 def test_a_full_slice_keeps_its_pending_cells(run, road, monkeypatch):
