@@ -47,6 +47,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         record=args.record,
         scenario=args.scenario,
         vehicles=args.vehicles,
+        pose_gap_s=args.pose_gap,
     )
 
 
@@ -688,6 +689,12 @@ def parser() -> argparse.ArgumentParser:
     up.add_argument("--duration", type=float, help="stop after this many seconds")
     up.add_argument("--ready-timeout", type=float, default=60.0, help="seconds each process has to come up")
     up.add_argument("--quiet", action="store_true", help="do not stream the processes' logs")
+    up.add_argument(
+        "--pose-gap",
+        type=float,
+        default=5.0,
+        help="seconds without a pose (while the feeder runs) that make the run not healthy (default 5)",
+    )
     up.add_argument(
         "--record", action="store_true", help="record the run into its folder (then: setloc report RUN_DIR)"
     )

@@ -22,9 +22,11 @@ A fleet (``setloc up --vehicles car1,car2``) runs one copy of every process whos
 ``<vehicle>/`` with its own ``run.json``), and one of every other process (the router, the worker
 pool) for all of them. The run is complete when every ``ends_run`` process has exited cleanly.
 
-Exit codes: 0 the run was healthy (every process started and stopped cleanly); 1 a process crashed
-(or had to be killed) while running; 2 the stack could not start (bad stack file, a process that
-exited or did not announce liveliness in time — named, with its last log lines).
+Exit codes: 0 the run was healthy (every process started and stopped cleanly, and no vehicle's pose
+stream stopped for more than ``pose_gap_s`` once it had begun, while its feeder still ran); 1 a process
+crashed (or had to be killed) while running, or a pose stream stopped; 2 the stack could not start
+(bad stack file, a process that exited or did not announce liveliness in time — named, with its last
+log lines).
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from shared.protocol import keys
 from shared.protocol.config import explain, load_config
+from shared.protocol.messages import PoseDomain
 from shared.transport.bus import Bus, BusConfig, stop_event
 
 STACKS_DIR = Path(__file__).with_name("stacks")
@@ -148,8 +151,14 @@ class Launcher:
         record: bool = False,
         scenario: str | None = None,
         fleet: list[str] | None = None,
+        pose_gap_s: float = 5.0,
     ) -> None:
         self.stack = stack
+        self.pose_gap_s = pose_gap_s
+        self._pose_lock = threading.Lock()
+        self._last_pose: dict[str, float] = {}  # vehicle → monotonic time of its last pose
+        self._pose_gaps: dict[str, list[float]] = {}  # vehicle → the gaps over pose_gap_s (s)
+        self._stopped: set[str] = set()  # vehicles whose pose stream is stopped now
         self.vehicle = keys.check_vehicle(vehicle)
         self.is_fleet = fleet is not None
         self.fleet = [keys.check_vehicle(v) for v in (fleet or [vehicle])]
@@ -314,6 +323,7 @@ class Launcher:
                 self._report()
                 return 2
             self.say(f"stack is up ({len(self.children)} processes); Ctrl-C stops it")
+            bus.subscribe(f"{keys.ROOT}/*/pose", PoseDomain, self._on_pose)
             t_end = time.monotonic() + duration_s if duration_s else None
             while not stop.is_set():
                 if t_end is not None and time.monotonic() >= t_end:
@@ -323,14 +333,47 @@ class Launcher:
                 if state != "running":
                     healthy = state == "finished"
                     break
+                self._watch_poses()
                 stop.wait(0.1)
             self.say("stopping")
             if not self._stop_all():
                 healthy = False
+            now = time.monotonic()
+            for v in sorted(self._stopped):  # still stopped when the run ended
+                self._pose_gaps.setdefault(v, []).append(now - self._last_pose[v])
+            if self._pose_gaps:
+                healthy = False
+                for v, gaps in sorted(self._pose_gaps.items()):
+                    self.say(f"pose stream of {v} stopped {len(gaps)} time(s), longest {max(gaps):.1f} s")
         code = 0 if healthy else 1
         self._report()
         self.say("run was healthy" if healthy else "run was NOT healthy")
         return code
+
+    def _on_pose(self, pose: PoseDomain, key: str) -> None:
+        vehicle = keys.parse(key)[0]
+        now = time.monotonic()
+        with self._pose_lock:
+            last = self._last_pose.get(vehicle)
+            self._last_pose[vehicle] = now
+            if vehicle in self._stopped and last is not None:
+                self._stopped.discard(vehicle)
+                self._pose_gaps.setdefault(vehicle, []).append(now - last)
+                self.say(f"pose stream of {vehicle} resumed after {now - last:.1f} s (t = {pose.t:.2f} s)")
+
+    def _feeding(self, vehicle: str) -> bool:
+        """Whether a process that ends the run for ``vehicle`` (its feeder) still runs."""
+        return any(c.spec.ends_run and c.vehicle == vehicle and c.state != "finished" for c in self.children)
+
+    def _watch_poses(self) -> None:
+        """Say when a vehicle's pose stream stops (no pose for ``pose_gap_s`` while its feeder runs)."""
+        now = time.monotonic()
+        with self._pose_lock:
+            for vehicle, last in self._last_pose.items():
+                if vehicle in self._stopped or now - last <= self.pose_gap_s or not self._feeding(vehicle):
+                    continue
+                self._stopped.add(vehicle)
+                self.say(f"pose stream of {vehicle} stopped: no pose for {now - last:.1f} s")
 
     def _supervise(self, bus: Bus, stop: threading.Event) -> str:
         """Check every process once; restart by policy. "running", "finished" (a process that ends the
@@ -390,6 +433,7 @@ def up(
     record: bool = False,
     scenario: str | None = None,
     vehicles: list[str] | None = None,
+    pose_gap_s: float = 5.0,
 ) -> int:
     """Entry point of ``setloc up`` (``vehicles``: a fleet on one stack)."""
     from shared.transport.service import ServiceConfig
@@ -408,6 +452,7 @@ def up(
             record=record,
             scenario=scenario,
             fleet=vehicles,
+            pose_gap_s=pose_gap_s,
         )
     except (StackError, keys.InvalidKey) as err:
         print(f"setloc up: {err}", file=sys.stderr)

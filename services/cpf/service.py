@@ -34,9 +34,13 @@ class CpfService(Service):
         )
         self.lock = threading.Lock()
         self.pub = self.bus.publisher(keys.stream(cfg.vehicle, "cpf/pose"), PoseDomain)
-        self.bus.subscribe(keys.stream(cfg.vehicle, "odom"), Odometry, self._on_message)
-        self.bus.subscribe(keys.stream(cfg.vehicle, "gnss/epoch"), GnssEpoch, self._on_message)
+        self.subscribe_data("odom", Odometry, self._on_message)
+        self.subscribe_data("gnss/epoch", GnssEpoch, self._on_message)
         self.log.info("%d particles, ±%.2fσ bounds", cfg.cpf.particles, cfg.cpf.k_sigma)
+
+    def on_clock_reset(self) -> None:
+        with self.lock:
+            self.core.reset()
 
     def _on_message(self, msg: Odometry | GnssEpoch, _key: str) -> None:
         if self.stop.is_set():

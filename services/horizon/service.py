@@ -63,8 +63,9 @@ class HorizonService(Service):
         self.odo_in: collections.deque[Odometry] = collections.deque()
         self.fix_in: collections.deque[Fix] = collections.deque()
         self.wake = threading.Event()
-        self.bus.subscribe(keys.stream(cfg.vehicle, "odom"), Odometry, self._on_odometry)
-        self.bus.subscribe(keys.stream(cfg.vehicle, "fix"), Fix, self._on_fix)
+        self.reset_due = threading.Event()  # the data clock was reset: the round thread starts again
+        self.subscribe_data("odom", Odometry, self._on_odometry)
+        self.subscribe_data("fix", Fix, self._on_fix)
 
     def warm_up(self) -> None:
         self.stage.core.warm_up()
@@ -87,6 +88,12 @@ class HorizonService(Service):
         if self.worker_pool is not None:
             self.worker_pool.close()
 
+    def on_clock_reset(self) -> None:
+        self.odo_in.clear()
+        self.fix_in.clear()
+        self.reset_due.set()
+        self.wake.set()
+
     def _on_odometry(self, odo: Odometry, _key: str) -> None:
         self.odo_in.append(odo)  # deque appends are atomic; the round thread drains them
 
@@ -100,6 +107,9 @@ class HorizonService(Service):
             if not self.wake.wait(0.2):
                 continue
             self.wake.clear()
+            if self.reset_due.is_set():
+                self.reset_due.clear()
+                self.stage.reset()
             fixes = []  # the fixes first: odometry that came meanwhile is then in for their round
             while self.fix_in:
                 fixes.append(self.fix_in.popleft())

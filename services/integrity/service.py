@@ -7,10 +7,13 @@ odometry periods: published from a timer, since no pose comes to carry it), ``ro
 pose's robust estimate is older than ``robust_stale_s``), ``deadline_miss`` (the last robust round
 was cut by its deadline), ``workers_lost``, ``positioner_inconsistent`` (share of inconsistent fixes
 over the last ``fix_window`` above ``inconsistent_rate``), ``gone:<service>/<instance>`` (a
-liveliness token of the vehicle or of the pool vanished). In simulation (a ``truth`` stream) it adds
-the true horizontal error, whether the truth is inside the domain, and the running counts of the
-Stanford-diagram regions and of misleading information, by the rules of
-:mod:`shared.integrity.monitor` (the report applies the same ones).
+liveliness token of the vehicle or of the pool vanished), ``clock_<kind>:<stream>`` (a message of
+that stream whose data time the data clock rejected in the last ten seconds: ``future``, ``stale``,
+``backwards``, ``repeat``; :mod:`shared.protocol.clock`) and ``clock_reset`` (the streams' clock
+started again, e.g. a feeder restarted at zero: the state built on the old one was dropped). In
+simulation (a ``truth`` stream) it adds the true horizontal error, whether the truth is inside the
+domain, and the running counts of the Stanford-diagram regions and of misleading information, by
+the rules of :mod:`shared.integrity.monitor` (the report applies the same ones).
 """
 
 from __future__ import annotations
@@ -51,11 +54,11 @@ class IntegrityService(Service):
         self.odo_period = cfg.odometry_period_s
         self.latest: Integrity | None = None
         self.pub = self.bus.publisher(keys.stream(v, "integrity"), Integrity)
-        self.bus.subscribe(keys.stream(v, "pose"), PoseDomain, self._on_pose)
-        self.bus.subscribe(keys.stream(v, "pose/robust"), PoseDomain, self._locked(self.core.on_robust))
-        self.bus.subscribe(keys.stream(v, "fix"), Fix, self._locked(self.core.on_fix))
-        self.bus.subscribe(keys.stream(v, "truth"), Truth, self._locked(self.core.on_truth))
-        self.bus.subscribe(keys.stream(v, "odom"), Odometry, self._on_odometry)
+        self.subscribe_data("pose", PoseDomain, self._on_pose)
+        self.subscribe_data("pose/robust", PoseDomain, self._locked(self.core.on_robust))
+        self.subscribe_data("fix", Fix, self._locked(self.core.on_fix))
+        self.subscribe_data("truth", Truth, self._locked(self.core.on_truth))
+        self.subscribe_data("odom", Odometry, self._on_odometry)
         self.bus.watch(keys.alive_all(v), self._on_token)
         self.bus.watch(keys.alive_all(keys.POOL), self._on_token)
         self.bus.queryable(keys.stream(v, "integrity"), self._answer)
@@ -81,8 +84,14 @@ class IntegrityService(Service):
                 self.odo_period = 0.9 * self.odo_period + 0.1 * (odo.t - self.last_odo_t)
             self.last_odo_t = odo.t
 
+    def on_clock_reset(self) -> None:
+        with self.lock:
+            self.core.reset()
+            self.last_odo_t = None
+
     def _gone(self) -> list[str]:
-        return [f"gone:{g}" for g in sorted(self.gone)]
+        """The alarms only this process knows: services gone, and the data clock's faults."""
+        return [f"gone:{g}" for g in sorted(self.gone)] + self.clock.alarms()
 
     def _on_pose(self, pose: PoseDomain, _key: str) -> None:
         self.counters.inc("in")

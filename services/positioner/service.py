@@ -46,14 +46,20 @@ class PositionerService(Service):
         )
         self.fix_pub = self.bus.publisher(keys.stream(cfg.vehicle, "fix"), Fix, block=True)
         self.queue: queue.Queue[GnssEpoch] = queue.Queue(maxsize=cfg.queue_depth)
-        self.bus.subscribe(keys.stream(cfg.vehicle, "gnss/epoch"), GnssEpoch, self._on_epoch)
-        self.bus.subscribe(keys.stream(cfg.vehicle, "pose"), PoseDomain, lambda p, _k: self.core.on_pose(p))
+        self.reset_due = threading.Event()  # the data clock was reset: the epoch thread starts again
+        self.subscribe_data("gnss/epoch", GnssEpoch, self._on_epoch)
+        self.subscribe_data("pose", PoseDomain, lambda p, _k: self.core.on_pose(p))
 
     def warm_up(self) -> None:
         self.core.warm_up()
 
     def start(self) -> None:
         threading.Thread(target=self._work, name="positioner", daemon=True).start()
+
+    def on_clock_reset(self) -> None:
+        with self.queue.mutex:
+            self.queue.queue.clear()
+        self.reset_due.set()
 
     def _on_epoch(self, epoch: GnssEpoch, _key: str) -> None:
         self.counters.inc("in")
@@ -70,6 +76,9 @@ class PositionerService(Service):
                 epoch = self.queue.get(timeout=0.2)
             except queue.Empty:
                 continue
+            if self.reset_due.is_set():
+                self.reset_due.clear()
+                self.core.reset()
             t0 = time.perf_counter()
             try:
                 fix = self.core.on_epoch(epoch)

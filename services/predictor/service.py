@@ -52,8 +52,8 @@ class PredictorService(Service):
         self.core_lock = threading.Lock()  # odometry and robust estimates come on two callback threads
         self.pub = self.bus.publisher(keys.stream(cfg.vehicle, "pose"), PoseDomain)
         # handled right in the subscribers' callbacks: a hop to another thread costs a wake-up per sample
-        self.bus.subscribe(keys.stream(cfg.vehicle, "odom"), Odometry, self._on_message)
-        self.bus.subscribe(keys.stream(cfg.vehicle, "pose/robust"), PoseDomain, self._on_message)
+        self.subscribe_data("odom", Odometry, self._on_message)
+        self.subscribe_data("pose/robust", PoseDomain, self._on_message)
         self.bus.queryable(keys.stream(cfg.vehicle, "pose"), self._answer)
         if cfg.probe:
             root = f"{keys.ROOT}/{cfg.vehicle}/probe"
@@ -61,6 +61,13 @@ class PredictorService(Service):
 
     def warm_up(self) -> None:
         self.core.warm_up()
+
+    def on_clock_reset(self) -> None:
+        with self.core_lock:
+            self.core.reset()
+        with self.ring_lock:
+            self.ring.clear()
+            self.ring_t.clear()
 
     def _on_message(self, msg: Odometry | PoseDomain, _key: str) -> None:
         cfg: PredictorServiceConfig = self.config  # type: ignore[assignment]

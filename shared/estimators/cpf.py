@@ -200,6 +200,12 @@ class ConstrainedParticleFilter:
         }
         self.far = 0  # consecutive GPS fixes far from every particle
 
+    def reset(self) -> None:
+        """Start again from the next GPS fix: the data clock changed."""
+        self.x = self.w = None
+        self.t = self.last_odo = self.last_gps_t = None
+        self.far = 0
+
     # -- GPS ------------------------------------------------------------------------------------------
     def gps_fix(self, epoch: GnssEpoch) -> tuple[Array, Array, frozenset[str]] | None:
         """The GPS solver of Alg. 1 line 4: (e, n), its 2×2 covariance and the PRNs used, or None

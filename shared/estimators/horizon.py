@@ -261,6 +261,13 @@ class RobustEstimator:
         if self.raster is not None:
             self.raster.warm_up()
 
+    def reset(self) -> None:
+        """Forget the horizon (fixes, odometry, the last domain): the data clock changed."""
+        self.positions = PositionBuffer(self.config.o, self.config.density)
+        self.odometry = OdometryBuffer()
+        self.last = None
+        self.last_round = None
+
     def local_solver(self) -> LocalSolver:
         return LocalSolver(self.road, self.raster, self.config.max_boxes)
 

@@ -102,6 +102,12 @@ class HorizonStage:
     def warm_up(self) -> None:
         self.core.warm_up()
 
+    def reset(self) -> None:
+        """Start again from nothing: the data clock changed."""
+        self.core.reset()
+        self.next_round_t = -math.inf
+        self.offered_t = -math.inf
+
     def on_odometry(self, odo: Odometry) -> bool:
         ok = self.core.on_odometry(odo)
         if not ok:

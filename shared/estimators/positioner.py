@@ -145,6 +145,11 @@ class Positioner:
         self.last_q = config.q if config else 0
         self.last_measurement_risk: float | None = None
 
+    def reset(self) -> None:
+        """Forget the pose prior and the receiver clocks: the data clock changed."""
+        self.pose = None
+        self.clock = {}
+
     def warm_up(self) -> None:
         """Compile the kernels (numba caches them on disk) before the first real epoch."""
         if self.road is not None:

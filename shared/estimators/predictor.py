@@ -157,6 +157,11 @@ class Predictor:
         self.fresh = False  # a robust estimate was taken since the last pose
         self.counts = {"odometry": 0, "out_of_order": 0, "catch_ups": 0, "stale_robust": 0, "emptied": 0}
 
+    def reset(self) -> None:
+        """Forget the state and the odometry buffer: the data clock changed."""
+        self.odo = _Odo()
+        self.boxes, self.t, self.robust, self.fresh = None, None, None, False
+
     def warm_up(self) -> None:
         b = np.array([[[0.0, 1.0], [0.0, 1.0], [0.0, 0.1]]])
         gam, disp = self._segments(np.array([[0.0, 1.0, 0.0], [0.05, 1.0, 0.0]]))

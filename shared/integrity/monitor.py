@@ -104,6 +104,12 @@ class IntegrityMonitor:
         self.truth: collections.deque[Truth] = collections.deque()
         self.last_robust: PoseDomain | None = None
 
+    def reset(self) -> None:
+        """Forget the truth and the last robust estimate (the counts stay): the data clock changed."""
+        self.truth_t.clear()
+        self.truth.clear()
+        self.last_robust = None
+
     def on_fix(self, fix: Fix) -> None:
         self.fixes.append(fix.status)
 

@@ -19,14 +19,16 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from shared.protocol import keys
+from shared.protocol.clock import ClockConfig, DataClock
 from shared.protocol.config import ConfigError, load_config
 from shared.protocol.counters import Counters
-from shared.protocol.messages import ServiceStatus
+from shared.protocol.messages import Message, ServiceStatus
 from shared.transport.bus import Bus, BusConfig, BusError, Request, stop_event
 
 
@@ -41,6 +43,7 @@ class ServiceConfig(BaseModel):
     log_format: Literal["text", "json"] = "text"
     status_period_s: float = Field(1.0, gt=0.0)
     bus: BusConfig = BusConfig()
+    clock: ClockConfig = ClockConfig()  # the data clock's checks of every data stream's times
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -103,6 +106,7 @@ class Service:
         self.bus = bus
         self.log = log or logging.getLogger(f"setloc.{self.name}")
         self.counters = Counters()
+        self.clock = DataClock(config.clock)
         self.started = time.monotonic()
         self.stop = threading.Event()
         self.exit_code = 0  # what main() returns after a stop; a service that failed sets it
@@ -125,6 +129,31 @@ class Service:
 
     def teardown(self) -> None:
         """Release what :meth:`setup` took beyond bus entities (which the bus closes)."""
+
+    def on_clock_reset(self) -> None:
+        """The data clock was reset (:mod:`shared.protocol.clock`): drop every state built on the old
+        one. Called on the subscriber thread, before the message that reset it is delivered."""
+
+    # -- data streams -----------------------------------------------------------------------------------
+    def subscribe_data(self, name: str, model: type[Message], callback: Callable[[Any, str], None]) -> None:
+        """Subscribe to the vehicle's data stream ``name`` (e.g. ``"odom"``) through the data clock: a
+        message whose time the clock rejects is counted as a drop (``clock <kind> on <name>``) and not
+        delivered; a reset of the clock calls :meth:`on_clock_reset` first."""
+
+        def checked(msg: Message, key: str) -> None:
+            verdict = self.clock.check(name, msg.t)
+            if verdict.reset:
+                self.log.warning(
+                    "%s (on %s): the state built on the old clock is dropped", verdict.detail, name
+                )
+                self.counters.inc("clock_resets")
+                self.on_clock_reset()
+            elif not verdict.ok:
+                self.bus.drops.drop(f"clock {verdict.kind} on {name}", verdict.detail)
+                return
+            callback(msg, key)
+
+        self.bus.subscribe(keys.stream(self.config.vehicle, name), model, checked)
 
     # -- keys and status --------------------------------------------------------------------------------
     @property
