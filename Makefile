@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 DEMO_DIR ?= runs/demo
 
-.PHONY: venv demo test test-multihost test-real test-fast lint format bench clean
+.PHONY: venv demo test test-multihost test-real test-soak test-fast lint format bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "setloc needs Python >= 3.11"'
@@ -40,6 +40,11 @@ test-multihost: $(STAMP)
 test-real: $(STAMP)
 	@$(PY) -m pytest -m realdata tests; code=$$?; \
 	if [ $$code -eq 5 ]; then echo "make test-real: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
+
+# the slower suite: reliability over minutes of data or of running (sensor outages, router restarts, a soak)
+test-soak: $(STAMP)
+	@$(PY) -m pytest -m soak -s tests; code=$$?; \
+	if [ $$code -eq 5 ]; then echo "make test-soak: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
 
 # ruff, then the import layering contracts of .importlinter (no cache directory left behind)
 lint: $(STAMP)

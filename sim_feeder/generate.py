@@ -53,10 +53,13 @@ class SimRun:
         )
 
     def events(self) -> Iterator[tuple[float, str, Message]]:
-        """(t, stream, message) in publication order: at each odometry time, odometry, truth, then GNSS."""
+        """(t, stream, message) in publication order: at each odometry time, odometry, truth, then GNSS.
+        The odometry samples of the scenario's ``[odometry] gaps`` are left out."""
         step = round(self.scenario.odometry.rate_hz / self.scenario.gnss.rate_hz)
+        gaps = self.scenario.odometry.gaps
         for k, (odo, tru) in enumerate(zip(self.odometry, self.truth, strict=True)):
-            yield odo.t, "odom", odo
+            if not any(a <= odo.t < b for a, b in gaps):
+                yield odo.t, "odom", odo
             yield tru.t, "truth", tru
             if k % step == 0:
                 ep = self.epochs[k // step]

@@ -11,7 +11,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shared.protocol.config import explain, merge_tree
 
@@ -23,6 +23,16 @@ NonNeg = Annotated[float, Field(ge=0.0)]
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+def _intervals(spans: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    for a, b in spans:
+        if not 0.0 <= a < b:
+            raise ValueError(f"[{a}, {b}] is not a time interval (0 ≤ start < end, s)")
+    return sorted(spans)
+
+
+Spans = Annotated[list[tuple[float, float]], AfterValidator(_intervals)]
 
 
 class CityConfig(_Section):
@@ -95,6 +105,7 @@ class GnssConfig(_Section):
     clock_bias_m: tuple[float, float] = (-3.0e4, 3.0e4)  # initial receiver clock bias (c·dt), uniform
     clock_drift_mps: tuple[float, float] = (-1.0, 1.0)
     clock_walk_mps: NonNeg = 0.02  # random walk of the bias, m/√s
+    outages: Spans = []  # [start, end) s: no satellite tracked (a tunnel); the epochs come, empty
 
 
 class OdometryConfig(_Section):
@@ -105,6 +116,7 @@ class OdometryConfig(_Section):
     speed_noise_max: NonNeg = 0.03  # m/s, uniform noise
     gyro_bias_max: NonNeg = 0.002  # rad/s, constant bias
     gyro_noise_max: NonNeg = 0.002  # rad/s, uniform noise
+    gaps: Spans = []  # [start, end) s: no odometry sample published (a sensor or its link down)
 
     def bounds(self) -> dict[str, float]:
         """Bounds an estimator should assume.

@@ -92,6 +92,8 @@ def simulate_gnss(
     loss = g.nlos_cn0_loss[0] + draws[:, 2] * (g.nlos_cn0_loss[1] - g.nlos_cn0_loss[0])
     cn0[bi, bs] -= loss
     tracked = above & (~blocked | nlos) & (cn0 >= g.cn0_track)
+    for a, b in g.outages:  # a tunnel: nothing tracked
+        tracked[(t_ep >= a) & (t_ep < b)] = False
     # errors
     white_sigma = g.sigma_at_45 * 10.0 ** ((45.0 - cn0) / 20.0)
     white = rng.normal(0.0, 1.0, above.shape) * white_sigma

@@ -8,6 +8,7 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from shared.intervals.interval import pose_contains
@@ -117,3 +118,44 @@ def test_a_jump_for_good_is_adopted_as_a_new_clock(bus, router, procs, wait_for,
     assert jumped[0] >= jump_s + 0.05 * 75, "adopted before the confirmation time"
     [(_, st)] = bus.get(keys.status(V, "predictor", "0"), ServiceStatus, timeout=5, wait=True)
     assert st.counters.get("clock_resets") == 1 and st.drops.get("clock future on odom", 0) >= 30
+
+
+def test_a_recorder_killed_outright_loses_at_most_its_flush_period(bus, router, procs, tmp_path):
+    """SIGKILL mid-run: the log reads back with everything sent until flush_period_s (0.5 s) before
+    the kill, in order, nothing else; ``setloc report`` reads the folder."""
+    from shared.protocol.messages import Truth
+    from shared.protocol.runlog import read_run, write_info
+    from tests.conftest import setloc_cli
+
+    folder = tmp_path / "run"
+    rec = procs.start("-m", "services.recorder", "--vehicle", V, "--set", f'run_dir="{folder}"')
+    assert bus.wait_alive(keys.alive(V, "recorder", "0"), timeout=60), procs.stop(rec)
+    write_info(folder, kind="realtime", vehicle=V, scenario="synthetic")
+    pubs = {
+        name: bus.publisher(keys.stream(V, name), model, block=True)
+        for name, model in (("odom", Odometry), ("truth", Truth), ("pose", PoseDomain))
+    }
+    assert all(p.wait_matching(10) for p in pubs.values())
+    sent: list[tuple[float, str, float]] = []  # (monotonic, stream, t)
+    box = np.array([[-2.0, 2.0], [-2.0, 2.0], [-0.1, 0.1]])
+    for k in range(80):  # 4 s at 20 Hz, a straight line at 1 m/s
+        t = 0.05 * k
+        pubs["odom"].put(Odometry(t=t, speed=1.0, yaw_rate=0.0))
+        pubs["truth"].put(Truth(t=t, e=t, n=0.0, u=0.0, heading=0.0, speed=1.0))
+        b = box + np.array([[t, t], [0.0, 0.0], [0.0, 0.0]])
+        pubs["pose"].put(PoseDomain(t=t, source="predictor", mode="robust", boxes=b.reshape(1, 6), R=1e-3))
+        sent.append((time.monotonic(), "odom", t))
+        time.sleep(0.05)
+    killed_at = time.monotonic()
+    rec.kill()
+    rec.wait(timeout=10)
+    run = read_run(folder)
+    got = [(keys.parse(k)[1], m.t) for _, k, m in run.records]
+    odo_t = [t for s, t in got if s == "odom"]
+    assert odo_t == sorted(odo_t) and odo_t == [t for _, _, t in sent[: len(odo_t)]], "lost or reordered"
+    must = [t for at, _, t in sent if at < killed_at - 0.5 - 0.2]  # flush period, and scheduling
+    lost_s = (len(sent) - len(odo_t)) * 0.05
+    assert len(odo_t) >= len(must), f"lost {lost_s:.2f} s of odometry"
+    print(f"\nrecorder SIGKILL: {len(odo_t)} of {len(sent)} odometry samples kept, {lost_s:.2f} s lost")
+    report = setloc_cli("report", str(folder))
+    assert report.returncode == 0, report.stdout + report.stderr

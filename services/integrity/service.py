@@ -6,7 +6,8 @@ within it (and the predictor is past initialization). Alarms: ``stale_pose`` (no
 odometry periods: published from a timer, since no pose comes to carry it), ``robust_stale`` (the
 pose's robust estimate is older than ``robust_stale_s``), ``deadline_miss`` (the last robust round
 was cut by its deadline), ``workers_lost``, ``positioner_inconsistent`` (share of inconsistent fixes
-over the last ``fix_window`` above ``inconsistent_rate``), ``gone:<service>/<instance>`` (a
+over the last ``fix_window`` above ``inconsistent_rate``), ``no_fix`` (the last epochs gave no
+position: a tunnel), ``odometry_gap`` (odometry resumed after a gap), ``gone:<service>/<instance>`` (a
 liveliness token of the vehicle or of the pool vanished), ``clock_<kind>:<stream>`` (a message of
 that stream whose data time the data clock rejected in the last ten seconds: ``future``, ``stale``,
 ``backwards``, ``repeat``; :mod:`shared.protocol.clock`) and ``clock_reset`` (the streams' clock
@@ -80,6 +81,7 @@ class IntegrityService(Service):
 
     def _on_odometry(self, odo: Odometry, _key: str) -> None:
         with self.lock:
+            self.core.on_odometry(odo)
             if self.last_odo_t is not None and odo.t > self.last_odo_t:
                 self.odo_period = 0.9 * self.odo_period + 0.1 * (odo.t - self.last_odo_t)
             self.last_odo_t = odo.t

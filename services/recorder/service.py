@@ -3,6 +3,12 @@
 ``<run_dir>/bus.msgpack`` is a stream of msgpack arrays ``[t_received, key, payload]`` holding every
 valid message as it came over the bus; ``<run_dir>/recording.json`` counts them per key, with the
 drops, when the recorder stops. Invalid messages are not written: they are counted and logged.
+
+Flush policy: what was received is handed to the operating system at least every
+``flush_period_s`` (0.5 s) — on the message that finds the last flush older, and from a timer when
+the bus is quiet — so a recorder killed outright (SIGKILL) loses at most that much; the log then
+ends with at most one truncated record, which the readers skip and name (``setloc report`` reads
+such a folder). A power cut can lose what the operating system had not yet written to the disk.
 """
 
 from __future__ import annotations
@@ -12,6 +18,8 @@ import threading
 import time
 from pathlib import Path
 
+from pydantic import Field
+
 from shared.protocol import keys
 from shared.protocol.messages import Message, encode
 from shared.protocol.runlog import RunWriter
@@ -20,7 +28,7 @@ from shared.transport.service import Service, ServiceConfig
 
 class RecorderConfig(ServiceConfig):
     run_dir: str = "runs/latest"
-    flush_period_s: float = 1.0
+    flush_period_s: float = Field(0.5, gt=0.0)
 
 
 class RecorderService(Service):
@@ -28,7 +36,7 @@ class RecorderService(Service):
 
     name = "recorder"
     config_model = RecorderConfig
-    tick_period_s = 1.0
+    tick_period_s = 0.1
 
     def setup(self) -> None:
         cfg: RecorderConfig = self.config  # type: ignore[assignment]
@@ -37,6 +45,7 @@ class RecorderService(Service):
         self._lock = threading.Lock()
         self._file: RunWriter | None = RunWriter(self.run_dir / "bus.msgpack")
         self.per_key: dict[str, int] = {}
+        self.flushed_at = time.monotonic()
         self.bus.subscribe(keys.vehicle_streams(cfg.vehicle), keys.model_for_key, self._on_message)
         self.log.info("recording %s into %s", keys.vehicle_streams(cfg.vehicle), self.run_dir)
 
@@ -47,12 +56,20 @@ class RecorderService(Service):
                 return
             self._file.write_payload(key, payload, t_wall)
             self.per_key[key] = self.per_key.get(key, 0) + 1
+            self._flush_due()
         self.counters.inc("in")
+
+    def _flush_due(self) -> None:
+        """Flush when the last flush is older than ``flush_period_s`` (under the lock)."""
+        cfg: RecorderConfig = self.config  # type: ignore[assignment]
+        now = time.monotonic()
+        if self._file is not None and now - self.flushed_at >= cfg.flush_period_s:
+            self._file.flush()
+            self.flushed_at = now
 
     def tick(self) -> None:
         with self._lock:
-            if self._file is not None:
-                self._file.flush()
+            self._flush_due()
 
     def teardown(self) -> None:
         with self._lock:

@@ -47,6 +47,7 @@ from shared.map.drivable import DrivableMap
 from shared.map.pose_road import pose_road
 from shared.map.raster import RoadRaster
 from shared.map.road import RoadContractor
+from shared.protocol.clock import SampleGaps
 from shared.protocol.messages import Fix, Odometry, PoseDomain, SiviaJob
 
 Array = np.ndarray
@@ -246,7 +247,9 @@ class RobustEstimator:
             "fixes_excluded": 0,
             "outliers": 0,
             "overruns": 0,
+            "odometry_gaps": 0,
         }
+        self.gaps = SampleGaps()
         #: Time kept back from each round's solvers for what follows them (the union, the outlier
         #: test, a loaded machine's scheduling): learnt from the rounds that overran (see estimate).
         self.reserve_s = 0.0
@@ -281,6 +284,12 @@ class RobustEstimator:
         return self.positions.add(fix.t, fix.hull.reshape(3, 2)[:2])
 
     def on_odometry(self, odo: Odometry) -> bool:
+        """Buffer a sample; after an odometry gap the horizon starts again from it (the fixes before
+        the gap cannot be carried across it: the motion over it is unknown)."""
+        newer = not self.odometry.samples or odo.t > self.odometry.samples[-1][0]
+        if newer and self.gaps.observe(odo.t) is not None:
+            self.counts["odometry_gaps"] += 1
+            self.reset()
         return self.odometry.add(odo.t, odo.speed, odo.yaw_rate)
 
     # ------------------------------------------------------------------------------------------------

@@ -115,11 +115,16 @@ class HorizonStage:
         return ok
 
     def offer(self, fixes: Sequence[Fix]) -> bool:
-        """Offer the fixes that arrived since the last round, in order; whether a round is due."""
+        """Offer the fixes that arrived since the last round, in order; whether a round is due: not
+        when none of them has a position (no satellite, a tunnel): a round would bring nothing new,
+        and its domain would pass for a fresh robust one while the fixes age."""
         c, core = self.counters, self.core
         mismatches = core.risk_mismatches
+        usable = False
         for fix in fixes:
-            c.inc(f"fix_{core.on_fix(fix)}")
+            action = core.on_fix(fix)
+            usable |= action != "ignored"
+            c.inc(f"fix_{action}")
         if core.risk_mismatches > mismatches:
             c.inc("alarm_risk_mismatch", core.risk_mismatches - mismatches)
             self.log.warning(
@@ -127,7 +132,9 @@ class HorizonStage:
                 fixes[-1].risk,
                 core.r,
             )
-        if not fixes:
+        if not usable:
+            if fixes:
+                c.inc("rounds_without_fix", len(fixes))
             return False
         self.offered_t = fixes[-1].t
         if fixes[-1].t < self.next_round_t:
@@ -266,6 +273,7 @@ class SmhfPipeline:
                 continue
             yield from judge()
             if isinstance(msg, Odometry):
+                self.monitor.on_odometry(msg)
                 yield from advance(t, inclusive=False)
                 self.horizon.on_odometry(msg)
                 yield from advance(t)

@@ -29,6 +29,7 @@ from shared.intervals import interval as iv
 from shared.intervals.compiled import dn, kernel_array, up
 from shared.map.drivable import DrivableMap
 from shared.map.pose_road import pose_road
+from shared.protocol.clock import SampleGaps
 from shared.protocol.messages import Odometry, PoseDomain, PoseMode, ProtectionLevels
 
 Array = np.ndarray
@@ -155,12 +156,22 @@ class Predictor:
         self.t: float | None = None
         self.robust: PoseDomain | None = None  # the robust estimate the state derives from
         self.fresh = False  # a robust estimate was taken since the last pose
-        self.counts = {"odometry": 0, "out_of_order": 0, "catch_ups": 0, "stale_robust": 0, "emptied": 0}
+        self.gaps = SampleGaps()
+        self.valid_from = -math.inf  # the first sample after the last odometry gap: nothing before counts
+        self.counts = {
+            "odometry": 0,
+            "out_of_order": 0,
+            "catch_ups": 0,
+            "stale_robust": 0,
+            "emptied": 0,
+            "odometry_gaps": 0,
+        }
 
     def reset(self) -> None:
         """Forget the state and the odometry buffer: the data clock changed."""
         self.odo = _Odo()
         self.boxes, self.t, self.robust, self.fresh = None, None, None, False
+        self.valid_from = -math.inf
 
     def warm_up(self) -> None:
         b = np.array([[[0.0, 1.0], [0.0, 1.0], [0.0, 0.1]]])
@@ -203,7 +214,11 @@ class Predictor:
         """Take a robust estimate (for a past time) as the state, caught up to now. False when it
         cannot be used: empty, older than the state's own robust estimate, or than the odometry buffer."""
         boxes = pose.boxes.reshape(-1, 3, 2)
-        if not boxes.shape[0] or (self.robust is not None and pose.t <= self.robust.t):
+        if (
+            not boxes.shape[0]
+            or (self.robust is not None and pose.t <= self.robust.t)
+            or pose.t < self.valid_from  # from before an odometry gap: it cannot be carried to now
+        ):
             self.counts["stale_robust"] += 1
             return False
         boxes = iv.merge_boxes(np.array(boxes, dtype=float), self.config.max_boxes)
@@ -228,6 +243,12 @@ class Predictor:
             self.counts["out_of_order"] += 1
             return None
         self.counts["odometry"] += 1
+        if self.gaps.observe(odo.t) is not None:
+            # no odometry over the gap: the motion is unknown, the state cannot be carried across it
+            self.counts["odometry_gaps"] += 1
+            self.odo = _Odo()
+            self.boxes, self.t, self.robust, self.fresh = None, None, None, False
+            self.valid_from = odo.t
         self.odo.t.append(odo.t)
         self.odo.rows.append((odo.t, odo.speed, odo.yaw_rate))
         cut = bisect.bisect_left(self.odo.t, odo.t - self.config.odometry_buffer_s)

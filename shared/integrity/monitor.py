@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import bisect
 import collections
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -26,7 +27,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.intervals.interval import pose_contains
-from shared.protocol.messages import Fix, Integrity, PoseDomain, Truth
+from shared.protocol.clock import SampleGaps
+from shared.protocol.messages import Fix, Integrity, Odometry, PoseDomain, Truth
 
 Array = np.ndarray
 
@@ -70,6 +72,8 @@ class MonitorConfig(BaseModel):
     robust_stale_s: float = Field(3.0, gt=0.0)
     fix_window: int = Field(40, ge=1)
     inconsistent_rate: float = Field(0.25, ge=0.0, le=1.0)
+    no_fix_after: int = Field(4, ge=1)  # this many fixes in a row without a solution: ``no_fix``
+    odometry_gap_alarm_s: float = Field(10.0, gt=0.0)  # data seconds ``odometry_gap`` stays raised
 
 
 class IntegrityMonitor:
@@ -81,8 +85,11 @@ class IntegrityMonitor:
     Alarms: ``robust_stale`` (the pose's robust estimate older than ``robust_stale_s``),
     ``deadline_miss`` (the last robust round was cut by its deadline), ``workers_lost``,
     ``positioner_inconsistent`` (share of inconsistent fixes over the last ``fix_window`` above
-    ``inconsistent_rate``). With a truth at the pose's time: the true horizontal error, whether the
-    truth is in the domain, the Stanford regions and misleading information."""
+    ``inconsistent_rate``), ``no_fix`` (the last ``no_fix_after`` epochs gave no position: too few
+    satellites, a tunnel), ``odometry_gap`` (for ``odometry_gap_alarm_s`` after odometry resumed from
+    a gap: the state was dropped, nothing is carried across it). With a truth at the pose's time:
+    the true horizontal error, whether the truth is in the domain, the Stanford regions and
+    misleading information."""
 
     TRUTH_KEPT_S = 30.0
 
@@ -103,6 +110,8 @@ class IntegrityMonitor:
         self.truth_t: collections.deque[float] = collections.deque()
         self.truth: collections.deque[Truth] = collections.deque()
         self.last_robust: PoseDomain | None = None
+        self.gaps = SampleGaps()
+        self.gap_end_t: float | None = None  # the first odometry sample after the last gap
 
     def reset(self) -> None:
         """Forget the truth and the last robust estimate (the counts stay): the data clock changed."""
@@ -112,6 +121,10 @@ class IntegrityMonitor:
 
     def on_fix(self, fix: Fix) -> None:
         self.fixes.append(fix.status)
+
+    def on_odometry(self, odo: Odometry) -> None:
+        if self.gaps.observe(odo.t) is not None:
+            self.gap_end_t = odo.t
 
     def on_robust(self, pose: PoseDomain) -> None:
         self.last_robust = pose
@@ -144,6 +157,17 @@ class IntegrityMonitor:
             out.append("workers_lost")
         if self.fixes and self.fixes.count("inconsistent") / len(self.fixes) > cfg.inconsistent_rate:
             out.append("positioner_inconsistent")
+        n = cfg.no_fix_after
+        if len(self.fixes) >= n and all(
+            s == "insufficient" for s in itertools.islice(reversed(self.fixes), n)
+        ):
+            out.append("no_fix")
+        if (
+            pose is not None
+            and self.gap_end_t is not None
+            and 0.0 <= pose.t - self.gap_end_t <= cfg.odometry_gap_alarm_s
+        ):
+            out.append("odometry_gap")
         return out
 
     def judge(self, pose: PoseDomain, extra_alarms: Sequence[str] = ()) -> Integrity:

@@ -169,3 +169,28 @@ class DataClock:
     def resets(self) -> int:
         with self._lock:
             return len(self._s.resets)
+
+
+class SampleGaps:
+    """Gaps in one sensor stream: a sample more than ``factor`` times the stream's usual period (and
+    at least ``min_s``) after the one before. Odometry is held between samples (sample i drives
+    [tᵢ, tᵢ₊₁]); over a gap that holds nothing: the motion is unknown, no domain may be carried over it."""
+
+    def __init__(self, factor: float = 5.0, min_s: float = 0.5) -> None:
+        self.factor, self.min_s = factor, min_s
+        self.period: float | None = None  # running estimate from the intervals that were no gap
+        self.last: float | None = None
+
+    def threshold(self) -> float:
+        return max(self.min_s, self.factor * self.period) if self.period is not None else math.inf
+
+    def observe(self, t: float) -> float | None:
+        """Take the next sample's time (in order); the gap's length when it follows one, else None."""
+        last, self.last = self.last, t
+        if last is None or t <= last:
+            return None
+        dt = t - last
+        if dt > self.threshold():
+            return dt
+        self.period = dt if self.period is None else 0.9 * self.period + 0.1 * dt
+        return None

@@ -1,0 +1,99 @@
+"""Sensor outages through the one pipeline (the live schedule offline): a 60 s GNSS outage (a tunnel,
+``paris-tunnel``) and a 10 s odometry gap (``paris-odometry-gap``). During the tunnel the pose
+degrades, its domain grows and keeps the truth, the alarms say why, and the rounds resume after it;
+across the odometry gap no domain is carried and none claims a risk for it. Each prints its figures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared.estimators.horizon import RobustConfig
+from shared.estimators.pipeline import SmhfPipeline
+from shared.estimators.positioner import PositionerConfig
+from shared.intervals.interval import pose_contains
+from sim_feeder.generate import simulate
+from sim_feeder.scenario import load_scenario
+
+pytestmark = pytest.mark.soak  # minutes of scenario through the estimators: make test-soak
+
+
+def run_scenario(name: str):
+    run = simulate(load_scenario(name))
+    cfg = RobustConfig()
+    pipe = SmhfPipeline(
+        run.drivable_map(), run.odometry_bounds(), cfg, positioner=PositionerConfig(risk=cfg.r)
+    )
+    pipe.warm_up()
+    out = list(pipe.stream(run.events()))
+    return run, pipe, out
+
+
+def truth(run, t: float) -> np.ndarray:
+    k = round(t * run.scenario.odometry.rate_hz)
+    tr = run.track
+    assert abs(tr.t[k] - t) < 1e-6
+    return np.array([tr.e[k], tr.n[k], tr.psi[k]])
+
+
+def hull_area(p) -> float:
+    h = p.hull.reshape(3, 2)
+    return float((h[0, 1] - h[0, 0]) * (h[1, 1] - h[1, 0]))
+
+
+def test_a_tunnel_degrades_the_pose_which_keeps_the_truth_and_recovers():
+    run, _pipe, out = run_scenario("paris-tunnel")
+    (a, b) = run.scenario.gnss.outages[0]
+    poses = [m for s, m in out if s == "pose"]
+    rounds = [m for s, m in out if s == "pose/robust"]
+    integrity = [m for s, m in out if s == "integrity"]
+    fixes = [m for s, m in out if s == "fix"]
+    assert all(f.status == "insufficient" for f in fixes if a <= f.t < b)
+    claimed = [p for p in poses if p.mode != "initializing"]
+    assert claimed and all(pose_contains(p.boxes, truth(run, p.t)) for p in claimed), "a miss"
+    inside = [p for p in poses if a <= p.t < b]
+    modes = [p.mode for p in inside]
+    assert modes[0] in ("robust", "predicting") and modes[-1] == "degraded", set(modes)
+    assert "robust" not in modes[60:], "a robust mode well into the outage"
+    grown = hull_area(inside[-1]) / hull_area(inside[0])
+    assert grown > 2.0, grown
+    alarms = set().union(*(set(m.alarms) for m in integrity if a + 5.0 <= m.t < b))
+    assert {"no_fix", "robust_stale"} <= alarms, alarms
+    assert not any(a + 1.0 <= r.t < b for r in rounds), "a round on fixes that do not exist"
+    back = min(r.t for r in rounds if r.t >= b) - b
+    assert back <= 3.0, back
+    resumed = min(p.t for p in poses if p.t >= b and p.mode == "robust") - b
+    print(
+        f"\ntunnel {a:g}–{b:g} s: {len(claimed)} poses with a claim, 0 misses; hull area ×{grown:.0f} over "
+        f"the outage (HPL {inside[0].pl.horizontal:.1f} → {inside[-1].pl.horizontal:.1f} m), modes "
+        f"{sorted(set(modes))}; first round {back:.1f} s after it, robust pose {resumed:.1f} s after it"
+    )
+
+
+def test_nothing_is_carried_across_an_odometry_gap():
+    run, pipe, out = run_scenario("paris-odometry-gap")
+    (a, b) = run.scenario.odometry.gaps[0]
+    poses = [m for s, m in out if s == "pose"]
+    rounds = [m for s, m in out if s == "pose/robust"]
+    integrity = [m for s, m in out if s == "integrity"]
+    assert not any(a <= p.t < b for p in poses), "a pose for a time without odometry"
+    assert not any(a <= r.t < b for r in rounds), "a round for a time without odometry"
+    after = [p for p in poses if p.t >= b]
+    assert after[0].mode == "initializing" and after[0].R == 1.0 and after[0].boxes.shape[0] == 0
+    claimed = [p for p in poses if p.mode != "initializing"]
+    assert all(pose_contains(p.boxes, truth(run, p.t)) for p in claimed), "a miss"
+    # the first round after the gap uses only fixes after it
+    first = min((r for r in rounds if r.t >= b), key=lambda r: r.t)
+    assert min(first.fix_t) >= b, first.fix_t
+    assert pipe.predictor.counts["odometry_gaps"] == 1 and pipe.horizon.core.counts["odometry_gaps"] == 1
+    alarms = set().union(*(set(m.alarms) for m in integrity if b <= m.t < b + 5.0))
+    assert "odometry_gap" in alarms, alarms
+    # it starts again as at the start of the run: three fixes that do not overlap, at 5 m/s
+    start = min(p.t for p in poses if p.mode == "robust") - poses[0].t
+    resumed = min(p.t for p in after if p.mode == "robust") - b
+    assert resumed <= 2.0 * start + 10.0, (resumed, start)
+    print(
+        f"\nodometry gap {a:g}–{b:g} s: no pose and no round inside it; initializing for {resumed:.1f} s "
+        f"after it (the run's own start: {start:.1f} s; first round on {len(first.fix_t)} fixes, all "
+        f"after the gap); {len(claimed)} poses with a claim, 0 misses"
+    )
