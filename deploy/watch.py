@@ -71,7 +71,7 @@ class Watch:
             head.add_row("pose", "none yet (is the predictor running?)")
         else:
             head.add_row("mode", pose.mode)
-            head.add_row("data time", f"{pose.t:.2f} s   age of the robust estimate {pose.age_s:.2f} s")
+            head.add_row("data time", f"{pose.t:.2f} s   age of its newest fix {pose.age_s:.2f} s")
             head.add_row("risk R", f"{pose.R:.3g}   boxes {pose.boxes.shape[0]}")
             if pose.point is not None:
                 e, n, psi = pose.point

@@ -95,6 +95,12 @@ def test_clock_faults_are_dropped_named_and_recovered_from(bus, router, procs, r
             k = round(p.t * 20)
             assert pose_contains(p.boxes, truth_at(run, k)), f"truth outside at t = {p.t} ({p.mode})"
     assert pred.poll() is None and integ.poll() is None
+    robust_again = min(p.t for p in after if p.mode == "robust") - odo[250].t
+    print(
+        f"\nclock faults: dropped {', '.join(f'{k} {v}' for k, v in sorted(st.drops.items()))}; after "
+        f"the restart the first pose {first.t - odo[250].t:.2f} s in (initializing), robust "
+        f"{robust_again:.2f} s in; {len(before) + len(after)} poses, 0 misses"
+    )
 
 
 @pytest.mark.parametrize("jump_s", [3600.0])
@@ -116,6 +122,7 @@ def test_a_jump_for_good_is_adopted_as_a_new_clock(bus, router, procs, wait_for,
     jumped = [t for t in ts if t >= jump_s]
     assert ts == sorted(ts) and 30 <= len([t for t in ts if t < jump_s]) <= 40
     assert jumped[0] >= jump_s + 0.05 * 75, "adopted before the confirmation time"
+    print(f"\nclock jump +{jump_s:g} s for good: adopted {jumped[0] - jump_s - 2.0:.2f} s of data after it")
     [(_, st)] = bus.get(keys.status(V, "predictor", "0"), ServiceStatus, timeout=5, wait=True)
     assert st.counters.get("clock_resets") == 1 and st.drops.get("clock future on odom", 0) >= 30
 

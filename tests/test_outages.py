@@ -56,17 +56,19 @@ def test_a_tunnel_degrades_the_pose_which_keeps_the_truth_and_recovers():
     assert modes[0] in ("robust", "predicting") and modes[-1] == "degraded", set(modes)
     assert "robust" not in modes[60:], "a robust mode well into the outage"
     grown = hull_area(inside[-1]) / hull_area(inside[0])
-    assert grown > 2.0, grown
+    assert grown > 1.0, grown  # bounded by the streets and the horizon's fixes carried to now
     alarms = set().union(*(set(m.alarms) for m in integrity if a + 5.0 <= m.t < b))
     assert {"no_fix", "robust_stale"} <= alarms, alarms
-    assert not any(a + 1.0 <= r.t < b for r in rounds), "a round on fixes that do not exist"
-    back = min(r.t for r in rounds if r.t >= b) - b
+    # rounds on the horizon's older fixes go on, and say how old their newest fix is
+    assert all(r.age_s >= r.t - a - 0.6 for r in rounds if a + 1.0 <= r.t < b), "a round passes for fresh"
+    back = min(r.t for r in rounds if r.t >= b and r.age_s < 0.6) - b
     assert back <= 3.0, back
     resumed = min(p.t for p in poses if p.t >= b and p.mode == "robust") - b
     print(
-        f"\ntunnel {a:g}–{b:g} s: {len(claimed)} poses with a claim, 0 misses; hull area ×{grown:.0f} over "
+        f"\ntunnel {a:g}–{b:g} s: {len(claimed)} poses with a claim, 0 misses; hull area ×{grown:.1f} over "
         f"the outage (HPL {inside[0].pl.horizontal:.1f} → {inside[-1].pl.horizontal:.1f} m), modes "
-        f"{sorted(set(modes))}; first round {back:.1f} s after it, robust pose {resumed:.1f} s after it"
+        f"{sorted(set(modes))}; first round on a new fix {back:.1f} s after it, robust pose "
+        f"{resumed:.1f} s after it"
     )
 
 

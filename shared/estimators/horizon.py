@@ -238,6 +238,7 @@ class RobustEstimator:
         self.r = self.config.r  # position risk of the fixes, from R, o and q (Eq. 12 inverted)
         self.risk_mismatches = 0
         self.last: PoseDomain | None = None  # the last non-empty robust domain
+        self.position_t = -math.inf  # the newest fix with a position (whether the buffer kept it)
         self.last_round: tuple[HorizonProblem, Array] | None = None
         self.counts = {
             "rounds": 0,
@@ -270,6 +271,7 @@ class RobustEstimator:
         self.odometry = OdometryBuffer()
         self.last = None
         self.last_round = None
+        self.position_t = -math.inf
 
     def local_solver(self) -> LocalSolver:
         return LocalSolver(self.road, self.raster, self.config.max_boxes)
@@ -281,6 +283,7 @@ class RobustEstimator:
             return "ignored"
         if abs(fix.risk - self.r) > 1e-6 * self.r:
             self.risk_mismatches += 1  # the positioner works at another risk: an alarm, not a silent error
+        self.position_t = max(self.position_t, fix.t)
         return self.positions.add(fix.t, fix.hull.reshape(3, 2)[:2])
 
     def on_odometry(self, odo: Odometry) -> bool:
@@ -476,6 +479,9 @@ class RobustEstimator:
         pose.workers_used, pose.workers_lost = used, lost
         pose.outlier_t, pose.dropped_t = outliers, dropped
         pose.fix_t = [float(t) for t in p.fix_t] if p is not None else []
+        # how old the newest fix with a position is at the round's time: rounds also run on fixes
+        # without one (a tunnel), on the horizon's older fixes; the pose must not pass for fresh then
+        pose.age_s = max(pose.t - self.position_t, 0.0) if math.isfinite(self.position_t) else 0.0
         if boxes.shape[0]:
             self.last = pose
         return pose

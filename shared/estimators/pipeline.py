@@ -115,16 +115,13 @@ class HorizonStage:
         return ok
 
     def offer(self, fixes: Sequence[Fix]) -> bool:
-        """Offer the fixes that arrived since the last round, in order; whether a round is due: not
-        when none of them has a position (no satellite, a tunnel): a round would bring nothing new,
-        and its domain would pass for a fresh robust one while the fixes age."""
+        """Offer the fixes that arrived since the last round, in order; whether a round is due (also
+        when none of them has a position: the horizon's fixes, carried to now by the odometry,
+        contract more than the prediction; the pose's ``age_s`` then says how old they are)."""
         c, core = self.counters, self.core
         mismatches = core.risk_mismatches
-        usable = False
         for fix in fixes:
-            action = core.on_fix(fix)
-            usable |= action != "ignored"
-            c.inc(f"fix_{action}")
+            c.inc(f"fix_{core.on_fix(fix)}")
         if core.risk_mismatches > mismatches:
             c.inc("alarm_risk_mismatch", core.risk_mismatches - mismatches)
             self.log.warning(
@@ -132,9 +129,7 @@ class HorizonStage:
                 fixes[-1].risk,
                 core.r,
             )
-        if not usable:
-            if fixes:
-                c.inc("rounds_without_fix", len(fixes))
+        if not fixes:
             return False
         self.offered_t = fixes[-1].t
         if fixes[-1].t < self.next_round_t:

@@ -6,9 +6,11 @@ elapsed time (the previous sample drives it), contracted by the planar road cont
 the exact facet contractor too with ``exact_road``) and emptied ones dropped; their number is kept at most
 ``max_boxes`` by replacing neighbours by their hull (a cover of the same set, never a smaller one).
 A robust estimate for a past time is re-propagated ("caught up") through the buffered odometry from
-its data time to now and becomes the state. Modes: ``initializing`` until the first robust estimate,
-``robust`` for the first pose after one and while it is younger than ``robust_mode_s``,
-``predicting`` after that, ``degraded`` once it is older than ``degraded_after_s``. Each prediction
+its data time to now and becomes the state. Ages count from the newest fix with a position (a
+round in a tunnel runs on the horizon's older fixes: its ``age_s`` says how old they are). Modes: ``initializing`` until the
+first robust estimate, ``robust`` for the first pose after one (of fixes younger than
+``robust_mode_s``) and while that age is under ``robust_mode_s``, ``predicting`` after that,
+``degraded`` once it is over ``degraded_after_s``. Each prediction
 is a :class:`PoseDomain` with its protection levels (§VII-C): horizontal, the largest distance
 from the point estimate to the domain; along- and cross-track, the same projected on the heading
 of the point estimate and across it; heading, the largest heading distance.
@@ -274,9 +276,11 @@ class Predictor:
         assert self.boxes is not None and self.t is not None and self.robust is not None
         boxes = self.boxes
         point, hull, pl = summary(kernel_array(boxes))
-        age = max(self.t - self.robust.t, 0.0)
-        mode: PoseMode = "robust" if self.fresh or age <= self.config.robust_mode_s else "predicting"
-        if age > self.config.degraded_after_s and not self.fresh:
+        # the age of the newest fix with a position: the robust estimate's own, plus since then
+        age = max(self.t - self.robust.t, 0.0) + self.robust.age_s
+        fresh = self.fresh and self.robust.age_s <= self.config.robust_mode_s
+        mode: PoseMode = "robust" if fresh or age <= self.config.robust_mode_s else "predicting"
+        if age > self.config.degraded_after_s and not fresh:
             mode = "degraded"
         self.fresh = False
         # built from values this code just made (finite, ordered): validated on receipt, not here, where

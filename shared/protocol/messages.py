@@ -293,7 +293,7 @@ class PoseDomain(Message):
     point: Vec3 | None = None
     pl: ProtectionLevels | None = None
     R: Risk
-    age_s: NonNeg = 0.0
+    age_s: NonNeg = 0.0  # how old the newest fix with a position is, at t (s)
     compute_ms: NonNeg = 0.0
     timed_out: bool = False
     o: Annotated[int, Field(ge=0)] | None = None
