@@ -8,6 +8,7 @@ by itself at the end of the run (``exit_when_done``).
 
 from __future__ import annotations
 
+import itertools
 import sys
 import threading
 import time
@@ -33,6 +34,9 @@ class FeederConfig(ServiceConfig):
     wait_subscribers_s: float = 0.0
     exit_when_done: bool = True
     duration_s: float | None = None
+    #: publish the run this many times, data time going on (each lap shifted by the run's span and
+    #: one step): a closed route (paris-loop) then loops for a soak
+    loops: int = Field(1, ge=1)
     receiver: ReceiverSource | None = None  # real receiver files (RINEX) instead of the scenario
     smartloc: SmartLocSource | None = None  # a smartLoc drive instead of the scenario
 
@@ -164,14 +168,21 @@ class SimFeeder(Service):
                             pub.key,
                             cfg.wait_subscribers_s,
                         )
-            n = len(self.events)
-            t_first = self.events[0][0] if n else 0.0
+            n = len(self.events) * cfg.loops
+            t_first = self.events[0][0] if self.events else 0.0
+            times = sorted({t for t, _, _ in self.events})
+            step = min((b - a for a, b in itertools.pairwise(times)), default=0.0)
+            lap_s = (times[-1] - t_first + step) if times else 0.0
             wall0 = time.monotonic()
             next_report = 0.1
-            for i, (t, key, msg) in enumerate(self.events):
+            laps = ((lap, t, key, msg) for lap in range(cfg.loops) for t, key, msg in self.events)
+            for i, (lap, t, key, msg) in enumerate(laps):
+                if lap:
+                    t += lap * lap_s
+                    msg = msg.model_copy(update={"t": msg.t + lap * lap_s})
                 due = wall0 + (t - t_first) / cfg.speed
                 delay = due - time.monotonic()
-                if delay > 0 and self.stop.wait(delay):
+                if self.stop.is_set() or (delay > 0 and self.stop.wait(delay)):
                     break
                 self._publisher(key, msg).put(msg)
                 self.counters.inc("out")

@@ -2,7 +2,10 @@
 horizon, a SIVIA worker, predictor, integrity monitor), with the processes as peers (the local
 stack) and as clients (the multi-host layout): every process reconnects by itself, the poses lost
 are those of the outage only, the recorder writes every message it received, the integrity
-monitor raises ``stale_pose`` and clears it. Prints the outage and the recovery time."""
+monitor counts ``stale_pose`` while poses do not reach it and clears it. Peers keep the links they
+made to each other and lose next to nothing; clients reach each other only through the router, so
+the odometry of the outage is lost and the predictor and the horizon start again after it (nothing
+is carried across an odometry gap). Prints the outage and the recovery time."""
 
 from __future__ import annotations
 
@@ -15,6 +18,9 @@ import pytest
 
 from shared.intervals.interval import pose_contains
 from shared.protocol import keys
+from shared.protocol.messages import ServiceStatus
+from sim_feeder.generate import simulate
+from sim_feeder.scenario import load_scenario
 from tests.test_stack_e2e import Listener, V, start_stack
 
 pytestmark = pytest.mark.soak  # a minute of the live stack per layout: make test-soak
@@ -61,20 +67,38 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
         odo_at = dict(lis.odom_at)
         truth = dict(lis.truth)
         integ = list(lis.integrity)
-    # every odometry sample the listener saw outside the outage has its pose; the lost ones are the outage's
+    # a pose for every odometry sample of the scenario but those of the outage (data time follows
+    # wall time at speed 1: the outage's data times from the samples seen around it)
     got = {p.t for _, p in poses}
-    missing = [t for t, at in odo_at.items() if t not in got]
-    outside = [t for t in missing if not down_at - 0.5 <= odo_at[t] <= up_at + recovered + 0.5]
-    assert not outside, f"{len(outside)} poses lost outside the outage"
+    every = [o.t for o in simulate(load_scenario("paris-short")).odometry]
+    t_down = max(t for t, at in odo_at.items() if at <= down_at)
+    t_up = t_down + (up_at + recovered - down_at)
+    missing = [t for t in every if t not in got]
+    outside = [t for t in missing if not t_down - 0.5 <= t <= t_up + 0.5]
+    assert not outside, f"{len(outside)} poses lost outside the outage: {outside[:10]}"
     claimed = [p for _, p in poses if p.mode != "initializing"]
     assert claimed and all(
         pose_contains(p.boxes, np.array([truth[p.t].e, truth[p.t].n, truth[p.t].heading]))
         for p in claimed
         if p.t in truth
     ), "a pose misses the truth"
-    stale = [m.t for m in integ if "stale_pose" in m.alarms]
-    assert stale, "the integrity monitor did not raise stale_pose"
-    assert "stale_pose" not in integ[-1].alarms, "stale_pose not cleared"
+    # the monitor's own view: stale_pose counted while poses did not reach it (its alarms published
+    # meanwhile reach nobody through a router that is down), none once they are back
+    t_back = min(p.t for at, p in poses if at > up_at)
+    t_end = max(p.t for _, p in poses) - 1.0  # after the feeder's end it is raised again
+    stale_before = max((m.counters.get("stale_pose", 0) for m in integ if m.t < t_back - 5.0), default=0)
+    back = [m for m in integ if t_back + 2.0 <= m.t <= t_end]
+    assert back and all("stale_pose" not in m.alarms for m in back), "stale_pose not cleared"
+    stale_outage = back[-1].counters.get("stale_pose", 0) - stale_before
+    if mode == "client":  # everything goes through the router: the monitor saw the gap
+        assert stale_outage > 0, stale_outage
+    robust_after = sum(p.mode == "robust" for at, p in poses if at > up_at)
+    [(_, pst)] = bus.get(keys.status(V, "predictor", "0"), ServiceStatus, timeout=5, wait=True)
+    gaps = pst.counters.get("odometry_gaps", 0)
+    if mode == "peer":
+        assert robust_after > 0 and gaps == 0, (robust_after, pst.counters)
+    else:  # the odometry of the outage is lost: nothing is carried across it, the state starts again
+        assert gaps == 1, pst.counters
     # the recorder: what it counted as received is what its log holds
     procs.stop(started["recorder"])
     counted = sum(json.loads((rec_dir / "recording.json").read_text())["messages"].values())
@@ -83,6 +107,8 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
     assert logged == counted, (logged, counted)
     print(
         f"\nrouter restart ({mode}s): down {up_at - down_at:.1f} s, first pose {recovered:.2f} s after it "
-        f"came back; {len(missing)} of {len(odo_at)} poses lost, all in the outage; recorder "
-        f"{logged} messages = {counted} received; stale_pose raised and cleared"
+        f"came back; {len(missing)} of {len(every)} poses lost, all in the outage; recorder "
+        f"{logged} messages = {counted} received; the monitor counted stale_pose {stale_outage} times in "
+        f"the outage, none after; {robust_after} robust poses after it "
+        f"({gaps} odometry gap: the state started again)"
     )

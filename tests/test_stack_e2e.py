@@ -24,7 +24,9 @@ V = "car9"
 pytestmark = pytest.mark.slow  # a whole stack in real time: a minute or more each
 
 
-def start_stack(procs, bus, scenario: str, speed: float, duration: float | None = None, extra=()):
+def start_stack(
+    procs, bus, scenario: str, speed: float, duration: float | None = None, extra=(), feeder: bool = True
+):
     scn = f'scenario="{scenario}"'
     started = {}
     for name, argv, ready in (
@@ -49,6 +51,8 @@ def start_stack(procs, bus, scenario: str, speed: float, duration: float | None 
     ):
         started[name] = procs.start(*argv)
         assert bus.wait_alive(ready, timeout=120), procs.stop(started[name])
+    if not feeder:  # the test publishes the sensor streams itself
+        return started
     feeder_args = ["-m", "sim_feeder", "--vehicle", V, "--set", scn, "--set", f"speed={speed}"]
     if duration is not None:
         feeder_args += ["--set", f"duration_s={duration}"]

@@ -78,7 +78,12 @@ class PredictorService(Service):
                 self.counters.inc("in")
                 t0 = time.perf_counter()
                 with self.core_lock:
+                    gaps = self.core.counts["odometry_gaps"]
                     pose = self.core.on_odometry(msg)
+                    gapped = self.core.counts["odometry_gaps"] > gaps
+                if gapped:
+                    self.counters.inc("odometry_gaps")
+                    self.log.warning("odometry gap before t = %.3f s: the state starts again there", msg.t)
                 if pose is None:
                     self.counters.inc("odometry_out_of_order")
                     return

@@ -109,9 +109,13 @@ class HorizonStage:
         self.offered_t = -math.inf
 
     def on_odometry(self, odo: Odometry) -> bool:
+        gaps = self.core.counts["odometry_gaps"]
         ok = self.core.on_odometry(odo)
         if not ok:
             self.counters.inc("odometry_out_of_order")
+        if self.core.counts["odometry_gaps"] > gaps:
+            self.counters.inc("odometry_gaps")
+            self.log.warning("odometry gap before t = %.3f s: the horizon starts again from there", odo.t)
         return ok
 
     def offer(self, fixes: Sequence[Fix]) -> bool:

@@ -7,10 +7,10 @@ the exact facet contractor too with ``exact_road``) and emptied ones dropped; th
 ``max_boxes`` by replacing neighbours by their hull (a cover of the same set, never a smaller one).
 A robust estimate for a past time is re-propagated ("caught up") through the buffered odometry from
 its data time to now and becomes the state. Ages count from the newest fix with a position (a
-round in a tunnel runs on the horizon's older fixes: its ``age_s`` says how old they are). Modes: ``initializing`` until the
-first robust estimate, ``robust`` for the first pose after one (of fixes younger than
-``robust_mode_s``) and while that age is under ``robust_mode_s``, ``predicting`` after that,
-``degraded`` once it is over ``degraded_after_s``. Each prediction
+round in a tunnel runs on the horizon's older fixes: its ``age_s`` says how old they are).
+Modes: ``initializing`` until the first robust estimate, ``robust`` for the first pose after one
+(of fixes younger than ``robust_mode_s``) and while that age is under ``robust_mode_s``,
+``predicting`` after that, ``degraded`` once it is over ``degraded_after_s``. Each prediction
 is a :class:`PoseDomain` with its protection levels (§VII-C): horizontal, the largest distance
 from the point estimate to the domain; along- and cross-track, the same projected on the heading
 of the point estimate and across it; heading, the largest heading distance.
