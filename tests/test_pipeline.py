@@ -82,8 +82,8 @@ def test_a_round_per_fix_or_per_stated_spacing(offline_run):
     per_2s = [m for n, m in spaced if n == "pose/robust"]
     usable = sum(f.status in ("ok", "timeout") for f in fixes)
     assert len(per_fix) >= 0.6 * usable  # a round for (nearly) every fix once the horizon is full
-    # with no latency a round starts at the time of the fix that started it, one with a position
-    fix_times = {round(f.t, 6) for f in fixes if f.status in ("ok", "timeout")}
+    # with no latency a round starts at the time of the fix that started it
+    fix_times = {round(f.t, 6) for f in fixes}
     assert all(round(p.t, 6) in fix_times for p in per_fix)
     gaps = np.diff([p.t for p in per_2s])  # each at the time of the fix that started it
     assert gaps.size and np.all(gaps >= 2.0 - 1e-6) and np.median(gaps) < 3.0

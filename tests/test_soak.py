@@ -25,9 +25,8 @@ from shared.protocol.messages import PoseDomain, ServiceStatus, Truth
 from tests.conftest import ROOT
 from tests.test_hostile import rss_mb
 
-pytestmark = pytest.mark.soak
-
 SOAK_S = float(os.environ.get("SETLOC_SOAK_S", "1200"))
+pytestmark = [pytest.mark.soak, pytest.mark.timeout(SOAK_S + 600)]
 WARM_S = min(180.0, 0.25 * SOAK_S)  # compilation, caches, the first rounds: then RSS must stay flat
 V = "car1"
 
