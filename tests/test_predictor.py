@@ -64,7 +64,8 @@ def test_every_sample_gets_a_valid_domain_and_the_modes_follow(robust_stream):
                 f"truth outside the predicted domain at {odo.t}"
             )
             assert pose.boxes.shape[0] <= 64 and pose.pl is not None and pose.pl.horizontal > 0
-            assert pose.age_s == pytest.approx(pose.t - pred.robust.t)
+            # the age of the newest fix with a position: the robust estimate's own, and since then
+            assert pose.age_s == pytest.approx(pose.t - pred.robust.t + pred.robust.age_s)
         if k in by_k and k <= last_k:
             assert pred.on_robust(by_k[k])  # a late estimate, caught up from its data time
     assert modes[0] == "initializing"

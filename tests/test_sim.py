@@ -146,7 +146,8 @@ def test_scenario_errors_name_the_key(tmp_path: Path):
     f.write_text('extends = "paris-short"\n[route]\nloop = [[0, 0], [1, 1], [0, 1]]\n')
     with pytest.raises(ScenarioError, match="not along one street"):
         load_scenario(f)
-    with pytest.raises(ScenarioError, match="built-in: paris-lap, paris-lap-fast, paris-loop, paris-short"):
+    builtin = "paris-lap, paris-lap-fast, paris-loop, paris-odometry-gap, paris-short, paris-tunnel"
+    with pytest.raises(ScenarioError, match=f"built-in: {builtin}"):
         load_scenario("nowhere")
     f.write_text("name = \n")
     with pytest.raises(ScenarioError, match="not valid TOML"):

@@ -33,13 +33,23 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 import zenoh
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
-from shared.protocol.messages import Message, MessageError, decode, decode_json, encode, encode_json
+from shared.protocol.messages import (
+    MAX_PAYLOAD_BYTES,
+    Message,
+    MessageError,
+    decode,
+    decode_json,
+    encode,
+    encode_json,
+)
 
 log = logging.getLogger("setloc.bus")
 
 M = TypeVar("M", bound=Message)
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+#: the largest message Zenoh takes (the default configuration's; a configuration file sets its own)
+ZENOH_MAX_MESSAGE_BYTES = 2 * MAX_PAYLOAD_BYTES
 
 
 def _split_list(value: Any) -> Any:
@@ -129,6 +139,9 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         zc.insert_json5("scouting/delay", "0")
         retry = "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}"
         zc.insert_json5("connect/retry", retry)
+        # Zenoh takes messages up to 1 GiB by default: one hostile put could hold that much in every
+        # process; setloc refuses payloads over MAX_PAYLOAD_BYTES anyway
+        zc.insert_json5("transport/link/rx/max_message_size", str(ZENOH_MAX_MESSAGE_BYTES))
         given = set(BusConfig.model_fields)
     values: list[tuple[str, str]] = []
     if "mode" in given:
