@@ -242,10 +242,10 @@ def test_a_fleet_names_each_vehicle_once() -> None:
     assert out.returncode == 2 and "reserved" in out.stderr
 
 
-@pytest.mark.parametrize("silent", [False, True])
-def test_a_stopped_pose_stream_makes_the_run_not_healthy(tmp_path: Path, endpoint: str, silent: bool) -> None:
-    """Every process up and clean, but no pose for 3 s while the feeder ran: not healthy, and said."""
-    gap = '"--set", "silent_from_s=1.0", "--set", "silent_to_s=4.0", ' if silent else ""
+def test_a_stopped_pose_stream_makes_the_run_not_healthy(tmp_path: Path, endpoint: str) -> None:
+    """Every process up and clean, but no pose for 3 s while the feeder ran: not healthy, and said
+    (a run whose feeder ends it cleanly is healthy: tests/test_sim_feeder.py)."""
+    gap = '"--set", "silent_from_s=1.0", "--set", "silent_to_s=4.0", '
     stack = _stack(
         tmp_path,
         f"""
@@ -257,11 +257,6 @@ ends_run = true
     )
     proc = _up(stack, "--pose-gap", "1.5")
     out, _ = proc.communicate(timeout=90)
-    if silent:
-        assert proc.returncode == 1, out
-        assert "pose stream of car1 stopped: no pose for" in out and "resumed after" in out, out
-        assert "pose stream of car1 stopped 1 time(s), longest 3." in out and "run was NOT healthy" in out, (
-            out
-        )
-    else:
-        assert proc.returncode == 0 and "run was healthy" in out and "pose stream" not in out, out
+    assert proc.returncode == 1, out
+    assert "pose stream of car1 stopped: no pose for" in out and "resumed after" in out, out
+    assert "pose stream of car1 stopped 1 time(s), longest 3." in out and "run was NOT healthy" in out, out

@@ -183,6 +183,7 @@ def hull_area(p: PoseDomain) -> float:
     return float((h[0, 1] - h[0, 0]) * (h[1, 1] - h[1, 0]))
 
 
+@pytest.mark.soak  # a fault over a minute of the live stack: make test-soak, beside the others
 def test_horizon_stopped_then_restarted(bus, router, procs, wait_for):
     lis = Listener(bus)
     started = start_stack(procs, bus, "paris-loop", speed=2.0, duration=200.0)
