@@ -121,20 +121,20 @@ def main() -> int:
         and stated["heading_p50_deg"] <= targets["heading_p50_deg"]
         and all(r["misses"] == 0 for r in rows)
     )
-    out = dict(
-        bench="width",
-        duration_s=args.duration,
-        stated_radius_p95_m=stated["radius_p95_m"],
-        stated_hpl_le_10m=stated["hpl_le_10m"],
-        stated_heading_p50_deg=stated["heading_p50_deg"],
-        exact_odometry_radius_p95_m=exact["radius_p95_m"],
-        exact_odometry_hpl_le_10m=exact["hpl_le_10m"],
-        exact_odometry_heading_p50_deg=exact["heading_p50_deg"],
-        misses=sum(r["misses"] for r in rows),
-        rows=rows,
-        targets=targets,
-        met=met,
-    )
+    out = {
+        "bench": "width",
+        "duration_s": args.duration,
+        "stated_radius_p95_m": stated["radius_p95_m"],
+        "stated_hpl_le_10m": stated["hpl_le_10m"],
+        "stated_heading_p50_deg": stated["heading_p50_deg"],
+        "exact_odometry_radius_p95_m": exact["radius_p95_m"],
+        "exact_odometry_hpl_le_10m": exact["hpl_le_10m"],
+        "exact_odometry_heading_p50_deg": exact["heading_p50_deg"],
+        "misses": sum(r["misses"] for r in rows),
+        "rows": rows,
+        "targets": targets,
+        "met": bool(met),
+    }
     print(json.dumps(out))
     return 0
 
