@@ -91,7 +91,7 @@ class IntegrityService(Service):
             self.core.reset()
             self.last_odo_t = None
 
-    def _gone(self) -> list[str]:
+    def _own_alarms(self) -> list[str]:
         """The alarms only this process knows: services gone, and the data clock's faults."""
         return [f"gone:{g}" for g in sorted(self.gone)] + self.clock.alarms()
 
@@ -99,7 +99,7 @@ class IntegrityService(Service):
         self.counters.inc("in")
         with self.lock:
             self.last_pose, self.last_pose_at = pose, time.monotonic()
-            msg = self.latest = self.core.judge(pose, self._gone())
+            msg = self.latest = self.core.judge(pose, self._own_alarms())
         self.pub.put(msg)
         self.counters.inc("out")
 
@@ -108,7 +108,7 @@ class IntegrityService(Service):
         with self.lock:
             if self.last_pose is None or time.monotonic() - self.last_pose_at <= 2 * self.odo_period:
                 return
-            msg = self.latest = self.core.stale(self.last_pose, self._gone())
+            msg = self.latest = self.core.stale(self.last_pose, self._own_alarms())
         self.pub.put(msg)
 
     def _answer(self, _req: Request) -> Integrity:

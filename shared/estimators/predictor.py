@@ -170,7 +170,7 @@ class Predictor:
         }
 
     def reset(self) -> None:
-        """Forget the state and the odometry buffer: the data clock changed."""
+        """Forget the state and the odometry buffer (the data clock changed, or odometry had a gap)."""
         self.odo = _Odo()
         self.boxes, self.t, self.robust, self.fresh = None, None, None, False
         self.valid_from = -math.inf
@@ -248,8 +248,7 @@ class Predictor:
         if self.gaps.observe(odo.t) is not None:
             # no odometry over the gap: the motion is unknown, the state cannot be carried across it
             self.counts["odometry_gaps"] += 1
-            self.odo = _Odo()
-            self.boxes, self.t, self.robust, self.fresh = None, None, None, False
+            self.reset()
             self.valid_from = odo.t
         self.odo.t.append(odo.t)
         self.odo.rows.append((odo.t, odo.speed, odo.yaw_rate))
