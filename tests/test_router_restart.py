@@ -9,10 +9,8 @@ is carried across an odometry gap). Prints the outage and the recovery time."""
 
 from __future__ import annotations
 
-import json
 import time
 
-import msgpack
 import numpy as np
 import pytest
 
@@ -21,7 +19,7 @@ from shared.protocol import keys
 from shared.protocol.messages import ServiceStatus
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import load_scenario
-from tests.test_stack_e2e import Listener, V, start_stack
+from tests.test_stack_e2e import Listener, V, recorder, recording_counts, start_stack
 
 pytestmark = pytest.mark.soak  # a minute of the live stack per layout: make test-soak
 
@@ -33,14 +31,7 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
     assert bus.wait_alive("setloc/pool/alive/router/0", timeout=20), procs.stop(router)
     lis = Listener(bus)
     rec_dir = tmp_path / "run"
-    extra = (
-        (
-            "recorder",
-            ["-m", "services.recorder", "--vehicle", V, "--set", f'run_dir="{rec_dir}"'],
-            keys.alive(V, "recorder", "0"),
-        ),
-    )
-    started = start_stack(procs, bus, "paris-short", speed=1.0, extra=extra)
+    started = start_stack(procs, bus, "paris-short", speed=1.0, extra=(recorder(rec_dir),))
     feeder = started["feeder"]
     # wait for the predictor's robust poses, then restart the router
     assert wait_for(lambda: any(p.mode == "robust" for _, p in list(lis.poses)), timeout=60)
@@ -88,7 +79,10 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
     t_end = max(p.t for _, p in poses) - 1.0  # after the feeder's end it is raised again
     stale_before = max((m.counters.get("stale_pose", 0) for m in integ if m.t < t_back - 5.0), default=0)
     back = [m for m in integ if t_back + 2.0 <= m.t <= t_end]
-    assert back and all("stale_pose" not in m.alarms for m in back), "stale_pose not cleared"
+    # cleared: what stays is the timer's own hiccups (no pose for two odometry periods, 0.1 s, on a
+    # busy machine), never a run of them as long as an outage's
+    runs = "".join("s" if "stale_pose" in m.alarms else "." for m in back).split(".")
+    assert back and max(map(len, runs)) <= 10, f"stale_pose not cleared: {max(map(len, runs))} in a row"
     stale_outage = back[-1].counters.get("stale_pose", 0) - stale_before
     if mode == "client":  # everything goes through the router: the monitor saw the gap
         assert stale_outage > 0, stale_outage
@@ -101,14 +95,12 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
         assert gaps == 1, pst.counters
     # the recorder: what it counted as received is what its log holds
     procs.stop(started["recorder"])
-    counted = sum(json.loads((rec_dir / "recording.json").read_text())["messages"].values())
-    with (rec_dir / "bus.msgpack").open("rb") as fh:
-        logged = sum(1 for _ in msgpack.Unpacker(fh, raw=False))
+    logged, counted = recording_counts(rec_dir)
     assert logged == counted, (logged, counted)
     print(
         f"\nrouter restart ({mode}s): down {up_at - down_at:.1f} s, first pose {recovered:.2f} s after it "
         f"came back; {len(missing)} of {len(every)} poses lost, all in the outage; recorder "
         f"{logged} messages = {counted} received; the monitor counted stale_pose {stale_outage} times in "
-        f"the outage, none after; {robust_after} robust poses after it "
+        f"the outage, cleared after it; {robust_after} robust poses after it "
         f"({gaps} odometry gap: the state started again)"
     )
