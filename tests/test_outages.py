@@ -19,13 +19,16 @@ pytestmark = pytest.mark.soak  # minutes of scenario through the estimators: mak
 
 
 def run_scenario(name: str):
+    """The scenario through the pipeline: the run, the pipeline, its messages by stream."""
     run = simulate(load_scenario(name))
     cfg = RobustConfig()
     pipe = SmhfPipeline(
         run.drivable_map(), run.odometry_bounds(), cfg, positioner=PositionerConfig(risk=cfg.r)
     )
     pipe.warm_up()
-    out = list(pipe.stream(run.events()))
+    out: dict[str, list] = {}
+    for stream, msg in pipe.stream(run.events()):
+        out.setdefault(stream, []).append(msg)
     return run, pipe, out
 
 
@@ -44,10 +47,7 @@ def hull_area(p) -> float:
 def test_a_tunnel_degrades_the_pose_which_keeps_the_truth_and_recovers():
     run, _pipe, out = run_scenario("paris-tunnel")
     (a, b) = run.scenario.gnss.outages[0]
-    poses = [m for s, m in out if s == "pose"]
-    rounds = [m for s, m in out if s == "pose/robust"]
-    integrity = [m for s, m in out if s == "integrity"]
-    fixes = [m for s, m in out if s == "fix"]
+    poses, rounds, integrity, fixes = (out[s] for s in ("pose", "pose/robust", "integrity", "fix"))
     assert all(f.status == "insufficient" for f in fixes if a <= f.t < b)
     claimed = [p for p in poses if p.mode != "initializing"]
     assert claimed and all(pose_contains(p.boxes, truth(run, p.t)) for p in claimed), "a miss"
@@ -75,9 +75,7 @@ def test_a_tunnel_degrades_the_pose_which_keeps_the_truth_and_recovers():
 def test_nothing_is_carried_across_an_odometry_gap():
     run, pipe, out = run_scenario("paris-odometry-gap")
     (a, b) = run.scenario.odometry.gaps[0]
-    poses = [m for s, m in out if s == "pose"]
-    rounds = [m for s, m in out if s == "pose/robust"]
-    integrity = [m for s, m in out if s == "integrity"]
+    poses, rounds, integrity = (out[s] for s in ("pose", "pose/robust", "integrity"))
     assert not any(a <= p.t < b for p in poses), "a pose for a time without odometry"
     assert not any(a <= r.t < b for r in rounds), "a round for a time without odometry"
     after = [p for p in poses if p.t >= b]

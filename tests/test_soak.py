@@ -7,7 +7,6 @@ Prints the RSS of every process and the counts."""
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -15,7 +14,6 @@ import threading
 import time
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import pytest
 
@@ -24,6 +22,7 @@ from shared.protocol import keys
 from shared.protocol.messages import PoseDomain, ServiceStatus, Truth
 from tests.conftest import ROOT
 from tests.test_hostile import rss_mb
+from tests.test_stack_e2e import recording_counts
 
 SOAK_S = float(os.environ.get("SETLOC_SOAK_S", "1200"))
 pytestmark = [pytest.mark.soak, pytest.mark.timeout(SOAK_S + 600)]
@@ -111,9 +110,7 @@ def test_the_stack_runs_for_its_soak_time(bus, endpoint, tmp_path: Path, wait_fo
     # every pose holds the truth
     assert checked[0] > 0.5 * 20 * SOAK_S and checked[1] == checked[0], checked
     # the recording is complete
-    counted = sum(json.loads((run_dir / "recording.json").read_text())["messages"].values())
-    with (run_dir / "bus.msgpack").open("rb") as fh:
-        logged = sum(1 for _ in msgpack.Unpacker(fh, raw=False))
+    logged, counted = recording_counts(run_dir)
     assert logged == counted, (logged, counted)
     print(
         f"\nsoak {SOAK_S:.0f} s: healthy; {checked[0]} poses, all holding the truth; no error; recorder "

@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -60,6 +61,20 @@ def start_stack(
     return started
 
 
+def recorder(rec_dir) -> tuple[str, list[str], str]:
+    """The recorder as an ``extra`` process of :func:`start_stack`, writing into ``rec_dir``."""
+    argv = ["-m", "services.recorder", "--vehicle", V, "--set", f'run_dir="{rec_dir}"']
+    return "recorder", argv, keys.alive(V, "recorder", "0")
+
+
+def recording_counts(rec_dir) -> tuple[int, int]:
+    """(records in the recorder's log, messages it counted as received) of a stopped recorder."""
+    counted = sum(json.loads((rec_dir / "recording.json").read_text())["messages"].values())
+    with (rec_dir / "bus.msgpack").open("rb") as fh:
+        logged = sum(1 for _ in msgpack.Unpacker(fh, raw=False))
+    return logged, counted
+
+
 class Listener:
     def __init__(self, bus):
         self.lock = threading.Lock()
@@ -94,11 +109,7 @@ def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_fo
     lis = Listener(bus)
     rec_dir = tmp_path / "run"
     extra = (
-        (
-            "recorder",
-            ["-m", "services.recorder", "--vehicle", V, "--set", f'run_dir="{rec_dir}"'],
-            keys.alive(V, "recorder", "0"),
-        ),
+        recorder(rec_dir),
         (
             "cpf",
             ["-m", "services.cpf", "--vehicle", V, "--set", 'scenario="paris-short"'],
