@@ -1,7 +1,12 @@
 """``setloc watch``: a live terminal view of one vehicle — mode, protection levels, age, risk,
 alarms, message rates and the odometry → pose latency measured here (arrival of a pose minus
 arrival of the odometry sample of the same data time). ``setloc watch --fleet``: one line per
-vehicle of the stack (every vehicle with a live process), and the shared worker pool."""
+vehicle of the stack (every vehicle with a live process), and the shared worker pool.
+
+The latency is the stack's, not the viewer's: arrival times are taken before a sample is decoded,
+the heavy robust domains (up to 20,000 boxes) are decoded only when the view is drawn (the newest
+one), and the samples of the view's first ``WARMUP_S`` seconds are left out (the ones queued while
+it subscribed would count its own start)."""
 
 from __future__ import annotations
 
@@ -26,6 +31,30 @@ STREAMS = {
     "integrity": Integrity,
 }
 WINDOW_S = 5.0
+WARMUP_S = 2.0  # latencies of the samples that arrive this soon after subscribing are not counted
+HEAVY = ("pose/robust",)  # decoded when drawn, never on a sample's arrival
+
+
+class Latest:
+    """The newest raw payload of a heavy stream, decoded (and validated) only when asked for."""
+
+    def __init__(self, bus: Bus, model: type[PoseDomain]) -> None:
+        self.bus, self.model = bus, model
+        self.lock = threading.Lock()
+        self.raw: tuple[bytes, str] | None = None
+        self.msg: PoseDomain | None = None
+
+    def put(self, payload: bytes, key: str) -> None:
+        with self.lock:
+            self.raw = (payload, key)
+
+    def get(self) -> PoseDomain | None:
+        with self.lock:
+            raw, self.raw = self.raw, None
+        if raw is not None:
+            msg = self.bus.decode_sample(raw[1], raw[0], self.model)
+            self.msg = msg or self.msg
+        return self.msg
 
 
 class Watch:
@@ -36,20 +65,37 @@ class Watch:
         self.odom_at: collections.OrderedDict[float, float] = collections.OrderedDict()
         self.latency: collections.deque[float] = collections.deque(maxlen=2000)
         self.last: dict[str, object] = {}
+        self.heavy = {s: Latest(bus, STREAMS[s]) for s in HEAVY}  # type: ignore[arg-type]
+        self.t_start = time.monotonic()
         for stream, model in STREAMS.items():
-            bus.subscribe(keys.stream(vehicle, stream), model, self._on(stream))
+            key = keys.stream(vehicle, stream)
+            if stream in self.heavy:
+                bus.subscribe_raw(key, self._on_heavy(stream))
+            else:
+                bus.subscribe(key, model, self._on(stream), arrival=True)
+
+    def _arrived(self, stream: str, now: float) -> None:
+        q = self.arrivals[stream]
+        q.append(now)
+        while q and q[0] < now - WINDOW_S:
+            q.popleft()
+
+    def _on_heavy(self, stream: str):
+        def handle(payload: bytes, key: str, now: float) -> None:
+            self.heavy[stream].put(payload, key)
+            with self.lock:
+                self._arrived(stream, now)
+
+        return handle
 
     def _on(self, stream: str):
-        def handle(msg, _key: str) -> None:
-            now = time.monotonic()
+        def handle(msg, _key: str, now: float) -> None:
             with self.lock:
-                q = self.arrivals[stream]
-                q.append(now)
-                while q and q[0] < now - WINDOW_S:
-                    q.popleft()
+                self._arrived(stream, now)
                 self.last[stream] = msg
                 if stream == "odom":
-                    self.odom_at[msg.t] = now
+                    if now - self.t_start >= WARMUP_S:
+                        self.odom_at[msg.t] = now
                     while len(self.odom_at) > 400:
                         self.odom_at.popitem(last=False)
                 elif stream == "pose" and msg.t in self.odom_at:
@@ -61,9 +107,9 @@ class Watch:
         with self.lock:
             pose: PoseDomain | None = self.last.get("pose")  # type: ignore[assignment]
             integ: Integrity | None = self.last.get("integrity")  # type: ignore[assignment]
-            robust: PoseDomain | None = self.last.get("pose/robust")  # type: ignore[assignment]
             rates = {s: len(q) / WINDOW_S for s, q in self.arrivals.items()}
             lat = np.array(self.latency) * 1e3
+        robust = self.heavy["pose/robust"].get()
         head = Table(title=f"setloc watch — {self.vehicle}", show_header=False)
         head.add_column("what")
         head.add_column("value")
@@ -106,6 +152,7 @@ class Watch:
         if lat.size:
             rt.add_row("odom → pose p50", f"{np.percentile(lat, 50):.2f} ms")
             rt.add_row("odom → pose p99", f"{np.percentile(lat, 99):.2f} ms")
+            rt.add_row("odom → pose n", f"{lat.size} (after the first {WARMUP_S:g} s)")
         return Group(head, rt)
 
 

@@ -382,8 +382,11 @@ class Bus:
         callback: Callback[M],
         *,
         remote_only: bool = False,
+        arrival: bool = False,
     ) -> zenoh.Subscriber:
-        """Subscribe with decoding and validation; ``callback(msg, key)`` sees valid messages only.
+        """Subscribe with decoding and validation; ``callback(msg, key)`` sees valid messages only
+        (``arrival``: ``callback(msg, key, t_arrival)``, the sample's arrival in monotonic seconds,
+        taken before it was decoded).
 
         ``model`` is either one message type or a function from the sample's key to its type (None
         drops the sample as unknown).
@@ -391,24 +394,45 @@ class Bus:
         resolve = (lambda _k: model) if isinstance(model, type) else model
 
         def on_sample(sample: zenoh.Sample) -> None:
+            t_arrival = time.monotonic()  # before any work: what a viewer's latency is measured from
             key = str(sample.key_expr)
             if sample.kind != zenoh.SampleKind.PUT:
                 return
-            typ = resolve(key)
-            if typ is None:
-                self.drops.drop(f"unknown key {key}", "no message type is known for it")
-                return
-            try:
-                msg = decode(sample.payload.to_bytes(), typ)
-            except MessageError as err:
-                self.drops.drop(f"{typ.__name__} on {key}", err.reason)
+            msg = self.decode_sample(key, sample.payload.to_bytes(), resolve(key))
+            if msg is None:
                 return
             self.received += 1
-            callback(msg, key)
+            if arrival:
+                callback(msg, key, t_arrival)  # type: ignore[call-arg]
+            else:
+                callback(msg, key)
 
         kwargs = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
         sub = self.session.declare_subscriber(key_expr, self._guard(key_expr, on_sample), **kwargs)
         return self._keep(sub)
+
+    def decode_sample(self, key: str, payload: bytes, typ: type[M] | None) -> M | None:
+        """Decode and validate one payload of ``key``; None (counted as a drop) when it is invalid."""
+        if typ is None:
+            self.drops.drop(f"unknown key {key}", "no message type is known for it")
+            return None
+        try:
+            return decode(payload, typ)
+        except MessageError as err:
+            self.drops.drop(f"{typ.__name__} on {key}", err.reason)
+            return None
+
+    def subscribe_raw(self, key_expr: str, callback: Callable[[bytes, str, float], None]) -> zenoh.Subscriber:
+        """Subscribe without decoding: ``callback(payload, key, t_arrival)`` (monotonic seconds), for
+        a viewer that decodes a heavy stream later, off the path of the others
+        (:meth:`decode_sample` then validates it)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            t_arrival = time.monotonic()
+            if sample.kind == zenoh.SampleKind.PUT:
+                callback(sample.payload.to_bytes(), str(sample.key_expr), t_arrival)
+
+        return self._keep(self.session.declare_subscriber(key_expr, self._guard(key_expr, on_sample)))
 
     # -- query ------------------------------------------------------------------------------------------
     def queryable(self, key_expr: str, handler: Handler, *, complete: bool = True) -> zenoh.Queryable:
