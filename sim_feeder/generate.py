@@ -15,6 +15,17 @@ from sim_feeder.scenario import Scenario
 from sim_feeder.sensors import GnssDiagnostics, sats_in_use, simulate_gnss, simulate_odometry, truth_messages
 
 
+def city_map_data(scn: Scenario, city: City) -> MapData:
+    """A scenario's city as the bus serves it: meshes (PLY) and the geodetic origin of its frame."""
+    return MapData(
+        t=0.0,
+        map_id=city.map_id,
+        origin=list(scn.city.origin),
+        drivable_ply=city.drivable_ply,
+        buildings_ply=city.buildings_ply,
+    )
+
+
 @dataclass
 class SimRun:
     scenario: Scenario
@@ -44,13 +55,7 @@ class SimRun:
         return self.scenario.odometry.bounds()
 
     def map_data(self) -> MapData:
-        return MapData(
-            t=0.0,
-            map_id=self.city.map_id,
-            origin=list(self.scenario.city.origin),
-            drivable_ply=self.city.drivable_ply,
-            buildings_ply=self.city.buildings_ply,
-        )
+        return city_map_data(self.scenario, self.city)
 
     def events(self) -> Iterator[tuple[float, str, Message]]:
         """(t, stream, message) in publication order: at each odometry time, odometry, truth, then GNSS.

@@ -3,6 +3,8 @@
 ``<run_dir>/bus.msgpack`` is a stream of msgpack arrays ``[t_received, key, payload]`` holding every
 valid message as it came over the bus; ``<run_dir>/recording.json`` counts them per key, with the
 drops, when the recorder stops. Invalid messages are not written: they are counted and logged.
+``<run_dir>/map.data`` is the map served on ``setloc/map/*`` (the first one to answer; asked again
+every few seconds until one does), for the views of the run (``foxglove.mcap``, ``setloc view``).
 
 Flush policy: what was received is handed to the operating system at least every
 ``flush_period_s`` (0.5 s) — on the message that finds the last flush older, and from a timer when
@@ -21,8 +23,9 @@ from pathlib import Path
 from pydantic import Field
 
 from shared.protocol import keys
-from shared.protocol.messages import Message, encode
-from shared.protocol.runlog import RunWriter
+from shared.protocol.messages import MapData, Message, encode
+from shared.protocol.runlog import MAP_FILE, RunWriter, write_map
+from shared.transport.bus import BusError
 from shared.transport.service import Service, ServiceConfig
 
 
@@ -48,6 +51,22 @@ class RecorderService(Service):
         self.flushed_at = time.monotonic()
         self.bus.subscribe(keys.vehicle_streams(cfg.vehicle), keys.model_for_key, self._on_message)
         self.log.info("recording %s into %s", keys.vehicle_streams(cfg.vehicle), self.run_dir)
+        threading.Thread(target=self._keep_map, name="recorder-map", daemon=True).start()
+
+    def _keep_map(self) -> None:
+        """Ask for the map until one is served (or the recorder stops); keep it as ``map.data``."""
+        while not self.stop.is_set():
+            try:
+                replies = self.bus.get(f"{keys.ROOT}/map/*", MapData, timeout=3.0)
+            except BusError as err:
+                self.log.warning("map query failed: %s", err)
+                replies = []
+            if replies:
+                key, map_data = replies[0]
+                write_map(self.run_dir, map_data)
+                self.log.info("kept the map of %s (%s) as %s", key, map_data.map_id, self.run_dir / MAP_FILE)
+                return
+            self.stop.wait(3.0)
 
     def _on_message(self, msg: Message, key: str) -> None:
         t_wall, payload = time.time(), encode(msg)

@@ -18,9 +18,10 @@ from typing import IO, Any
 import msgpack
 
 from shared.protocol import keys
-from shared.protocol.messages import Message, MessageError, decode, encode
+from shared.protocol.messages import MapData, Message, MessageError, decode, encode
 
 RUN_INFO = "run.json"
+MAP_FILE = "map.data"  # the run's map: one MapData message (msgpack), kept by the recorder and the eval
 
 
 class RunLogError(ValueError):
@@ -83,6 +84,22 @@ class RunLog:
         """(t_wall, message, log) of one stream of the run's vehicle, in log order."""
         key = keys.stream(vehicle or self.info.get("vehicle", "car1"), name)
         return [(tw, m, o) for (tw, k, m), o in zip(self.records, self.origins, strict=True) if k == key]
+
+
+def write_map(folder: str | Path, map_data: MapData) -> Path:
+    """Keep a run's map in its folder (``map.data``: the MapData message, msgpack), for its views."""
+    path = Path(folder) / MAP_FILE
+    path.write_bytes(encode(map_data))
+    return path
+
+
+def read_map(folder: str | Path) -> MapData | None:
+    """The map kept in a run folder (None: none kept, or not a valid map)."""
+    path = Path(folder) / MAP_FILE
+    try:
+        return decode(path.read_bytes(), MapData) if path.exists() else None
+    except MessageError:
+        return None
 
 
 def write_info(folder: str | Path, **info: Any) -> Path:
