@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from shared.protocol.runlog import RUN_INFO, write_info
+from shared.protocol.runlog import RUN_INFO, write_info, write_map
 
 DEFAULT_VEHICLE = "car1"
 
@@ -385,6 +385,7 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
         old.unlink()  # a re-run of an evaluation replaces its logs
     run = _simulate(settings)
     span = run.duration_s or 1.0
+    write_map(out, run.map_data())
     with RunWriter(out / "truth.msgpack") as w:
         for tr in run.truth:
             w.write(keys.stream(settings.vehicle, "truth"), tr)
@@ -426,6 +427,9 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
     )
     with worker_pool(settings.workers):
         _run_all(settings, run, variants, jobs, threads, span, show_progress)
+    from deploy.foxglove_export import export_run
+
+    export_run(out)
     return out
 
 

@@ -347,8 +347,24 @@ class Launcher:
                     self.say(f"pose stream of {v} stopped {len(gaps)} time(s), longest {max(gaps):.1f} s")
         code = 0 if healthy else 1
         self._report()
+        if self.record:
+            self._export_foxglove()
         self.say("run was healthy" if healthy else "run was NOT healthy")
         return code
+
+    def _export_foxglove(self) -> None:
+        """Each recorded vehicle's run in Foxglove's schemas (``foxglove.mcap``); a failure is said,
+        never fatal: the run logs are the recording."""
+        from deploy.foxglove_export import export_run
+
+        for vehicle in self.fleet:
+            folder = self.vehicle_dir(vehicle)
+            try:
+                path, counts = export_run(folder)
+            except Exception as exc:
+                self.say(f"no Foxglove recording for {vehicle}: {type(exc).__name__}: {exc}")
+                continue
+            self.say(f"Foxglove recording: {path} ({sum(counts.values())} messages, {len(counts)} channels)")
 
     def _on_pose(self, pose: PoseDomain, key: str) -> None:
         vehicle = keys.parse(key)[0]
