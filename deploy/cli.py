@@ -137,6 +137,52 @@ def cmd_watch(args: argparse.Namespace) -> int:
         return watch(bus, None if args.fleet else base.vehicle, args.duration, args.once)
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from deploy.view import ViewError, serve
+
+    base = _base_config(args)
+    logging.basicConfig(level=logging.WARNING)
+    if args.max_boxes < 1:
+        print("setloc view: --max-boxes must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        with Bus(base.bus) as bus:
+            return serve(
+                bus,
+                None if args.fleet else base.vehicle,
+                host=args.host,
+                port=args.port,
+                http_port=args.http_port,
+                max_boxes=args.max_boxes,
+                duration_s=args.duration,
+            )
+    except (BusError, ViewError) as err:
+        print(f"setloc view: {err}", file=sys.stderr)
+        return 1
+
+
+def cmd_foxglove(args: argparse.Namespace) -> int:
+    from deploy.foxglove_export import RECORD_MAX_BOXES, export_run
+    from shared.protocol.runlog import RunLogError
+
+    if args.max_boxes is not None and args.max_boxes < 1:
+        print("setloc foxglove: --max-boxes must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        path, counts = export_run(
+            args.run_dir,
+            max_boxes=args.max_boxes or RECORD_MAX_BOXES,
+            progress=lambda i, n: print(f"  {i}/{n} messages", flush=True),
+        )
+    except RunLogError as err:
+        print(f"setloc foxglove: {err}", file=sys.stderr)
+        return 1
+    for topic, n in counts.items():
+        print(f"  {topic:<40} {n}")
+    print(f"wrote {path}: open it in Foxglove (Open local file), with deploy/foxglove/setloc-layout.json")
+    return 0
+
+
 def _id_list(text: str) -> list[str]:
     ids = [v.strip() for v in text.split(",") if v.strip()]
     if not ids:
@@ -771,6 +817,27 @@ def parser() -> argparse.ArgumentParser:
     wt.add_argument("--once", action="store_true", help="print one view after --duration (default 3 s)")
     wt.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     wt.set_defaults(fn=cmd_watch)
+
+    vw = sub.add_parser(
+        "view",
+        help="a live view in Foxglove (WebSocket) and in the browser (a map page): domains, truth, alarms",
+        parents=[on_bus],
+    )
+    one_or_fleet = vw.add_mutually_exclusive_group()
+    one_or_fleet.add_argument("--vehicle", help="one vehicle (default: SETLOC_VEHICLE or car1)")
+    one_or_fleet.add_argument("--fleet", action="store_true", help="every vehicle on the bus")
+    vw.add_argument("--host", default="127.0.0.1", help="address the two servers listen on")
+    vw.add_argument("--port", type=int, default=8765, help="Foxglove WebSocket port (0: any free one)")
+    vw.add_argument("--http-port", type=int, default=8080, help="the browser page's port (0: any free one)")
+    vw.add_argument("--max-boxes", type=int, default=300, help="boxes per domain drawn (more are merged)")
+    vw.add_argument("--duration", type=float, help="stop after this many seconds")
+    vw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    vw.set_defaults(fn=cmd_view)
+
+    fx = sub.add_parser("foxglove", help="write a run folder's foxglove.mcap (Foxglove's schemas)")
+    fx.add_argument("run_dir", help="a run folder (setloc up --record, setloc eval)")
+    fx.add_argument("--max-boxes", type=int, help="cubes per domain, more are merged outward (default 500)")
+    fx.set_defaults(fn=cmd_foxglove)
 
     ev = sub.add_parser("eval", help="run the estimators offline on a scenario and write the report")
     ev.add_argument("--scenario", default="paris-loop", help="built-in scenario name or TOML file")

@@ -6,6 +6,7 @@ then the horizon is stopped (predicting, then degraded, with the staleness alarm
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import threading
@@ -14,12 +15,15 @@ import time
 import msgpack
 import numpy as np
 import pytest
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from shared.intervals.interval import pose_contains
 from shared.protocol import keys
 from shared.protocol.messages import Integrity, Odometry, PoseDomain, Truth
 from shared.protocol.runlog import write_info
 from tests.conftest import setloc_cli
+from tests.foxglove_ws import FoxgloveClient
+from tests.test_view import start_view
 
 V = "car9"
 pytestmark = pytest.mark.slow  # a whole stack in real time: a minute or more each
@@ -119,11 +123,40 @@ def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_fo
     started = start_stack(procs, bus, "paris-short", speed=1.0, extra=extra)
     feeder = started["feeder"]
     view = procs.start("-m", "deploy.cli", "watch", "--vehicle", V, "--once", "--duration", "50")
+    probe = procs.start("tests/procs/latency_probe.py", V, "50")  # a plain Zenoh subscriber, same window
+    # setloc view's Foxglove feed while the stack runs: the domain's SceneUpdates at the pose rate
+    viewer, _, fox_port = start_view(procs, "--duration", "40", vehicle=V)
+
+    def left_initialization() -> bool:  # the domains are empty before (~22 s)
+        with lis.lock:
+            return any(p.mode != "initializing" for _, p in lis.poses[-20:])
+
+    assert wait_for(left_initialization, timeout=60), "no pose left initialization"
+    client = FoxgloveClient(f"ws://127.0.0.1:{fox_port}")
+    try:
+        assert client.wait_channels({f"/setloc/{V}/domain"}, timeout=30), sorted(client.channels)
+        client.subscribe([f"/setloc/{V}/domain"])
+        got = [g for g in client.receive(5.0) if g[1] == f"/setloc/{V}/domain"]
+    finally:
+        client.close()
+    fox_rate = (len(got) - 1) / (got[-1][0] - got[0][0])
+    cubes = [len(SceneUpdate.FromString(g[3]).entities[0].cubes) for g in got]
+    print(
+        f"\nsetloc view: {len(got)} SceneUpdates in 5 s, {fox_rate:.1f} /s, cubes {min(cubes)}–{max(cubes)}"
+    )
+    assert 16.0 <= fox_rate <= 24.0 and 0 < max(cubes) <= 300
     assert wait_for(lambda: feeder.poll() is not None, timeout=150), "the feeder did not finish"
-    assert view.wait(timeout=30) == 0
+    assert view.wait(timeout=30) == 0 and probe.wait(timeout=30) == 0
+    assert "Traceback" not in procs.stop(viewer)
     shown = view.stdout.read().decode()
     for what in ("mode", "protection levels", "alarms", "odom → pose p50", "last robust round"):
         assert what in shown, f"setloc watch shows no {what!r}:\n{shown}"
+    # the latency the view shows is the stack's: the independent subscriber's, within the noise
+    shown_p99 = float(re.search(r"odom → pose p99\s*│\s*([0-9.]+) ms", shown).group(1))
+    independent = json.loads(probe.stdout.read().decode().strip().splitlines()[-1])
+    print(f"\nsetloc watch: odom → pose p99 {shown_p99:.2f} ms; an independent subscriber: {independent}")
+    assert independent["n"] > 500
+    assert shown_p99 <= 2.0 * independent["p99_ms"] + 10.0, (shown_p99, independent)
     time.sleep(1.0)
     n_odo = len(run.odometry)
     with lis.lock:
