@@ -246,6 +246,8 @@ def worker_pool(n: int, prefix: str = "eval") -> Iterator[str | None]:
     """``n`` SIVIA worker processes (``<prefix>0``, …) and a private router on a free loopback port,
     for the duration; the router's endpoint, which processes started meanwhile find in
     ``SETLOC_BUS__CONNECT``."""
+    from deploy.launcher import terminate
+
     if n <= 0:
         yield None
         return
@@ -270,13 +272,7 @@ def worker_pool(n: int, prefix: str = "eval") -> Iterator[str | None]:
             os.environ.pop("SETLOC_BUS__CONNECT", None)
         else:
             os.environ["SETLOC_BUS__CONNECT"] = old
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        terminate(procs)
 
 
 def _first_t(run) -> float:

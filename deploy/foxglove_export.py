@@ -120,22 +120,40 @@ class FoxgloveLog:
         self._channel(topic, kind).log(msg, log_time=int(max(t_s, 0.0) * 1e9))
         self.counts[topic] += 1
 
+    def wanted(self, topic: str, kind: type | None) -> bool:
+        """Whether anything reads the channel (a recording always; a live client once subscribed):
+        a message nobody reads is not built."""
+        return bool(self._channel(topic, kind).has_sinks())
+
     def map(self, map_data: MapData, t_s: float) -> None:
         self.geo = scene.Geodetic.of(map_data)
         self.log(f"/{keys.ROOT}/map", SceneUpdateChannel, scene.map_update(map_data, t_s), t_s)
 
-    def pose(self, prefix: str, stream: str, msg: PoseDomain, t_s: float, truth: Truth | None) -> None:
+    def pose(
+        self,
+        prefix: str,
+        stream: str,
+        msg: PoseDomain,
+        t_s: float,
+        truth: Truth | None,
+        merged: Any = None,
+    ) -> None:
+        """The domain's cubes (its boxes ``merged`` already, or merged here), estimate, location,
+        levels."""
         suffix, sub, source = SOURCES[stream]
-        update = scene.domain_update(msg, source, t_s, self.max_boxes, self.heading_scale)
-        self.log(f"{prefix}/{suffix}", SceneUpdateChannel, update, t_s)
-        where = prefix + sub
+        topic, where = f"{prefix}/{suffix}", prefix + sub
+        if self.wanted(topic, SceneUpdateChannel):
+            update = scene.domain_update(msg, source, t_s, self.max_boxes, self.heading_scale, merged)
+            self.log(topic, SceneUpdateChannel, update, t_s)
         if msg.point is not None:
             e, n, psi = (float(v) for v in msg.point)
-            self.log(f"{where}/estimate", PoseInFrameChannel, scene.pose_in_frame(e, n, psi, t_s), t_s)
-            if self.geo is not None:
+            if self.wanted(f"{where}/estimate", PoseInFrameChannel):
+                self.log(f"{where}/estimate", PoseInFrameChannel, scene.pose_in_frame(e, n, psi, t_s), t_s)
+            if self.geo is not None and self.wanted(f"{where}/location", LocationFixChannel):
                 sigma = msg.pl.horizontal if msg.pl is not None else None
                 self.log(f"{where}/location", LocationFixChannel, self.geo.fix(e, n, t_s, sigma), t_s)
-        self.log(f"{where}/levels", None, scene.levels(msg, truth), t_s)
+        if self.wanted(f"{where}/levels", None):
+            self.log(f"{where}/levels", None, scene.levels(msg, truth), t_s)
 
     def truth(self, prefix: str, msg: Truth, t_s: float) -> None:
         self.log(

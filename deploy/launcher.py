@@ -439,6 +439,20 @@ class Launcher:
             )
 
 
+def terminate(procs: list[subprocess.Popen], timeout: float = 10.0) -> None:
+    """SIGTERM every process (the last started first), then wait for each; kill what outlives
+    ``timeout``."""
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
 def up(
     stack: str,
     vehicle: str | None = None,

@@ -62,7 +62,7 @@ def merge_boxes(boxes: Array, max_boxes: int) -> Array:
     cell = max(float(np.sqrt(np.prod(np.maximum(hi - lo, 1e-6)) / max_boxes)), 1e-6)
     while True:
         ij = np.floor((centre - lo) / cell).astype(np.int64)
-        cells, group = np.unique(ij, axis=0, return_inverse=True)
+        cells, group = np.unique(ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1], return_inverse=True)
         if cells.shape[0] <= max_boxes:
             break
         cell *= 1.25
@@ -114,10 +114,16 @@ def domain_cubes(
 
 
 def domain_update(
-    pose: PoseDomain, source: str, t_s: float, max_boxes: int, heading_scale: float = 5.0
+    pose: PoseDomain,
+    source: str,
+    t_s: float,
+    max_boxes: int,
+    heading_scale: float = 5.0,
+    merged: Array | None = None,
 ) -> SceneUpdate:
-    """The pose domain as one scene entity ``<source>`` replacing the previous one."""
-    boxes = merge_boxes(pose.boxes, max_boxes)
+    """The pose domain as one scene entity ``<source>`` replacing the previous one (``merged``: its
+    boxes already merged to ``max_boxes``)."""
+    boxes = merge_boxes(pose.boxes, max_boxes) if merged is None else merged
     entity = SceneEntity(
         timestamp=stamp(t_s),
         frame_id=FRAME,

@@ -193,8 +193,9 @@ class Viewer:
             st = self.vehicles[vehicle]
             truth = st.truth.get(item.t) if isinstance(item, PoseDomain) else None
         if isinstance(item, PoseDomain):
-            self.fox.pose(prefix, stream, item, t_wall, truth)
-            merged = _outward(scene.merge_boxes(item.boxes, self.max_boxes))
+            boxes = scene.merge_boxes(item.boxes, self.max_boxes)  # once, for both views
+            self.fox.pose(prefix, stream, item, t_wall, truth, boxes)
+            merged = _outward(boxes)
             if stream == "pose":
                 self._frame(vehicle, item, merged, truth, t_wall)
             with self.lock:

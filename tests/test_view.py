@@ -17,11 +17,11 @@ from tests.foxglove_ws import FoxgloveClient
 V = "car1"
 
 
-def start_view(procs, *extra: str, vehicle: str = V):
-    """Start ``setloc view`` on free ports; (process, http port, Foxglove port)."""
-    view = procs.start(
-        "-m", "deploy.cli", "view", "--vehicle", vehicle, "--port", "0", "--http-port", "0", *extra
-    )
+def start_view(procs, *extra: str, vehicle: str = V, env: dict[str, str] | None = None):
+    """Start ``setloc view`` on free ports (``env``: a clean environment plus this); (process, http
+    port, Foxglove port)."""
+    argv = ("-m", "deploy.cli", "view", "--vehicle", vehicle, "--port", "0", "--http-port", "0", *extra)
+    view = procs.start(*argv, env=env, clean=env is not None)
     http = fox = None
     deadline = time.monotonic() + 30
     while (http is None or fox is None) and time.monotonic() < deadline:

@@ -123,7 +123,7 @@ function status(nBoxes) {
       ` · ${f.prns.length} satellites ${f.prns.join(" ")} · t ${f.t.toFixed(1)} s · ${f.n_boxes} boxes`;
   }).join(" | ");
   const recent = drawTimes.filter(t => t > Date.now() - 5000);
-  rateEl.textContent = ` ${(recent.length / 5).toFixed(1)} frames/s drawn · ${nBoxes} boxes on screen`;
+  rateEl.textContent = `  ·  ${(recent.length / 5).toFixed(1)} frames/s drawn · ${nBoxes} boxes on screen`;
 }
 
 function loop() {

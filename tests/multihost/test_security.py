@@ -4,8 +4,10 @@ pose or submit SIVIA jobs; a viewer can still query the pose; a foreign certific
 
 from __future__ import annotations
 
+import json
 import threading
 import time
+import urllib.request
 
 import numpy as np
 import pytest
@@ -16,6 +18,7 @@ from shared.protocol.messages import Odometry, PoseDomain, SiviaResult
 from shared.transport.bus import Bus, BusConfig, BusError
 from tests.conftest import free_port
 from tests.multihost.conftest import ZENOH
+from tests.test_view import start_view
 
 pytestmark = pytest.mark.multihost
 V = "car1"
@@ -80,6 +83,16 @@ def test_tls_and_access_control_on_the_pipeline(tmp_path, procs, wait_for):
         )
         answers = viewer.get(keys.stream(V, "pose"), PoseDomain, timeout=5)
         assert answers and answers[0][1].source == "predictor", "an authorised viewer cannot query the pose"
+        # setloc view in the viewer role: the map and the domains reach it over TLS
+        view, http, _ = start_view(procs, "--duration", "60", vehicle=V, env=client_env)
+
+        def view_shows() -> bool:
+            with urllib.request.urlopen(f"http://127.0.0.1:{http}/stats.json", timeout=5) as r:
+                shown = json.load(r)
+            return bool(shown["maps"]) and shown["frames"] > 10
+
+        assert wait_for(view_shows, timeout=60), procs.stop(view)
+        procs.stop(view)
 
         with session(ep, certs, "intruder") as intruder:  # signed by the CA, but no role
             fake = PoseDomain(
