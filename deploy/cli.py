@@ -154,6 +154,7 @@ def cmd_view(args: argparse.Namespace) -> int:
                 port=args.port,
                 http_port=args.http_port,
                 max_boxes=args.max_boxes,
+                heading_scale=max(args.heading_scale, 0.0),
                 duration_s=args.duration,
             )
     except (BusError, ViewError) as err:
@@ -172,6 +173,7 @@ def cmd_foxglove(args: argparse.Namespace) -> int:
         path, counts = export_run(
             args.run_dir,
             max_boxes=args.max_boxes or RECORD_MAX_BOXES,
+            heading_scale=max(args.heading_scale, 0.0),
             progress=lambda i, n: print(f"  {i}/{n} messages", flush=True),
         )
     except RunLogError as err:
@@ -264,6 +266,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         allow_self_eval=args.allow_self_eval,
         no_prior_fixes=args.no_prior_fixes,
         wls=args.wls,
+        foxglove=not args.no_foxglove,
         measurement_risk=args.measurement_risk,
         pose_prior=not args.no_pose_prior,
         density=args.density if args.density is not None else (0.1 if model_path is not None else 2.0),
@@ -830,6 +833,9 @@ def parser() -> argparse.ArgumentParser:
     vw.add_argument("--port", type=int, default=8765, help="Foxglove WebSocket port (0: any free one)")
     vw.add_argument("--http-port", type=int, default=8080, help="the browser page's port (0: any free one)")
     vw.add_argument("--max-boxes", type=int, default=300, help="boxes per domain drawn (more are merged)")
+    vw.add_argument(
+        "--heading-scale", type=float, default=5.0, help="Foxglove: a cube's height per radian (0: flat)"
+    )
     vw.add_argument("--duration", type=float, help="stop after this many seconds")
     vw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     vw.set_defaults(fn=cmd_view)
@@ -837,6 +843,9 @@ def parser() -> argparse.ArgumentParser:
     fx = sub.add_parser("foxglove", help="write a run folder's foxglove.mcap (Foxglove's schemas)")
     fx.add_argument("run_dir", help="a run folder (setloc up --record, setloc eval)")
     fx.add_argument("--max-boxes", type=int, help="cubes per domain, more are merged outward (default 500)")
+    fx.add_argument(
+        "--heading-scale", type=float, default=5.0, help="a cube's height per radian of heading (0: flat)"
+    )
     fx.set_defaults(fn=cmd_foxglove)
 
     ev = sub.add_parser("eval", help="run the estimators offline on a scenario and write the report")
@@ -910,6 +919,11 @@ def parser() -> argparse.ArgumentParser:
         help="the SMHF's positioner solves each epoch in the map's region, not around the predicted pose",
     )
     ev.add_argument("--wls", action="store_true", help="also weighted least squares per epoch (baseline)")
+    ev.add_argument(
+        "--no-foxglove",
+        action="store_true",
+        help="do not write foxglove.mcap (the run in Foxglove's schemas)",
+    )
     ev.add_argument(
         "--measurement-risk",
         type=_risk_or_auto,

@@ -62,6 +62,7 @@ class EvalSettings:
     allow_self_eval: bool = False  # run even when the model was learned from them (marked loudly)
     no_prior_fixes: bool = False  # also the positioner without the pose prior (fix containment)
     wls: bool = False  # also weighted least squares per epoch (the baseline)
+    foxglove: bool = True  # also foxglove.mcap (the run in Foxglove's schemas)
     pose_prior: bool = True  # the SMHF's positioner takes the predicted pose as its prior
     density: float = 2.0  # the position buffer's spacing ratio (§V-A; the paper's 2)
     measurement_risk: float | None = 0.01  # with a model: its per-pseudorange risk (None: the rule's)
@@ -423,9 +424,12 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
     )
     with worker_pool(settings.workers):
         _run_all(settings, run, variants, jobs, threads, span, show_progress)
-    from deploy.foxglove_export import export_run
+    if settings.foxglove:
+        from deploy.foxglove_export import FOXGLOVE_FILE, export_run
 
-    export_run(out)
+        if show_progress:
+            print(f"writing {out / FOXGLOVE_FILE}", flush=True)
+        export_run(out)
     return out
 
 

@@ -105,9 +105,16 @@ class VehicleState:
 class Viewer:
     """The bus side: subscriptions, the newest-message slots, the worker thread that converts."""
 
-    def __init__(self, bus: Bus, vehicle: str | None, max_boxes: int, context: foxglove.Context) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        vehicle: str | None,
+        max_boxes: int,
+        context: foxglove.Context,
+        heading_scale: float = 5.0,
+    ) -> None:
         self.bus, self.vehicle, self.max_boxes = bus, vehicle, max_boxes
-        self.fox = FoxgloveLog(context, max_boxes)
+        self.fox = FoxgloveLog(context, max_boxes, heading_scale)
         self.lock = threading.Condition()
         self.pending: dict[tuple[str, str], tuple[Any, float, float]] = {}  # newest per (vehicle, stream)
         self.vehicles: dict[str, VehicleState] = defaultdict(VehicleState)
@@ -389,6 +396,7 @@ def serve(
     port: int = 8765,
     http_port: int = 8080,
     max_boxes: int = 300,
+    heading_scale: float = 5.0,
     duration_s: float | None = None,
     stop: threading.Event | None = None,
 ) -> int:
@@ -397,7 +405,7 @@ def serve(
 
     stop = stop or stop_event()
     ctx = foxglove.Context()
-    viewer = Viewer(bus, vehicle, max_boxes, ctx)
+    viewer = Viewer(bus, vehicle, max_boxes, ctx, heading_scale)
     try:
         fox = foxglove.start_server(
             name="setloc view", host=host, port=port, context=ctx, server_listener=_MapListener(viewer)

@@ -181,3 +181,22 @@ def test_merged_boxes_hold_every_box(k, max_boxes, seed):
     for box in boxes[rng.choice(k, min(k, 200), replace=False)]:
         inside = np.all((merged[:, 0::2] <= box[0::2]) & (box[1::2] <= merged[:, 1::2]), axis=1)
         assert inside.any()
+
+
+def test_eval_writes_its_foxglove_recording(tmp_path):
+    """``setloc eval``: each estimator's channels under its name, one domain per pose it logged."""
+    out = tmp_path / "ev"
+    res = setloc_cli("eval", "--scenario", "paris-short", "--q", "1", "--duration", "30", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    channels, msgs = _read(out / FOXGLOVE_FILE)
+    from shared.protocol.runlog import read_run
+
+    poses = read_run(out, {"pose"}).stream("pose")
+    v = f"/setloc/{V}/smhf_q1"
+    assert channels[f"{v}/domain"][0] == "foxglove.SceneUpdate" and len(msgs[f"{v}/domain"]) == len(poses)
+    assert channels["/setloc/map"][0] == "foxglove.SceneUpdate" and len(msgs[f"/setloc/{V}/truth"]) > 0
+    # offline: the timeline is the data time
+    assert msgs[f"{v}/domain"][0][0] == round(poses[0][1].t * 1e9)
+    assert setloc_cli("eval", "--scenario", "paris-short", "--q", "1", "--duration", "5", "--no-foxglove",
+                      "--out", str(tmp_path / "no")).returncode == 0  # fmt: skip
+    assert not (tmp_path / "no" / FOXGLOVE_FILE).exists()
