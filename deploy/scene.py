@@ -150,7 +150,8 @@ def load_ply(data: bytes) -> trimesh.Trimesh | None:
 
 
 def map_update(map_data: MapData, t_s: float) -> SceneUpdate:
-    """The drivable space (grey) and the buildings (translucent), two entities sent once."""
+    """The drivable space (grey) and the buildings (translucent): entities ``drivable/<map id>`` and
+    ``buildings/<map id>``."""
     entities = []
     for name, blob, rgba in (
         ("drivable", map_data.drivable_ply, ROAD),
@@ -159,7 +160,12 @@ def map_update(map_data: MapData, t_s: float) -> SceneUpdate:
         mesh = load_ply(blob)
         if mesh is not None:
             entities.append(
-                SceneEntity(timestamp=stamp(t_s), frame_id=FRAME, id=name, triangles=[_triangles(mesh, rgba)])
+                SceneEntity(
+                    timestamp=stamp(t_s),
+                    frame_id=FRAME,
+                    id=f"{name}/{map_data.map_id}",  # a fleet's maps side by side
+                    triangles=[_triangles(mesh, rgba)],
+                )
             )
     return SceneUpdate(entities=entities)
 

@@ -124,17 +124,14 @@ class Viewer:
         self.stats: dict[str, Any] = {"frames": 0, "coalesced": 0, "convert_ms": [], "pages": {}}
         self.map_wanted = threading.Event()
         self.stop = threading.Event()
-        scope = vehicle or "*"
+
+        def key(stream: str) -> str:  # one vehicle's stream, or every vehicle's
+            return keys.stream(vehicle, stream) if vehicle else f"{keys.ROOT}/*/{stream}"
+
         for stream, model in LIGHT.items():
-            bus.subscribe(
-                keys.stream(scope, stream) if vehicle else f"{keys.ROOT}/*/{stream}",
-                model,
-                self._on_light,
-                arrival=True,
-            )
+            bus.subscribe(key(stream), model, self._on_light, arrival=True)
         for stream in HEAVY:
-            key = keys.stream(scope, stream) if vehicle else f"{keys.ROOT}/*/{stream}"
-            bus.subscribe_raw(key, self._on_heavy)
+            bus.subscribe_raw(key(stream), self._on_heavy)
         self.threads = [
             threading.Thread(target=self._work, name="view-convert", daemon=True),
             threading.Thread(target=self._fetch_maps, name="view-maps", daemon=True),

@@ -35,6 +35,7 @@ def berlin_model(tmp_path_factory):
     return out, res.stdout
 
 
+@pytest.mark.realdata  # learning on the Berlin drive takes a minute: with the other real-data tests
 def test_calibrate_writes_a_model_that_names_its_sources(berlin_model):
     path, stdout = berlin_model
     m = ErrorModel.load(path)

@@ -133,7 +133,8 @@ def test_recording_in_foxglove_schemas(tmp_path):
         assert inside.any(), box
     # the map: drivable space and buildings
     scene = SceneUpdate.FromString(msgs["/setloc/map"][0][1])
-    assert {e.id for e in scene.entities} == {"drivable", "buildings"}
+    map_id = map_data("paris-short").map_id
+    assert {e.id for e in scene.entities} == {f"drivable/{map_id}", f"buildings/{map_id}"}
     assert all(len(e.triangles[0].points) % 3 == 0 and e.triangles[0].points for e in scene.entities)
     # WGS-84: the location is the point estimate through the map's origin
     fix = LocationFix.FromString(msgs[f"{v}/location"][0][1])
@@ -197,6 +198,3 @@ def test_eval_writes_its_foxglove_recording(tmp_path):
     assert channels["/setloc/map"][0] == "foxglove.SceneUpdate" and len(msgs[f"/setloc/{V}/truth"]) > 0
     # offline: the timeline is the data time
     assert msgs[f"{v}/domain"][0][0] == round(poses[0][1].t * 1e9)
-    assert setloc_cli("eval", "--scenario", "paris-short", "--q", "1", "--duration", "5", "--no-foxglove",
-                      "--out", str(tmp_path / "no")).returncode == 0  # fmt: skip
-    assert not (tmp_path / "no" / FOXGLOVE_FILE).exists()

@@ -112,6 +112,7 @@ def test_paris_loop_offline_table_one(tmp_path):
         False,
     )
     summary = write_report(out)
+    assert not (out / "foxglove.mcap").exists()  # foxglove=False is honoured
     saved = json.loads((out / "summary.json").read_text())
     assert saved["scenario"] == "paris-loop" and saved["duration_s"] > 800
     # a pose for every odometry sample (20 Hz) from every estimator (seen: 847.65 s, 16954 samples)

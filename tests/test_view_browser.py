@@ -13,9 +13,11 @@ import time
 import urllib.request
 
 import matplotlib.image as mpimg
+import msgpack
 import numpy as np
 import pytest
 
+from shared.protocol import keys
 from tests.chromium import Chromium, find_chromium
 from tests.conftest import ROOT
 from tests.test_stack_e2e import V, recorder, start_stack
@@ -31,6 +33,12 @@ BOX_RGB = np.array([0x20, 0x60, 0xFF]) / 255  # the predicted domain's fill (dep
 @pytest.mark.timeout(400)
 def test_page_draws_the_live_domain(bus, router, procs, wait_for, tmp_path):
     run_dir = tmp_path / "run"
+    arrived: dict[float, float] = {}  # an independent subscriber: the wall time each pose arrived here
+
+    def on_pose(payload: bytes, _key: str, _t: float) -> None:
+        arrived[msgpack.unpackb(payload)["t"]] = time.time() * 1e3
+
+    bus.subscribe_raw(keys.stream(V, "pose"), on_pose)
     started = start_stack(procs, bus, "paris-short", speed=1.0, extra=(recorder(run_dir),))
     viewer, http, _ = start_view(procs, "--duration", "200", vehicle=V)
     with Chromium(1200, 800) as browser:
@@ -66,3 +74,13 @@ def test_page_draws_the_live_domain(bus, router, procs, wait_for, tmp_path):
     assert "HPL" in status and "satellites" in status
     assert 12.0 <= report["fps"] <= 22.0  # the poses come at 20 Hz: it cannot draw more, and keeps up
     assert 0.0 <= report["latency_ms_p50"] <= report["latency_ms_p99"] < 1000.0
+    # the latency the page claims (from the pose's arrival at setloc view) is the one an independent
+    # subscriber sees (from the pose's arrival here), within the noise of two processes on 2 cores
+    independent = np.array([d - arrived[t] for v, t, d in report["draws"] if v == V and t in arrived])
+    own = float(np.percentile(independent, 50))
+    print(f"independent: pose arrival → draw p50 {own:.1f} ms, p99 {np.percentile(independent, 99):.1f} ms")
+    assert independent.size > 100
+    assert (
+        abs(report["latency_ms_p50"] - own) <= 10.0
+        and report["latency_ms_p99"] <= np.percentile(independent, 99) + 20.0
+    )

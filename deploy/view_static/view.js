@@ -16,6 +16,7 @@ let dirty = true;
 let drawnSeq = {};        // vehicle -> seq last drawn
 let latencies = [];       // ms from the pose's arrival at setloc view to its draw here
 let drawTimes = [];       // when a new frame was drawn (ms)
+let draws = [];           // [vehicle, data time, drawn at (wall ms)] of the last frames: checkable
 let source = null;
 
 function loadMap() {
@@ -107,6 +108,7 @@ function draw() {
       drawnSeq[f.vehicle] = f.seq;
       latencies.push(now - f.arrival_ms);
       drawTimes.push(now);
+      draws.push([f.vehicle, f.t, now]);
     }
   }
   status(nBoxes);
@@ -123,7 +125,9 @@ function status(nBoxes) {
       ` · ${f.prns.length} satellites ${f.prns.join(" ")} · t ${f.t.toFixed(1)} s · ${f.n_boxes} boxes`;
   }).join(" | ");
   const recent = drawTimes.filter(t => t > Date.now() - 5000);
-  rateEl.textContent = `  ·  ${(recent.length / 5).toFixed(1)} frames/s drawn · ${nBoxes} boxes on screen`;
+  const p99 = pct(latencies.slice(-400), 99);
+  rateEl.textContent = `  ·  ${(recent.length / 5).toFixed(1)} frames/s drawn · pose → draw p99 ` +
+    `${p99 == null ? "–" : p99.toFixed(0)} ms · ${nBoxes} boxes on screen`;
 }
 
 function loop() {
@@ -143,9 +147,10 @@ setInterval(() => {
   const report = {
     page, frames_drawn: drawTimes.length, fps: recent.length / 5, latency_ms_p50: pct(lat, 50),
     latency_ms_p99: pct(lat, 99), latency_n: lat.length, vehicles: Object.keys(frames).length,
-    status: statusEl.textContent,
+    status: statusEl.textContent, draws: draws.slice(-400),
   };
   drawTimes = drawTimes.filter(t => t > Date.now() - 10000);
+  draws = draws.slice(-400);
   fetch("/stats", { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(report) })
     .catch(() => {});
 }, 2000);
