@@ -19,14 +19,15 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 # the demo: the live view (setloc view) beside the stack while it runs, then the report, and where to
-# look (a busy port only costs the live view: its error is in view.log)
+# look (a busy port only costs the live view: its error is in view.log); 300 s for a process to come
+# up: on a fresh install the first SIVIA worker compiles its kernels (numba caches them after)
 demo: $(STAMP)
 	rm -rf $(DEMO_DIR)
 	@mkdir -p $(DEMO_DIR)
 	@$(VENV)/bin/setloc view --http-port $(VIEW_PORT) --port $(FOXGLOVE_PORT) > $(DEMO_DIR)/view.log 2>&1 & \
 	  echo $$! > $(DEMO_DIR)/view.pid
 	@echo "while the demo runs: the live map at http://127.0.0.1:$(VIEW_PORT)/ ; the Foxglove app can connect to ws://127.0.0.1:$(FOXGLOVE_PORT)"
-	@$(VENV)/bin/setloc up --stack demo --record --quiet --run-dir $(DEMO_DIR); code=$$?; \
+	@$(VENV)/bin/setloc up --stack demo --record --quiet --ready-timeout 300 --run-dir $(DEMO_DIR); code=$$?; \
 	  kill $$(cat $(DEMO_DIR)/view.pid) 2>/dev/null; rm -f $(DEMO_DIR)/view.pid; exit $$code
 	$(VENV)/bin/setloc sim --scenario paris-lap --plot $(DEMO_DIR)/scenario.png > /dev/null
 	$(VENV)/bin/setloc report $(DEMO_DIR)

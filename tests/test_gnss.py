@@ -134,6 +134,7 @@ def _station_fixes(obs, nav, frame, region, cfg, every=1):
     return out
 
 
+@pytest.mark.realdata  # the real stations' positioner checks run with the other real-data tests
 @needs_data
 @pytest.mark.parametrize("station", sorted(GEONET))
 def test_positioner_without_a_map_at_a_geonet_station(station):
@@ -162,7 +163,7 @@ def test_positioner_without_a_map_at_a_geonet_station(station):
     assert miss <= misses_allowed(len(boxes), cfg.risk)
 
 
-@pytest.mark.slow
+@pytest.mark.realdata
 @needs_data
 def test_hong_kong_static_point_least_squares_positioner_and_q_relaxed():
     """A deep urban canyon with reflected signals: plain least squares is tens of metres off; the
