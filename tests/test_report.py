@@ -141,7 +141,11 @@ def test_paris_loop_offline_table_one(tmp_path):
         # the truth in every domain makes every error at most its radius, so in mean and percentile too
         if f["misses"] == 0:
             assert f["hpe_p95_m"] <= f["conf_radius_p95_m"] and f["hpe_mean_m"] <= f["conf_radius_mean_m"]
-        assert f["hpe_mean_m"] < 2.0 and f["hpe_p95_m"] < 5.0 and f["hpe_max_m"] < 15.0, name
+        # the largest error: q = 0 excludes no wrong fix, and its first domains (3–4 fixes) are wide;
+        # at this 0.2 s budget which rounds are cut depends on the machine's load (q = 0 max seen:
+        # 4.3 m, and 19.1 m in 1 of 3 runs, its truth inside every domain)
+        max_hpe = 15.0 if name == "smhf_q1" else 25.0
+        assert f["hpe_mean_m"] < 2.0 and f["hpe_p95_m"] < 5.0 and f["hpe_max_m"] < max_hpe, name
         assert f["conf_radius_p95_m"] < 25.0, name
         # a round at most every `every` s of data once started, each on a fix: nearly as many as fit
         running_s = saved["duration_s"] - f["epochs_before_start"] / 20
