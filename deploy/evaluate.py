@@ -382,7 +382,8 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
         old.unlink()  # a re-run of an evaluation replaces its logs
     run = _simulate(settings)
     span = run.duration_s or 1.0
-    write_map(out, run.map_data())
+    with contextlib.suppress(ValueError):  # a run without a map (--no-map): its views draw no streets
+        write_map(out, run.map_data())
     with RunWriter(out / "truth.msgpack") as w:
         for tr in run.truth:
             w.write(keys.stream(settings.vehicle, "truth"), tr)
