@@ -104,7 +104,7 @@ def test_paris_loop_offline_table_one(tmp_path):
     out = tmp_path / "paris-loop"
     # rounds every 6 s at a 0.2 s budget keep the suite short; the defaults are 2 s and 0.4 s
     every = 6.0
-    # (its foxglove.mcap, ~40 s here, is left out: tests/test_foxglove.py checks one of a shorter eval)
+    # (its foxglove.mcap, 34 s here, is left out: tests/test_foxglove.py checks one of a shorter eval)
     evaluate(
         EvalSettings(
             "paris-loop", out, qs=[0, 1], cpf=True, round_every_s=every, budget_s=0.2, foxglove=False
