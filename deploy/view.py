@@ -25,7 +25,7 @@ import json
 import logging
 import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -121,7 +121,12 @@ class Viewer:
         self.maps: dict[str, MapData] = {}
         self.outlines: dict[str, dict[str, Any]] = {}
         self.version = 0  # bumped on every new frame: the page streams wait on it
-        self.stats: dict[str, Any] = {"frames": 0, "coalesced": 0, "convert_ms": [], "pages": {}}
+        self.stats: dict[str, Any] = {
+            "frames": 0,
+            "coalesced": 0,
+            "convert_ms": deque(maxlen=2000),
+            "pages": {},
+        }
         self.map_wanted = threading.Event()
         self.stop = threading.Event()
 
@@ -144,7 +149,9 @@ class Viewer:
         with self.lock:
             if (vehicle, stream) in self.pending:
                 self.stats["coalesced"] += 1
-            self.pending[(vehicle, stream)] = (item, t_arrival, time.time())
+            # the wall time of the arrival (not of now: a light message was decoded in between)
+            t_wall = time.time() - (time.monotonic() - t_arrival)
+            self.pending[(vehicle, stream)] = (item, t_arrival, t_wall)
             self.lock.notify_all()
 
     def _on_light(self, msg: Any, key: str, t_arrival: float) -> None:
@@ -159,8 +166,6 @@ class Viewer:
                         del st.truth[next(iter(st.truth))]
                 else:
                     st.prns = list(msg.prns)
-            self._put(vehicle, stream, msg, t_arrival)
-            return
         self._put(vehicle, stream, msg, t_arrival)
 
     def _on_heavy(self, payload: bytes, key: str, t_arrival: float) -> None:
@@ -215,9 +220,7 @@ class Viewer:
                 with self.lock:
                     st.integrity = item
         with self.lock:
-            ms = self.stats["convert_ms"]
-            ms.append((time.perf_counter() - t0) * 1e3)
-            del ms[:-2000]
+            self.stats["convert_ms"].append((time.perf_counter() - t0) * 1e3)
 
     def _frame(self, vehicle: str, pose: PoseDomain, boxes: list, truth: Truth | None, t_wall: float) -> None:
         with self.lock:
