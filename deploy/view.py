@@ -42,7 +42,7 @@ from deploy import scene
 from deploy.foxglove_export import FoxgloveLog
 from shared.protocol import keys
 from shared.protocol.messages import Fix, Integrity, MapData, PoseDomain, Truth
-from shared.transport.bus import Bus, BusError
+from shared.transport.bus import Bus
 
 log = logging.getLogger("setloc.view")
 LIGHT = {"pose": PoseDomain, "truth": Truth, "fix": Fix, "integrity": Integrity}
@@ -255,7 +255,9 @@ class Viewer:
         while not self.stop.is_set():
             try:
                 replies = self.bus.get(f"{keys.ROOT}/map/*", MapData, timeout=3.0)
-            except BusError as err:
+            except Exception as err:  # BusError, or the session closing under a stopping process
+                if self.stop.is_set():
+                    return
                 log.warning("map query failed: %s", err)
                 replies = []
             for _key, m in replies:

@@ -25,7 +25,6 @@ from pydantic import Field
 from shared.protocol import keys
 from shared.protocol.messages import MapData, Message, encode
 from shared.protocol.runlog import MAP_FILE, RunWriter, write_map
-from shared.transport.bus import BusError
 from shared.transport.service import Service, ServiceConfig
 
 
@@ -58,7 +57,9 @@ class RecorderService(Service):
         while not self.stop.is_set():
             try:
                 replies = self.bus.get(f"{keys.ROOT}/map/*", MapData, timeout=3.0)
-            except BusError as err:
+            except Exception as err:  # BusError, or the session closing under a stopping process
+                if self.stop.is_set():
+                    return
                 self.log.warning("map query failed: %s", err)
                 replies = []
             if replies:
