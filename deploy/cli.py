@@ -634,32 +634,71 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_map_build(args: argparse.Namespace) -> int:
-
+    """A map's files: drivable mesh and buildings (PLY), road segments (roads.json) and map.json,
+    from a scenario's city or from an OpenStreetMap extract (``--osm``)."""
     from sim_feeder.city import build_city
-    from sim_feeder.scenario import ScenarioError, load_scenario
+    from sim_feeder.osm import OsmError
+    from sim_feeder.scenario import CityConfig, ScenarioError, load_scenario
 
     try:
-        scn = load_scenario(args.scenario)
-    except ScenarioError as err:
+        if args.osm:
+            kw: dict[str, Any] = {"osm": str(Path(args.osm).resolve()), "slope": args.slope}
+            if args.bbox is not None:
+                kw["osm_bbox"] = args.bbox
+            if args.origin is not None:
+                kw["origin"] = args.origin
+            if args.building_height is not None:
+                kw["building_height"] = args.building_height
+            if not Path(args.osm).is_file():
+                raise ScenarioError(f"{args.osm}: no such OSM file")
+            cfg, seed, source = CityConfig(**kw), args.seed, {"osm": kw["osm"]}
+        else:
+            scn = load_scenario(args.scenario)
+            cfg, seed, source = scn.city, scn.seed, {"scenario": scn.name}
+        city = build_city(cfg, seed)
+    except (ScenarioError, OsmError, ValueError) as err:
         print(f"setloc map build: {err}", file=sys.stderr)
         return 2
-    city = build_city(scn.city, scn.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "drivable.ply").write_bytes(city.drivable_ply)
     (out / "buildings.ply").write_bytes(city.buildings_ply)
+    roads = [s.model_dump() for s in city.published_segments]
+    (out / "roads.json").write_text(json.dumps(roads) + "\n")
+    net = city.network
     meta = {
         "map_id": city.map_id,
-        "scenario": scn.name,
-        "origin": list(scn.city.origin),
+        **source,
+        "origin": list(cfg.origin or []),
         "frame": "local ENU (m) at origin; the drivable mesh is at antenna height",
         "drivable": {"vertices": len(city.drivable.vertices), "faces": len(city.drivable.faces)},
         "buildings": len(city.footprints),
+        "road_segments": len(roads),
         "bounds": city.drivable.bounds.tolist(),
     }
-    (out / "map.json").write_text(json.dumps(meta, indent=2) + "\n")
-    print(f"map {city.map_id}: {out / 'drivable.ply'}, {out / 'buildings.ply'}, {out / 'map.json'}")
+    if net is not None:
+        meta["skipped"] = dict(net.skipped)  # type: ignore[attr-defined]
+    (out / "map.json").write_text(json.dumps(meta, indent=2, ensure_ascii=False) + "\n")
+    print(
+        f"map {city.map_id}: {len(roads)} road segments, {len(city.footprints)} buildings → "
+        f"{out / 'drivable.ply'}, {out / 'buildings.ply'}, {out / 'roads.json'}, {out / 'map.json'}"
+    )
+    for what, n in sorted(meta.get("skipped", {}).items()):
+        print(f"  skipped: {what}: {n}")
     return 0
+
+
+def _floats(count: int):
+    def parse(text: str) -> list[float]:
+        try:
+            values = [float(x) for x in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: want {count} comma-separated numbers") from None
+        if len(values) != count:
+            raise argparse.ArgumentTypeError(f"{text!r}: want {count} comma-separated numbers")
+        return values
+
+    return parse
 
 
 def _positive(text: str) -> float:
@@ -805,8 +844,24 @@ def parser() -> argparse.ArgumentParser:
 
     mp = sub.add_parser("map", help="maps")
     msub = mp.add_subparsers(dest="map_command", required=True)
-    build = msub.add_parser("build", help="write a scenario's drivable mesh and buildings (PLY) and map.json")
+    build = msub.add_parser(
+        "build",
+        help="write a map's drivable mesh and buildings (PLY), road segments and map.json, from a "
+        "scenario or an OpenStreetMap extract",
+    )
     build.add_argument("--scenario", default="paris-loop")
+    build.add_argument("--osm", help="an OpenStreetMap XML extract (.osm, .osm.bz2) instead of a scenario")
+    build.add_argument(
+        "--bbox", type=_floats(4), help="MIN_LON,MIN_LAT,MAX_LON,MAX_LAT (default: the file's bounds)"
+    )
+    build.add_argument(
+        "--origin", type=_floats(3), help="LAT,LON,H of the frame (default: the bbox's centre)"
+    )
+    build.add_argument("--slope", type=_floats(2), default=[0.0, 0.0], help="terrain slope E,N (m/m; flat)")
+    build.add_argument(
+        "--building-height", type=_floats(2), help="LO,HI m drawn where OSM gives no height (12,40)"
+    )
+    build.add_argument("--seed", type=int, default=0, help="seed of the drawn building heights")
     build.add_argument("--out", default="runs/map")
     build.set_defaults(fn=cmd_map_build)
 

@@ -1,47 +1,64 @@
-"""The simulated city: streets as drivable polygons, a 3D drivable-space mesh, buildings as blocks.
+"""The simulated city: streets as drivable polygons, a 3D drivable-space mesh, buildings, road segments.
 
-Streets run along the grid lines of the scenario; their union is the drivable footprint, which is
-triangulated (constrained Delaunay, shapely) into a mesh whose vertices follow a gentle terrain
-relief, raised to antenna height. Buildings fill the blocks between streets (set back by the
-sidewalk), as boxes 12–40 m tall. The map id is a hash of the two meshes' bytes.
+A grid city's streets run along the scenario's grid lines and its buildings fill the blocks between
+them (set back by the sidewalk), as boxes. An OpenStreetMap city (``[city] osm``, :mod:`sim_feeder.osm`)
+has the extract's roads and building footprints (set back from the carriageway by the sidewalk),
+extruded to their mapped heights. Either way the union of the streets is the drivable footprint,
+triangulated (constrained Delaunay, shapely) into a mesh whose vertices follow the terrain relief,
+raised to antenna height; the streets between junctions are the map's road segments. The map id is a
+hash of the two meshes' bytes.
 """
 
 from __future__ import annotations
 
 import hashlib
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
 import shapely
 import trimesh
-from shapely.geometry import Polygon, box
+from shapely.geometry import MultiPolygon, Polygon, box
 
-from sim_feeder.scenario import CityConfig
+from shared.protocol.messages import RoadSegment
+from sim_feeder.scenario import CityConfig, resolve_osm
 
 
 @dataclass
 class City:
     config: CityConfig
-    footprint: Polygon  # the drivable area in (e, n)
+    footprint: Polygon | MultiPolygon  # the drivable area in (e, n)
     drivable: trimesh.Trimesh  # at antenna height
     buildings: trimesh.Trimesh
-    footprints: list[tuple[float, float, float, float, float]]  # (e0, n0, e1, n1, top u) per building
+    footprints: list[tuple[Polygon, float]]  # (footprint in (e, n), top u) per building
+    segments: list[RoadSegment] = field(default_factory=list)
+    nodes: dict[int, tuple[float, float]] = field(default_factory=dict)  # OSM road nodes (e, n)
+    network: object | None = None  # the OsmNetwork of an OSM city (routes are planned on it)
+    world: trimesh.Trimesh | None = None  # the true drivable space, where the map lacks streets
+
+    @property
+    def published_segments(self) -> list[RoadSegment]:
+        """The road segments the map has (the scenario's ``unmapped`` ones left out)."""
+        gone = set(self.config.unmapped)
+        return [s for s in self.segments if s.id not in gone]
 
     def relief(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
-        """Road surface height (m) of the terrain at (e, n)."""
+        """Road surface height (m) of the terrain at (e, n): a gentle wave (grid) or a plane (OSM)."""
         c = self.config
+        if c.osm is not None:
+            return c.slope[0] * np.asarray(e, dtype=float) + c.slope[1] * np.asarray(n, dtype=float)
         k = 2.0 * np.pi / c.relief_wavelength_m
         return c.relief_m * (0.6 * np.sin(k * e + 0.3) + 0.4 * np.cos(0.8 * k * n - 0.5))
 
     def height(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
-        """Height of the drivable mesh above (e, n), NaN off the mesh (by a vertical ray)."""
+        """Height of the true drivable space above (e, n), NaN off it (by a vertical ray)."""
         e, n = np.atleast_1d(e).astype(float), np.atleast_1d(n).astype(float)
-        top = float(self.drivable.bounds[1, 2]) + 10.0
+        mesh = self.world if self.world is not None else self.drivable
+        top = float(mesh.bounds[1, 2]) + 10.0
         origins = np.column_stack([e, n, np.full(e.shape, top)])
         dirs = np.tile([0.0, 0.0, -1.0], (e.size, 1))
-        loc, idx_ray, _ = self.drivable.ray.intersects_location(origins, dirs, multiple_hits=False)
+        loc, idx_ray, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
         out = np.full(e.size, np.nan)
         out[idx_ray] = loc[:, 2]
         return out
@@ -58,6 +75,46 @@ class City:
     def map_id(self) -> str:
         """Stable id: the first 16 hex digits of the SHA-256 of both meshes' PLY bytes."""
         return hashlib.sha256(self.drivable_ply + b"|" + self.buildings_ply).hexdigest()[:16]
+
+
+def grid_segments(cfg: CityConfig) -> list[RoadSegment]:
+    """A grid city's road segments: each street between two consecutive crossings (its crossings
+    included), and its ends past the outermost crossings."""
+    e0, n0, e1, n1 = _extent(cfg)
+    out: list[RoadSegment] = []
+
+    def add(seg_id: str, name: str, width: float, centre: list[list[float]], rect: Polygon) -> None:
+        lanes = max(1, round(width / 3.25))
+        outline = [[float(x), float(y)] for x, y in rect.exterior.coords]
+        out.append(
+            RoadSegment(id=seg_id, name=name, lanes=lanes, width_m=width, centre=centre, outline=outline)
+        )
+
+    stops_n = [n0, *cfg.grid_n, n1]
+    half_n = [0.0, *(w / 2 for w in cfg.width_n), 0.0]
+    for i, (e, w) in enumerate(zip(cfg.grid_e, cfg.width_e, strict=True)):
+        for j in range(len(stops_n) - 1):
+            a, b = stops_n[j] - half_n[j], stops_n[j + 1] + half_n[j + 1]
+            add(
+                f"e{i}.{j}",
+                f"street e{i}",
+                w,
+                [[e, stops_n[j]], [e, stops_n[j + 1]]],
+                box(e - w / 2, a, e + w / 2, b),
+            )
+    stops_e = [e0, *cfg.grid_e, e1]
+    half_e = [0.0, *(w / 2 for w in cfg.width_e), 0.0]
+    for j, (n, w) in enumerate(zip(cfg.grid_n, cfg.width_n, strict=True)):
+        for i in range(len(stops_e) - 1):
+            a, b = stops_e[i] - half_e[i], stops_e[i + 1] + half_e[i + 1]
+            add(
+                f"n{j}.{i}",
+                f"street n{j}",
+                w,
+                [[stops_e[i], n], [stops_e[i + 1], n]],
+                box(a, n - w / 2, b, n + w / 2),
+            )
+    return out
 
 
 def _extent(cfg: CityConfig) -> tuple[float, float, float, float]:
@@ -96,14 +153,35 @@ def _splits(lo: float, hi: float, rng: np.random.Generator, frontage: tuple[floa
     return cuts
 
 
+def _drivable_mesh(city: City) -> trimesh.Trimesh:
+    verts2, faces = _triangulate(city.footprint, city.config.segment_m)
+    u = city.relief(verts2[:, 0], verts2[:, 1]) + city.config.antenna_height
+    return trimesh.Trimesh(np.column_stack([verts2, u]), faces, process=False)
+
+
 def build_city(cfg: CityConfig, seed: int) -> City:
-    """Build the drivable mesh and the buildings of a scenario's city (deterministic for a seed)."""
+    """Build the drivable mesh, the buildings and the road segments of a scenario's city
+    (deterministic for a seed). Streets listed in ``unmapped`` are driven but left out of the map."""
+    city = build_osm_city(cfg, seed) if cfg.osm is not None else _build_grid_city(cfg, seed)
+    if cfg.unmapped:
+        known = {s.id for s in city.segments}
+        unknown = sorted(set(cfg.unmapped) - known)
+        if unknown:
+            raise ValueError(f"[city] unmapped: no road segment {', '.join(unknown)} (see setloc map build)")
+        kept = [Polygon(s.outline) for s in city.published_segments]
+        city.world = city.drivable
+        mapped = City(
+            cfg, shapely.make_valid(shapely.union_all(kept)), trimesh.Trimesh(), trimesh.Trimesh(), []
+        )
+        city.drivable = _drivable_mesh(mapped)
+    return city
+
+
+def _build_grid_city(cfg: CityConfig, seed: int) -> City:
     rng = np.random.default_rng(seed)
     footprint = street_footprint(cfg)
-    verts2, faces = _triangulate(footprint, cfg.segment_m)
-    city = City(cfg, footprint, trimesh.Trimesh(), trimesh.Trimesh(), [])
-    u = city.relief(verts2[:, 0], verts2[:, 1]) + cfg.antenna_height
-    city.drivable = trimesh.Trimesh(np.column_stack([verts2, u]), faces, process=False)
+    city = City(cfg, footprint, trimesh.Trimesh(), trimesh.Trimesh(), [], grid_segments(cfg))
+    city.drivable = _drivable_mesh(city)
 
     # blocks: the cells between street edges (set back by the sidewalk), including the outer ring
     e0, n0, e1, n1 = _extent(cfg)
@@ -135,7 +213,45 @@ def build_city(cfg: CityConfig, seed: int) -> City:
                     top = base + cfg.relief_m + 1.0 + h
                     tf = trimesh.transformations.translation_matrix([ce, cn, 0.5 * (base + top)])
                     boxes.append(trimesh.creation.box(extents=[a1 - a0, c1 - c0, top - base], transform=tf))
-                    foot.append((a0, c0, a1, c1, top))
+                    foot.append((box(a0, c0, a1, c1), top))
     city.buildings = trimesh.util.concatenate(boxes)
+    city.footprints = foot
+    return city
+
+
+def build_osm_city(cfg: CityConfig, seed: int) -> City:
+    """A city from an OpenStreetMap extract: its roads, segments and buildings (:mod:`sim_feeder.osm`).
+
+    A building without a mapped height draws one from ``building_height`` (seeded by its OSM id).
+    """
+    from sim_feeder.osm import read_osm
+
+    assert cfg.osm is not None
+    bbox = tuple(cfg.osm_bbox) if cfg.osm_bbox is not None else None
+    origin = tuple(cfg.origin) if cfg.origin is not None else None
+    net = read_osm(resolve_osm(cfg.osm), origin=origin, bbox=bbox)  # type: ignore[arg-type]
+    cfg.origin = list(net.origin)
+    footprint = shapely.make_valid(net.footprint())
+    city = City(cfg, footprint, trimesh.Trimesh(), trimesh.Trimesh(), [], net.segments(), net.nodes, net)
+    city.drivable = _drivable_mesh(city)
+    setback = footprint.buffer(cfg.sidewalk, quad_segs=4)
+    meshes, foot = [], []
+    for b in net.buildings:
+        fp = b.footprint.difference(setback)
+        height = b.height_m
+        if height is None:
+            rng = np.random.default_rng([seed, int(b.osm_id[1:]), b.osm_id[0] == "r"])
+            height = float(rng.uniform(*cfg.building_height))
+        for poly in getattr(fp, "geoms", [fp]):
+            if not isinstance(poly, Polygon) or poly.area < 4.0:
+                continue
+            c = np.array(poly.centroid.coords[0])
+            base = float(city.relief(c[:1], c[1:])[0]) - 1.0
+            verts2, faces = _triangulate(poly, 1e9)
+            mesh = trimesh.creation.extrude_triangulation(verts2, faces, height + 1.0)
+            mesh.apply_translation([0.0, 0.0, base])
+            meshes.append(mesh)
+            foot.append((poly, base + 1.0 + height))
+    city.buildings = trimesh.util.concatenate(meshes) if meshes else trimesh.Trimesh()
     city.footprints = foot
     return city

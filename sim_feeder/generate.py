@@ -23,6 +23,7 @@ def city_map_data(scn: Scenario, city: City) -> MapData:
         origin=list(scn.city.origin),
         drivable_ply=city.drivable_ply,
         buildings_ply=city.buildings_ply,
+        roads=city.published_segments,
     )
 
 
@@ -74,7 +75,7 @@ class SimRun:
 def simulate(scn: Scenario) -> SimRun:
     """Generate everything a scenario describes (deterministic: the scenario's seed fixes it all)."""
     city = build_city(scn.city, scn.seed)
-    track = drive(scn, city.height)
+    track = drive(scn, city.height, city)
     rng = np.random.default_rng([scn.seed, 1])
     epochs, diag = simulate_gnss(scn, city, track, rng)
     odometry = simulate_odometry(scn, track, np.random.default_rng([scn.seed, 2]))

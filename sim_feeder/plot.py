@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.collections import PatchCollection
-from matplotlib.patches import Rectangle
+from matplotlib.patches import Polygon as PolygonPatch
 
 from sim_feeder.constellation import Constellation
 from sim_feeder.generate import SimRun
@@ -28,9 +28,9 @@ def plot_run(run: SimRun, path: str | Path) -> Path:
         for ring in poly.interiors:
             xi, yi = ring.xy
             ax.fill(xi, yi, color="white", zorder=0)
-    tops = np.array([f[4] for f in run.city.footprints])
-    rects = [Rectangle((f[0], f[1]), f[2] - f[0], f[3] - f[1]) for f in run.city.footprints]
-    pc = PatchCollection(rects, cmap="copper_r", edgecolor="white", linewidth=0.4, zorder=1)
+    tops = np.array([top for _, top in run.city.footprints])
+    patches = [PolygonPatch(np.asarray(fp.exterior.coords)) for fp, _ in run.city.footprints]
+    pc = PatchCollection(patches, cmap="copper_r", edgecolor="white", linewidth=0.4, zorder=1)
     pc.set_array(tops)
     ax.add_collection(pc)
     fig.colorbar(pc, ax=ax, shrink=0.7, label="building top (m)")

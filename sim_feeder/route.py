@@ -54,20 +54,37 @@ class Path:
         return float(e), float(n), float(hh), float(k)
 
 
-def build_path(corners: np.ndarray, radius: float) -> tuple[Path, np.ndarray]:
-    """Filleted closed path through ``corners`` (m, 2), and the arc length where each corner's turn starts."""
+def build_path(
+    corners: np.ndarray, radius: float, adaptive: bool = False, half_width: float = np.inf
+) -> tuple[Path, np.ndarray]:
+    """Filleted closed path through ``corners`` (m, 2), and the arc length where each corner's turn starts.
+
+    ``adaptive``: a corner whose fillet of ``radius`` does not fit in half of each of its two segments,
+    or would leave the street, gets a smaller radius (a real street's polyline has short segments and
+    sharp corners); else that is an error. A fillet of radius r at a turn θ passes r·(1 − cos(θ/2))
+    inside the corner's two centre lines: it stays within 0.6 of ``half_width`` of them.
+    """
     m = len(corners)
     kinds, lengths, p0, h0, curv, turn_starts = [], [], [], [], [], []
     dirs = np.array([corners[(i + 1) % m] - corners[i] for i in range(m)], dtype=float)
     heads = np.arctan2(dirs[:, 1], dirs[:, 0])
+    seg = np.hypot(dirs[:, 0], dirs[:, 1])
+    turns = (heads - np.roll(heads, 1) + np.pi) % (2 * np.pi) - np.pi  # turns[i]: the turn at corner i
+    if adaptive and (np.abs(turns) > np.radians(170.0)).any():
+        raise ValueError(f"the route turns back on itself at corner {int(np.argmax(np.abs(turns)))}")
+    radii = np.full(m, float(radius))
+    if adaptive:
+        room = 0.5 * np.minimum(seg, np.roll(seg, 1))  # half of the shorter segment next to corner i
+        fit = room / np.maximum(np.tan(np.abs(turns) / 2.0), 1e-12)
+        stay = 0.6 * half_width / np.maximum(1.0 - np.cos(turns / 2.0), 1e-12)
+        radii = np.minimum(radii, np.minimum(fit, stay))
     # start on the first segment, just after the first corner's fillet
     for i in range(m):
         j = (i + 1) % m
-        turn = (heads[j] - heads[i] + np.pi) % (2 * np.pi) - np.pi  # turn at corner j
-        prev_turn = (heads[i] - heads[i - 1] + np.pi) % (2 * np.pi) - np.pi  # turn at corner i
-        d_in = radius * np.tan(abs(prev_turn) / 2.0)
-        d_out = radius * np.tan(abs(turn) / 2.0)
-        seg_len = float(np.hypot(*dirs[i]))
+        turn, prev_turn = turns[j], turns[i]
+        d_in = radii[i] * np.tan(abs(prev_turn) / 2.0)
+        d_out = radii[j] * np.tan(abs(turn) / 2.0)
+        seg_len = float(seg[i])
         if d_in + d_out > seg_len:
             raise ValueError(f"segment {i} is too short for the turn radius {radius} m")
         unit = dirs[i] / seg_len
@@ -82,8 +99,8 @@ def build_path(corners: np.ndarray, radius: float) -> tuple[Path, np.ndarray]:
             kinds.append("arc")
             p0.append(corners[j] - d_out * unit)
             h0.append(heads[i])
-            curv.append(np.sign(turn) / radius)
-            lengths.append(radius * abs(turn))
+            curv.append(np.sign(turn) / radii[j])
+            lengths.append(radii[j] * abs(turn))
     lengths_a = np.array(lengths)
     starts = np.concatenate([[0.0], np.cumsum(lengths_a)[:-1]])
     return Path(kinds, starts, lengths_a, np.array(p0), np.array(h0), np.array(curv)), np.array(turn_starts)
@@ -103,19 +120,71 @@ class TruthTrack:
     lap_length: float
 
 
-def drive(scn: Scenario, height=None) -> TruthTrack:
-    """Simulate the driver along the scenario's loop; ``height(e, n)`` gives the antenna height."""
+def simplify_corners(points: np.ndarray, min_turn_deg: float = 2.0, min_gap_m: float = 0.5) -> np.ndarray:
+    """A closed polyline without repeated points, points closer than ``min_gap_m`` to the one kept
+    before, and points where it turns by less than ``min_turn_deg``."""
+    pts = [np.asarray(p, dtype=float) for p in points]
+    keep = [pts[0]]
+    for p in pts[1:]:
+        if np.hypot(*(p - keep[-1])) >= min_gap_m:
+            keep.append(p)
+    if len(keep) > 1 and np.hypot(*(keep[-1] - keep[0])) < min_gap_m:
+        keep.pop()
+    changed = True
+    while changed and len(keep) > 3:
+        changed = False
+        for i in range(len(keep)):
+            a, b, c = keep[i - 1], keep[i], keep[(i + 1) % len(keep)]
+            h1, h2 = np.arctan2(*(b - a)[::-1]), np.arctan2(*(c - b)[::-1])
+            if abs((h2 - h1 + np.pi) % (2 * np.pi) - np.pi) < np.radians(min_turn_deg):
+                del keep[i]
+                changed = True
+                break
+    return np.array(keep)
+
+
+def route_corners(scn: Scenario, city=None) -> tuple[np.ndarray, float | None]:
+    """The loop's corners (m, 2) and, where their fillets adapt, the narrowest half width of the
+    streets driven: grid crossings (None), or the points of the OSM nodes of the route (``osm_nodes``,
+    or the shortest paths joining ``osm_via``)."""
     rc, cc = scn.route, scn.city
-    corners = np.array([[cc.grid_e[i], cc.grid_n[j]] for i, j in rc.loop], dtype=float)
-    path, turn_starts = build_path(corners, rc.turn_radius)
+    if rc.loop is not None:
+        assert cc.grid_e is not None and cc.grid_n is not None
+        return np.array([[cc.grid_e[i], cc.grid_n[j]] for i, j in rc.loop], dtype=float), None
+    net = getattr(city, "network", None)
+    if net is None:
+        raise ValueError("an OSM route needs the city built from its OSM file")
+    if rc.osm_nodes is not None:
+        nodes = list(rc.osm_nodes)
+        net.check_path([*nodes, nodes[0]])
+    else:
+        via = list(rc.osm_via)  # type: ignore[arg-type]
+        nodes = []
+        for a, b in zip(via, [*via[1:], via[0]], strict=True):
+            nodes += net.shortest_path(a, b)[:-1]
+    on_route = set(nodes)
+    half = min(r.width_m for r in net.roads if on_route.intersection(r.nodes)) / 2.0
+    return simplify_corners(np.array([net.nodes[n] for n in nodes])), half
+
+
+def drive(scn: Scenario, height=None, city=None) -> TruthTrack:
+    """Simulate the driver along the scenario's loop; ``height(e, n)`` gives the antenna height."""
+    rc = scn.route
+    corners, half_width = route_corners(scn, city)
+    path, turn_starts = build_path(corners, rc.turn_radius, half_width is not None, half_width or np.inf)
     lap = path.length
     ts = 1.0 / scn.odometry.rate_hz
-    v_turn = min(rc.cruise_speed, float(np.sqrt(rc.turn_lateral_accel * rc.turn_radius)))
-    # speed constraints along the whole drive: turns (v ≤ v_turn over each arc) and stops (v = 0)
+    # speed constraints along the whole drive: turns (v ≤ √(a_lat·r) over each arc) and stops (v = 0)
     arcs = [
-        (path.starts[i], path.starts[i] + path.lengths[i]) for i, k in enumerate(path.kinds) if k == "arc"
+        (path.starts[i], path.starts[i] + path.lengths[i], abs(path.curv[i]))
+        for i, k in enumerate(path.kinds)
+        if k == "arc"
     ]
-    arc_spans = [(a + lap * L, b + lap * L) for L in range(rc.laps) for a, b in arcs]
+    arc_spans = [
+        (a + lap * L, b + lap * L, min(rc.cruise_speed, float(np.sqrt(rc.turn_lateral_accel / k))))
+        for L in range(rc.laps)
+        for a, b, k in arcs
+    ]
     stops = []
     for L in range(rc.laps):
         for idx, dwell in rc.stops:
@@ -136,7 +205,7 @@ def drive(scn: Scenario, height=None) -> TruthTrack:
     while t <= t_max + 1e-9:
         # speed: the tightest of cruise, the coming turns and the next stop, within accel limits
         v_allow = rc.cruise_speed
-        for a, b in arc_spans:
+        for a, b, v_turn in arc_spans:
             if a - 60.0 < s_ref < b:
                 v_allow = min(
                     v_allow, v_turn if s_ref >= a else np.sqrt(v_turn**2 + 2 * rc.decel * (a - s_ref))

@@ -7,6 +7,7 @@ simulator guarantees that every sample it produces lies inside them (the noises 
 
 from __future__ import annotations
 
+import os
 import tomllib
 from pathlib import Path
 from typing import Annotated
@@ -36,35 +37,59 @@ Spans = Annotated[list[tuple[float, float]], AfterValidator(_intervals)]
 
 
 class CityConfig(_Section):
-    """A street grid: streets along the lines ``e = grid_e[i]`` and ``n = grid_n[j]``."""
+    """A street grid (streets along the lines ``e = grid_e[i]`` and ``n = grid_n[j]``), or the streets
+    and buildings of an OpenStreetMap extract (``osm``: a file name, see :func:`resolve_osm`)."""
 
-    origin: list[float] = Field([48.8448, 2.3894, 35.0], min_length=3, max_length=3)  # lat °, lon °, h m
-    grid_e: list[float] = Field(min_length=2)
-    grid_n: list[float] = Field(min_length=2)
-    width_e: list[Pos] = Field(min_length=2)  # width of each street along e = const (m)
-    width_n: list[Pos] = Field(min_length=2)
+    # lat °, lon °, h m; default: Paris for a grid, the extract's centre (h = 0) for an OSM city
+    origin: Annotated[list[float], Field(min_length=3, max_length=3)] | None = None
+    grid_e: Annotated[list[float], Field(min_length=2)] | None = None
+    grid_n: Annotated[list[float], Field(min_length=2)] | None = None
+    width_e: Annotated[list[Pos], Field(min_length=2)] | None = (
+        None  # width of each street along e = const (m)
+    )
+    width_n: Annotated[list[Pos], Field(min_length=2)] | None = None
+    osm: str | None = None  # an OpenStreetMap XML extract (.osm or .osm.bz2)
+    osm_bbox: tuple[float, float, float, float] | None = None  # min lon, min lat, max lon, max lat
+    slope: tuple[float, float] = (0.0, 0.0)  # an OSM city's terrain: u = slope_e·e + slope_n·n (m/m)
+    # road segments (ids as in the map's roads) that exist but the map lacks: a street newly built
+    unmapped: list[str] = []
     margin: Pos = 40.0  # how far streets run past the outermost crossings (m)
     sidewalk: NonNeg = 2.0  # setback of building fronts from the carriageway (m)
-    building_height: tuple[Pos, Pos] = (12.0, 40.0)
+    building_height: tuple[Pos, Pos] = (12.0, 40.0)  # drawn where a map gives no height
     building_frontage: tuple[Pos, Pos] = (12.0, 30.0)
-    relief_m: NonNeg = 3.0  # amplitude of the gentle terrain relief
+    relief_m: NonNeg = 3.0  # amplitude of the gentle terrain relief (grid)
     relief_wavelength_m: Pos = 600.0
     antenna_height: NonNeg = 1.9  # the drivable mesh is at antenna height above the road
     segment_m: Pos = 8.0  # densification of the street outline before triangulation
 
     @model_validator(mode="after")
     def _check(self) -> CityConfig:
-        if len(self.width_e) != len(self.grid_e) or len(self.width_n) != len(self.grid_n):
+        grid = (self.grid_e, self.grid_n, self.width_e, self.width_n)
+        if self.osm is not None:
+            if any(g is not None for g in grid):
+                raise ValueError(
+                    "a city is either a grid (grid_e, grid_n, width_e, width_n) or osm, not both"
+                )
+            return self
+        if any(g is None for g in grid):
+            raise ValueError("a grid city needs grid_e, grid_n, width_e and width_n (or give osm)")
+        if self.origin is None:
+            self.origin = [48.8448, 2.3894, 35.0]
+        if len(self.width_e) != len(self.grid_e) or len(self.width_n) != len(self.grid_n):  # type: ignore[arg-type]
             raise ValueError("one street width per grid line")
-        if sorted(self.grid_e) != self.grid_e or sorted(self.grid_n) != self.grid_n:
+        if sorted(self.grid_e) != self.grid_e or sorted(self.grid_n) != self.grid_n:  # type: ignore[type-var]
             raise ValueError("grid lines must be increasing")
         return self
 
 
 class RouteConfig(_Section):
-    """A loop through grid crossings, driven ``laps`` times with stops."""
+    """A loop driven ``laps`` times with stops: through grid crossings (``loop``), or in an OSM city
+    along OSM nodes (``osm_nodes``, each next to the one before along a road; the loop closes back to
+    the first) or along the shortest drivable paths between them (``osm_via``)."""
 
-    loop: list[tuple[int, int]] = Field(min_length=3)  # (i, j) indices into grid_e, grid_n
+    loop: Annotated[list[tuple[int, int]], Field(min_length=3)] | None = None  # (i, j) into grid_e, grid_n
+    osm_nodes: Annotated[list[int], Field(min_length=3)] | None = None
+    osm_via: Annotated[list[int], Field(min_length=2)] | None = None
     laps: Annotated[int, Field(ge=1)] = 3
     cruise_speed: Pos = 6.0
     turn_radius: Pos = 8.0
@@ -147,6 +172,21 @@ class Scenario(_Section):
 
     @model_validator(mode="after")
     def _check(self) -> Scenario:
+        rc = self.route
+        given = [k for k in ("loop", "osm_nodes", "osm_via") if getattr(rc, k) is not None]
+        if len(given) != 1:
+            raise ValueError("route: give exactly one of loop (grid), osm_nodes or osm_via (OSM city)")
+        if (self.city.osm is None) != (rc.loop is not None):
+            raise ValueError("route.loop is for a grid city, route.osm_nodes / osm_via for an OSM city")
+        if rc.loop is not None:
+            self._check_grid_loop()
+        rate_ratio = self.odometry.rate_hz / self.gnss.rate_hz
+        if abs(rate_ratio - round(rate_ratio)) > 1e-9:
+            raise ValueError("the odometry rate must be a multiple of the GNSS rate")
+        return self
+
+    def _check_grid_loop(self) -> None:
+        assert self.route.loop is not None and self.city.grid_e is not None and self.city.grid_n is not None
         ne, nn = len(self.city.grid_e), len(self.city.grid_n)
         for i, j in self.route.loop:
             if not (0 <= i < ne and 0 <= j < nn):
@@ -156,14 +196,29 @@ class Scenario(_Section):
                 raise ValueError(f"route.loop {a} → {b} is not along one street")
             if a == b:
                 raise ValueError(f"route.loop repeats crossing {a}")
-        rate_ratio = self.odometry.rate_hz / self.gnss.rate_hz
-        if abs(rate_ratio - round(rate_ratio)) > 1e-9:
-            raise ValueError("the odometry rate must be a multiple of the GNSS rate")
-        return self
 
 
 class ScenarioError(ValueError):
     """A scenario that cannot be found, read or validated; the message names the key at fault."""
+
+
+OSM_PATH_ENV = "SETLOC_OSM_PATH"
+
+
+def resolve_osm(name: str, base: Path | None = None) -> Path:
+    """An OSM file named by a scenario: an existing path (absolute, or relative to ``base``, the
+    scenario's folder, or the working directory), else the first match in the folders of
+    ``$SETLOC_OSM_PATH`` (``:``-separated). No OSM data ships with setloc."""
+    p = Path(name).expanduser()
+    candidates = [p] if p.is_absolute() else [*([base / p] if base else []), p]
+    candidates += [Path(d) / p for d in os.environ.get(OSM_PATH_ENV, "").split(os.pathsep) if d]
+    for c in candidates:
+        if c.is_file():
+            return c.resolve()
+    raise ScenarioError(
+        f"OSM file {name!r} not found (looked in: {', '.join(str(c.parent) for c in candidates)}); "
+        f"give its path, or set {OSM_PATH_ENV} to the folder that holds it"
+    )
 
 
 def builtin_scenarios() -> list[str]:
@@ -192,6 +247,27 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         parent = load_scenario(base).model_dump()
         tree = merge_tree(parent, tree)
     try:
-        return Scenario.model_validate(tree)
+        scn = Scenario.model_validate(tree)
     except ValidationError as err:
         raise ScenarioError(f"{path}: invalid scenario:\n{explain(err)}") from None
+    if scn.city.osm is not None:
+        _place_osm_city(scn, path.parent)
+    return scn
+
+
+def _place_osm_city(scn: Scenario, base: Path) -> None:
+    """Resolve an OSM city's file to an absolute path, and its frame's origin (default: the centre of
+    its bbox, or of the file's bounds)."""
+    from sim_feeder.osm import OsmError, file_bounds
+
+    c = scn.city
+    assert c.osm is not None
+    c.osm = str(resolve_osm(c.osm, base))
+    if c.origin is None:
+        try:
+            b = c.osm_bbox or file_bounds(c.osm)
+        except OsmError as err:
+            raise ScenarioError(str(err)) from None
+        if b is None:
+            raise ScenarioError(f"{c.osm}: no <bounds> in the file: give [city] origin or osm_bbox")
+        c.origin = [(b[1] + b[3]) / 2.0, (b[0] + b[2]) / 2.0, 0.0]

@@ -12,6 +12,8 @@ from shared.protocol.messages import (
     Odometry,
     PoseDomain,
     ProtectionLevels,
+    RoadMatch,
+    RoadSegment,
     Satellite,
     ServiceStatus,
     SiviaJob,
@@ -120,6 +122,25 @@ def samples() -> dict[str, object]:
             origin=[48.84, 2.39, 35.0],
             drivable_ply=b"ply\n\x00\x01",
             buildings_ply=b"",
+            roads=[
+                RoadSegment(
+                    id="w12.0",
+                    name="Goss Street",
+                    lanes=2,
+                    oneway=True,
+                    width_m=6.0,
+                    centre=[[0.0, 0.0], [10.0, 0.0]],
+                    outline=[[0.0, -3.0], [10.0, -3.0], [10.0, 3.0], [0.0, 3.0], [0.0, -3.0]],
+                )
+            ],
+        ),
+        "road": RoadMatch(
+            t=100.55,
+            mode="robust",
+            R=1e-3,
+            segments=["w12.0", "w13.1"],
+            names=["Goss Street", ""],
+            lanes=[2, 1],
         ),
         "status": ServiceStatus(
             t=1.0,

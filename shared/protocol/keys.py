@@ -15,6 +15,7 @@ from shared.protocol.messages import (
     Message,
     Odometry,
     PoseDomain,
+    RoadMatch,
     ServiceStatus,
     Truth,
 )
@@ -33,6 +34,7 @@ STREAMS: dict[str, type[Message]] = {
     "pose/robust": PoseDomain,
     "pose": PoseDomain,
     "integrity": Integrity,
+    "road": RoadMatch,
     "cpf/pose": PoseDomain,
     # baselines of an evaluation: weighted least squares per epoch, fixes without the pose prior
     "wls/pose": PoseDomain,

@@ -35,6 +35,8 @@ MAX_SATELLITES = 64
 MAX_BOXES = 20_000
 MAX_ROWS = 200_000
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
+MAX_ROADS = 20_000  # road segments of a map
+MAX_OUTLINE = 20_000  # points of one road segment's centre line or outline
 
 
 class MessageError(ValueError):
@@ -176,6 +178,7 @@ Blob = Annotated[
     bytes, BeforeValidator(_to_blob), WithJsonSchema({"type": "string", "contentEncoding": "base64"})
 ]
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Point2 = Annotated[list[float], Field(min_length=2, max_length=2)]
 Risk = Annotated[float, Field(ge=0.0, le=1.0)]
 NonNeg = Annotated[float, Field(ge=0.0)]
 Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
@@ -294,6 +297,9 @@ class PoseDomain(Message):
     pl: ProtectionLevels | None = None
     R: Risk
     age_s: NonNeg = 0.0  # how old the newest fix with a position is, at t (s)
+    # the map and the motion disagreed (the domain emptied): this domain is dead reckoning without the
+    # map from an earlier robust estimate, until it lies on the map again (predictor, Alg. "off map")
+    off_map: bool = False
     compute_ms: NonNeg = 0.0
     timed_out: bool = False
     o: Annotated[int, Field(ge=0)] | None = None
@@ -393,8 +399,25 @@ class ServiceStatus(Message):
     proc_ms: dict[str, float] = {}
 
 
+class RoadSegment(_Model):
+    """One road segment of a map: a street between two junctions, its surface as an (e, n) outline.
+
+    ``oneway``: traffic runs only along the direction of the centre line's points. The outlines of the
+    segments meeting at a junction overlap there (the junction belongs to each of them).
+    """
+
+    id: Name
+    name: Annotated[str, Field(max_length=200)] = ""
+    lanes: Annotated[int, Field(ge=1, le=32)] = 1
+    oneway: bool = False
+    width_m: Annotated[float, Field(gt=0.0)]
+    centre: Annotated[list[Point2], Field(min_length=2, max_length=MAX_OUTLINE)]
+    outline: Annotated[list[Point2], Field(min_length=4, max_length=MAX_OUTLINE)]
+
+
 class MapData(Message):
-    """A map as served on ``setloc/map/<map_id>``: the drivable-space mesh and the buildings (PLY).
+    """A map as served on ``setloc/map/<map_id>``: the drivable-space mesh and the buildings (PLY), and
+    the road segments the drivable space is made of (none for a bare mesh).
 
     ``origin`` is the local ENU frame's origin (latitude °, longitude °, ellipsoidal height m).
     """
@@ -405,6 +428,22 @@ class MapData(Message):
     buildings_ply: Blob = b""
     vertex_sigma_h: NonNeg = 0.05
     vertex_sigma_v: NonNeg = 0.05
+    roads: Annotated[list[RoadSegment], Field(max_length=MAX_ROADS)] = []
+
+
+class RoadMatch(Message):
+    """Road identification at the pose rate (``setloc/<vehicle>/road``): the road segments the pose
+    domain touches. The true segment is among them with the pose's risk ``R``; ``unique`` when one
+    segment is left. ``off_map``: the domain is empty or touches no segment (the map may be wrong)."""
+
+    source: Name = "road"
+    mode: PoseMode
+    R: Risk
+    segments: Annotated[list[Name], Field(max_length=MAX_ROADS)] = []
+    names: Annotated[list[Annotated[str, Field(max_length=200)]], Field(max_length=MAX_ROADS)] = []
+    lanes: Annotated[list[Annotated[int, Field(ge=1)]], Field(max_length=MAX_ROADS)] = []
+    unique: bool = False
+    off_map: bool = False
 
 
 M = TypeVar("M", bound=_Model)
@@ -422,6 +461,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         SiviaResult,
         ServiceStatus,
         MapData,
+        RoadMatch,
     )
 }
 
