@@ -15,6 +15,10 @@ started again, e.g. a feeder restarted at zero: the state built on the old one w
 simulation (a ``truth`` stream) it adds the true horizontal error, whether the truth is inside the
 domain, and the running counts of the Stanford-diagram regions and of misleading information, by
 the rules of :mod:`shared.integrity.monitor` (the report applies the same ones).
+
+With a map (``scenario``, ``map_id`` or ``map_file`` with its ``roads.json``) that has road segments,
+it also publishes a :class:`RoadMatch` per pose on ``setloc/<veh>/road``: the road segments the pose
+domain touches (:mod:`shared.map.segments`), holding the true one with the pose's risk.
 """
 
 from __future__ import annotations
@@ -26,12 +30,13 @@ from pydantic import Field
 
 from shared.integrity.monitor import IntegrityMonitor, MonitorConfig
 from shared.protocol import keys
-from shared.protocol.messages import Fix, Integrity, Odometry, PoseDomain, Truth
+from shared.protocol.messages import Fix, Integrity, Odometry, PoseDomain, RoadMatch, Truth
 from shared.transport.bus import QueryRejected, Request
+from shared.transport.map_source import MapSource, load_roads
 from shared.transport.service import Service, ServiceConfig
 
 
-class IntegrityConfig(ServiceConfig, MonitorConfig):
+class IntegrityConfig(ServiceConfig, MonitorConfig, MapSource):
     odometry_period_s: float = Field(0.05, gt=0.0)  # until measured from the odometry stream
 
 
@@ -55,6 +60,10 @@ class IntegrityService(Service):
         self.odo_period = cfg.odometry_period_s
         self.latest: Integrity | None = None
         self.pub = self.bus.publisher(keys.stream(v, "integrity"), Integrity)
+        self.roads = load_roads(self.bus, cfg) if (cfg.map_file or cfg.map_id or cfg.scenario) else None
+        self.road_pub = self.bus.publisher(keys.stream(v, "road"), RoadMatch) if self.roads else None
+        if self.roads:
+            self.log.info("road identification on %d road segments", len(self.roads))
         self.subscribe_data("pose", PoseDomain, self._on_pose)
         self.subscribe_data("pose/robust", PoseDomain, self._locked(self.core.on_robust))
         self.subscribe_data("fix", Fix, self._locked(self.core.on_fix))
@@ -102,6 +111,10 @@ class IntegrityService(Service):
             msg = self.latest = self.core.judge(pose, self._own_alarms())
         self.pub.put(msg)
         self.counters.inc("out")
+        if self.roads is not None and self.road_pub is not None:
+            match = self.roads.match(pose)
+            self.road_pub.put(match)
+            self.counters.inc("road_unique" if match.unique else "road_ambiguous")
 
     def tick(self) -> None:
         """Staleness: no pose for two odometry periods raises the alarm on a message of its own."""

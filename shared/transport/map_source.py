@@ -11,14 +11,16 @@ from __future__ import annotations
 import time
 from functools import cache
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import Protocol
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, TypeAdapter, ValidationError
 
 from shared.gnss.error_model import ErrorModel, model_path
 from shared.map.drivable import DrivableMap, MapError
+from shared.map.segments import RoadNetwork
 from shared.protocol import keys
-from shared.protocol.messages import MapData
+from shared.protocol.messages import MapData, RoadSegment
 from shared.transport.bus import Bus, BusError
 
 PROVIDER_GROUP = "setloc.scenarios"
@@ -27,6 +29,7 @@ PROVIDER_GROUP = "setloc.scenarios"
 class ScenarioProvider(Protocol):
     def drivable_map(self, name: str) -> DrivableMap: ...
     def odometry_bounds(self, name: str) -> dict[str, float]: ...
+    def map_data(self, name: str) -> MapData: ...
 
 
 @cache
@@ -74,6 +77,11 @@ class MapSource(BaseModel):
 
 def fetch_map(bus: Bus, map_id: str, timeout_s: float) -> DrivableMap:
     """The map served on ``setloc/map/<map_id>``, waiting up to ``timeout_s`` for a server."""
+    return DrivableMap.from_map_data(fetch_map_data(bus, map_id, timeout_s))
+
+
+def fetch_map_data(bus: Bus, map_id: str, timeout_s: float) -> MapData:
+    """The :class:`MapData` served on ``setloc/map/<map_id>``, waiting up to ``timeout_s``."""
     key = keys.map_key(map_id)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -82,7 +90,7 @@ def fetch_map(bus: Bus, map_id: str, timeout_s: float) -> DrivableMap:
         except BusError as err:
             raise MapError(f"{key}: {err}") from None
         if replies:
-            return DrivableMap.from_map_data(replies[0][1])
+            return replies[0][1]
     raise MapError(f"nobody served the map on {key} within {timeout_s:g} s")
 
 
@@ -94,3 +102,26 @@ def load_map(bus: Bus, src: MapSource) -> DrivableMap:
     if src.scenario:
         return scenario_provider().drivable_map(src.scenario)
     raise MapError("no map: set map_file, map_id or scenario")
+
+
+ROADS_FILE = "roads.json"  # beside a map file: its road segments, as ``setloc map build`` writes them
+
+
+def load_roads(bus: Bus, src: MapSource) -> RoadNetwork | None:
+    """The road segments of the map ``src`` names (None when it has none: a bare mesh file)."""
+    if src.map_file:
+        path = Path(src.map_file).with_name(ROADS_FILE)
+        if not path.exists():
+            return None
+        try:
+            segments = TypeAdapter(list[RoadSegment]).validate_json(path.read_bytes())
+        except ValidationError as err:
+            raise MapError(f"{path}: not a list of road segments: {err.errors()[0]['msg']}") from None
+        return RoadNetwork.build(segments) if segments else None
+    if src.map_id:
+        msg = fetch_map_data(bus, src.map_id, src.map_timeout_s)
+    elif src.scenario:
+        msg = scenario_provider().map_data(src.scenario)
+    else:
+        return None
+    return RoadNetwork.build(msg.roads, msg.vertex_sigma_h) if msg.roads else None
