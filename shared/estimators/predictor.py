@@ -10,7 +10,18 @@ its data time to now and becomes the state. Ages count from the newest fix with 
 round in a tunnel runs on the horizon's older fixes: its ``age_s`` says how old they are).
 Modes: ``initializing`` until the first robust estimate, ``robust`` for the first pose after one
 (of fixes younger than ``robust_mode_s``) and while that age is under ``robust_mode_s``,
-``predicting`` after that, ``degraded`` once it is over ``degraded_after_s``. Each prediction
+``predicting`` after that, ``degraded`` once it is over ``degraded_after_s``.
+
+**Off the map.** When propagation and the road leave nothing (the domain empties), the map and the
+motion disagree: the vehicle drives where the map has no road (a street missing from it), or a robust
+estimate was wrong. Every estimate built with the map since the vehicle left it is then suspect. The
+state becomes the dead reckoning *without the map* of the newest robust estimate at least
+``off_map_lookback_s`` older than the detection (sound if the vehicle left the map at most that long
+before the domain emptied: the detection delay, measured by the off-map scenario's test), flagged
+``off_map`` (mode ``degraded``); robust estimates are refused meanwhile. It ends when the domain lies
+on the map again (:meth:`RoadRaster.covers`): the road contracts it again, and a robust estimate is
+taken only if all its fixes are younger than that moment. After ``off_map_max_s`` of it the predictor
+gives up (initializing). Each prediction
 is a :class:`PoseDomain` with its protection levels (§VII-C): horizontal, the largest distance
 from the point estimate to the domain; along- and cross-track, the same projected on the heading
 of the point estimate and across it; heading, the largest heading distance.
@@ -20,6 +31,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numba
@@ -47,6 +59,8 @@ class PredictorConfig(BaseModel):
     road: bool = True  # contract with the road after every step
     raster_cell: float | None = Field(0.25, gt=0.0)  # the road raster's cell (m); None: exact road only
     exact_road: bool = False  # also with the exact facet contractor after the raster (slower, tighter)
+    off_map_lookback_s: float = Field(10.0, gt=0.0)  # the vehicle left the map at most this before it emptied
+    off_map_max_s: float = Field(60.0, gt=0.0)  # dead reckoning without the map for at most this long
 
 
 def protection_levels(boxes: Array, point: Array) -> ProtectionLevels:
@@ -160,7 +174,13 @@ class Predictor:
         self.fresh = False  # a robust estimate was taken since the last pose
         self.gaps = SampleGaps()
         self.valid_from = -math.inf  # the first sample after the last odometry gap: nothing before counts
+        self.history: deque[tuple[float, Array, PoseDomain]] = deque()  # robust estimates taken
+        self.off_map_since: float | None = None  # when the domain emptied (dead reckoning without map)
+        self.back_t = -math.inf  # when the domain was last back on the map: older fixes do not count
         self.counts = {
+            "off_map": 0,
+            "back_on_map": 0,
+            "off_map_refused": 0,
             "odometry": 0,
             "out_of_order": 0,
             "catch_ups": 0,
@@ -174,6 +194,8 @@ class Predictor:
         self.odo = _Odo()
         self.boxes, self.t, self.robust, self.fresh = None, None, None, False
         self.valid_from = -math.inf
+        self.history.clear()
+        self.off_map_since, self.back_t = None, -math.inf
 
     def warm_up(self) -> None:
         b = np.array([[[0.0, 1.0], [0.0, 1.0], [0.0, 0.1]]])
@@ -190,13 +212,14 @@ class Predictor:
         b = self.bounds
         return _sample_segments(kernel_array(odo), b["dv_rel"], b["dv_abs"], b["dw"])
 
-    def _step(self, boxes: Array, odo: Array) -> Array:
-        """Propagate through the odometry rows ``odo`` (first row at the boxes' time), contract, drop."""
+    def _step(self, boxes: Array, odo: Array, road: bool = True) -> Array:
+        """Propagate through the odometry rows ``odo`` (first row at the boxes' time), contract (unless
+        ``road`` is False), drop."""
         gam, disp = self._segments(odo)
         out = propagate_boxes(kernel_array(boxes), gam, disp)
-        if self.raster is not None:
+        if road and self.raster is not None:
             out = self.raster(out)
-        if self.road is not None:
+        if road and self.road is not None:
             out = self.road(out)
         out = out[~iv.box_empty(out)]
         return iv.merge_boxes(out, self.config.max_boxes)
@@ -223,7 +246,11 @@ class Predictor:
         ):
             self.counts["stale_robust"] += 1
             return False
+        if self.off_map_since is not None or min(pose.fix_t, default=pose.t) <= self.back_t:
+            self.counts["off_map_refused"] += 1  # built with the map while the vehicle may have been off it
+            return False
         boxes = iv.merge_boxes(np.array(boxes, dtype=float), self.config.max_boxes)
+        self._remember(pose, boxes)
         if self.t is None or pose.t >= self.t:
             self.boxes, self.t, self.robust, self.fresh = boxes, pose.t, pose, True
             return True
@@ -260,12 +287,54 @@ class Predictor:
         if odo.t > self.t:
             rows = self._odometry_since(self.t)
             if rows is not None and rows.shape[0] >= 2:
-                nxt = self._step(self.boxes, rows)
-                if not nxt.shape[0]:  # the road and odometry leave nothing: cannot happen with a valid state
+                off = self.off_map_since is not None
+                nxt = self._step(self.boxes, rows, road=not off)
+                if off:
+                    return self._off_map_step(nxt, odo.t)
+                if not nxt.shape[0]:  # the road and odometry leave nothing: off the map, or a wrong estimate
                     self.counts["emptied"] += 1
+                    if self._leave_map(odo.t):
+                        return self.pose()
                     self.boxes, self.t, self.robust = None, None, None
                     return self.initializing(odo.t)
                 self.boxes, self.t = nxt, odo.t
+        return self.pose()
+
+    def _remember(self, pose: PoseDomain, boxes: Array) -> None:
+        """Keep the robust estimates of the last ``odometry_buffer_s`` (an off-map start is among them)."""
+        self.history.append((pose.t, boxes, pose))
+        while self.history and self.history[0][0] < pose.t - self.config.odometry_buffer_s:
+            self.history.popleft()
+
+    def _leave_map(self, t: float) -> bool:
+        """The domain emptied at ``t``: dead-reckon, without the map, the newest robust estimate at least
+        ``off_map_lookback_s`` older. False when there is none (or it cannot be carried to now)."""
+        start = [h for h in self.history if h[0] <= t - self.config.off_map_lookback_s]
+        if not start:
+            return False
+        t0, boxes, pose = start[-1]
+        rows = self._odometry_since(t0)
+        if rows is None or rows.shape[0] < 2:
+            return False
+        free = self._step(boxes, rows, road=False)
+        if not free.shape[0]:
+            return False
+        self.boxes, self.t, self.robust, self.fresh = free, t, pose, False
+        self.off_map_since = t
+        self.counts["off_map"] += 1
+        return True
+
+    def _off_map_step(self, free: Array, t: float) -> PoseDomain:
+        """One step of the dead reckoning without the map; back to normal once it lies on the map."""
+        self.boxes, self.t = free, t
+        assert self.off_map_since is not None
+        if self.raster is not None and self.raster.covers(free):
+            self.off_map_since, self.back_t = None, t
+            self.counts["back_on_map"] += 1
+        elif t - self.off_map_since > self.config.off_map_max_s:
+            self.boxes, self.t, self.robust, self.off_map_since = None, None, None, None
+            self.back_t = t
+            return self.initializing(t)
         return self.pose()
 
     def initializing(self, t: float) -> PoseDomain:
@@ -279,7 +348,7 @@ class Predictor:
         age = max(self.t - self.robust.t, 0.0) + self.robust.age_s
         fresh = self.fresh and self.robust.age_s <= self.config.robust_mode_s
         mode: PoseMode = "robust" if fresh or age <= self.config.robust_mode_s else "predicting"
-        if age > self.config.degraded_after_s and not fresh:
+        if (age > self.config.degraded_after_s and not fresh) or self.off_map_since is not None:
             mode = "degraded"
         self.fresh = False
         # built from values this code just made (finite, ordered): validated on receipt, not here, where
@@ -296,6 +365,7 @@ class Predictor:
             ),
             R=self.robust.R,
             age_s=age,
+            off_map=self.off_map_since is not None,
             o=self.robust.o,
             q=self.robust.q,
         )

@@ -74,6 +74,7 @@ class MonitorConfig(BaseModel):
     inconsistent_rate: float = Field(0.25, ge=0.0, le=1.0)
     no_fix_after: int = Field(4, ge=1)  # this many fixes in a row without a solution: ``no_fix``
     odometry_gap_alarm_s: float = Field(10.0, gt=0.0)  # data seconds ``odometry_gap`` stays raised
+    off_map_alarm_s: float = Field(10.0, gt=0.0)  # data seconds ``off_map`` stays raised after it ends
 
 
 class IntegrityMonitor:
@@ -87,7 +88,10 @@ class IntegrityMonitor:
     ``positioner_inconsistent`` (share of inconsistent fixes over the last ``fix_window`` above
     ``inconsistent_rate``), ``no_fix`` (the last ``no_fix_after`` epochs gave no position: too few
     satellites, a tunnel), ``odometry_gap`` (for ``odometry_gap_alarm_s`` after odometry resumed from
-    a gap: the state was dropped, nothing is carried across it). With a truth at the pose's time:
+    a gap: the state was dropped, nothing is carried across it), ``off_map`` (the pose domain emptied
+    against the map: the vehicle drives where the map has no road, or an estimate was wrong; raised
+    while the predictor dead-reckons without the map, while it starts again after that, and for
+    ``off_map_alarm_s`` after). With a truth at the pose's time:
     the true horizontal error, whether the truth is in the domain, the Stanford regions and
     misleading information."""
 
@@ -112,12 +116,15 @@ class IntegrityMonitor:
         self.last_robust: PoseDomain | None = None
         self.gaps = SampleGaps()
         self.gap_end_t: float | None = None  # the first odometry sample after the last gap
+        self.off_map_t: float | None = None  # the last pose flagged off the map
+        self.off_map_restart = False  # the predictor gave up off the map: initializing since
 
     def reset(self) -> None:
         """Forget the truth and the last robust estimate (the counts stay): the data clock changed."""
         self.truth_t.clear()
         self.truth.clear()
         self.last_robust = None
+        self.off_map_t, self.off_map_restart = None, False
 
     def on_fix(self, fix: Fix) -> None:
         self.fixes.append(fix.status)
@@ -168,7 +175,22 @@ class IntegrityMonitor:
             and 0.0 <= pose.t - self.gap_end_t <= cfg.odometry_gap_alarm_s
         ):
             out.append("odometry_gap")
+        if pose is not None and self._off_map(pose):
+            out.append("off_map")
         return out
+
+    def _off_map(self, pose: PoseDomain) -> bool:
+        if pose.off_map:
+            self.off_map_t, self.off_map_restart = pose.t, False
+            return True
+        if self.off_map_t is None:
+            return False
+        if pose.mode == "initializing":
+            self.off_map_restart = True
+            return True
+        if self.off_map_restart:  # the first claim after giving up: the alarm's hold starts again
+            self.off_map_t, self.off_map_restart = pose.t, False
+        return pose.t - self.off_map_t <= self.config.off_map_alarm_s
 
     def judge(self, pose: PoseDomain, extra_alarms: Sequence[str] = ()) -> Integrity:
         """The pose against the alert limit (and the truth, where there is one), counted."""

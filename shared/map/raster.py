@@ -202,6 +202,24 @@ class RoadRaster:
         s = self.s
         return (s[1:, 1:] - s[:-1, 1:] - s[1:, :-1] + s[:-1, :-1]) > 0
 
+    def covers(self, boxes: Array) -> bool:
+        """Whether every cell that the (e, n) part of every box (k, d ≥ 2, 2) meets is occupied: the
+        boxes lie on the drivable footprint, up to the occupancy's margin (two cells)."""
+        b = np.asarray(boxes, dtype=float)[:, :2]
+        if not b.shape[0]:
+            return False
+        i0 = np.floor((b[:, 0, 0] - self.x0) / self.cell)
+        i1 = np.floor((b[:, 0, 1] - self.x0) / self.cell)
+        j0 = np.floor((b[:, 1, 0] - self.y0) / self.cell)
+        j1 = np.floor((b[:, 1, 1] - self.y0) / self.cell)
+        nx, ny = self.s.shape[0] - 1, self.s.shape[1] - 1
+        if i0.min() < 0 or j0.min() < 0 or i1.max() > nx - 1 or j1.max() > ny - 1:
+            return False
+        i0, i1, j0, j1 = (a.astype(np.int64) for a in (i0, i1, j0, j1))
+        s = self.s
+        count = s[i1 + 1, j1 + 1] - s[i0, j1 + 1] - s[i1 + 1, j0] + s[i0, j0]
+        return bool((count == (i1 - i0 + 1) * (j1 - j0 + 1)).all())
+
     def __call__(self, boxes: Array) -> Array:
         """Contract the (e, n) components of boxes (k, d ≥ 2, 2); empty rows where they leave the road."""
         fn = _contract_few if boxes.shape[0] < 512 else _contract_all
