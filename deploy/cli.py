@@ -244,7 +244,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             name = Path(args.obs).stem
             measured = [Path(f) for f in (args.obs, args.truth) if f]
         else:
-            load_scenario(args.scenario)
+            from sim_feeder.generate import build_world
+
+            build_world(load_scenario(args.scenario))
         model_path = _error_model_path(args.error_model, real=bool(measured))
         if args.flat_height is not None and not args.flat_height[1] > 0:
             raise ValueError("--flat-height H DH: the margin DH must be positive")

@@ -20,8 +20,10 @@ from shared.estimators.cpf import CpfConfig
 from shared.estimators.horizon import RobustConfig
 from shared.integrity.metrics import Series, series, table_one
 from shared.integrity.risk import misses_allowed
+from shared.integrity.roads import identification
+from shared.map.segments import RoadNetwork
 from shared.protocol.messages import Fix, Odometry, PoseDomain, Truth
-from shared.protocol.runlog import RunLog, read_run
+from shared.protocol.runlog import RunLog, read_map, read_run
 
 Array = np.ndarray
 REPORT_STREAMS = {
@@ -243,8 +245,28 @@ def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict
     if static and "positioner" not in summary:
         summary["positioner"] = summary[static[0]]
         summary["epochs"] = summary[static[0]]["epochs"]
+    roads = _road_network(run)
+    if roads is not None:
+        summary["roads"] = {
+            name: identification(
+                roads,
+                [p for _, p in e.poses],
+                truth_at(t_truth, truth, np.array([p.t for _, p in e.poses]))[:, :2],
+            )
+            for name, e in ests.items()
+            if name not in GAUSSIAN
+        }
+        summary["roads_segments"] = len(roads)
     summary["skipped_records"] = run.skipped
     return summary, all_series, ests
+
+
+def _road_network(run: RunLog) -> RoadNetwork | None:
+    """The road segments of the run's map (kept in its folder), None without them."""
+    msg = read_map(run.folder)
+    if msg is None or not msg.roads:
+        return None
+    return RoadNetwork.build(msg.roads, msg.vertex_sigma_h)
 
 
 def _fmt(x: Any, unit: str = "", pct: bool = False) -> str:
@@ -333,6 +355,43 @@ def write_report(folder: str | Path, alert_limit: float = 10.0, figures: bool = 
     return summary
 
 
+def roads_markdown(summary: dict[str, Any]) -> str:
+    """The road identification table: the segments each pose domain touches (the map has
+    ``roads_segments``), against the segments under the truth."""
+    rows = summary["roads"]
+    names = [n for n in ORDER if n in rows] + [n for n in rows if n not in ORDER]
+    head = "| | " + " | ".join(label(n) for n in names) + " |"
+    lines = [
+        f"The road segments (of {summary.get('roads_segments', '?')}) each claimed pose domain touches; "
+        "the set must hold the segments under the truth with the pose's risk R.",
+        "",
+        head,
+        "|---|" + "---:|" * len(names),
+    ]
+    spec = [
+        ("Unique answer (one segment)", "unique_share", True),
+        ("Segments in the set, mean / p95", None, False),
+        ("Truth's segments in the set", "true_in_set_share", True),
+        ("Misses / binomial allowance at R", None, False),
+        ("Epochs with the truth off the map", "truth_off_map", False),
+        ("Epochs flagged off_map", "flagged_off_map", False),
+    ]
+    for title, key, pct in spec:
+        cells = []
+        for n in names:
+            r = rows[n]
+            if not r.get("epochs"):
+                cells.append("–")
+            elif title.startswith("Segments"):
+                cells.append(f"{r['segments_mean']:.2f} / {r['segments_p95']:.0f}")
+            elif title.startswith("Misses"):
+                cells.append(f"{r['misses']} / {r['misses_allowed_at_risk']}")
+            else:
+                cells.append(_fmt(r.get(key), pct=pct) if pct else str(r.get(key)))
+        lines.append(f"| {title} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def report_markdown(summary: dict[str, Any], run: RunLog) -> str:
     p = summary["positioner"]
     lines = [f"# setloc run report — {summary.get('scenario') or run.folder.name}", ""]
@@ -377,6 +436,8 @@ def report_markdown(summary: dict[str, Any], run: RunLog) -> str:
             f"- at r = {r}: ok {_fmt(f['fix_availability'], pct=True)}, containment "
             f"{_fmt(f['fix_containment'], pct=True)}, median width {_fmt(f['fix_box_width_median_m'], ' m')}"
         )
+    if summary.get("roads"):
+        lines += ["", "## Road identification", "", roads_markdown(summary)]
     if run.info.get("settings"):
         lines += ["", "## Settings", "", "```json", json.dumps(run.info["settings"], indent=2), "```"]
     if summary["figures"]:

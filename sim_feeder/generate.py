@@ -11,7 +11,7 @@ from shared.map.drivable import DrivableMap
 from shared.protocol.messages import GnssEpoch, MapData, Message, Odometry, Truth
 from sim_feeder.city import City, build_city
 from sim_feeder.route import TruthTrack, drive
-from sim_feeder.scenario import Scenario
+from sim_feeder.scenario import Scenario, ScenarioError
 from sim_feeder.sensors import GnssDiagnostics, sats_in_use, simulate_gnss, simulate_odometry, truth_messages
 
 
@@ -72,10 +72,21 @@ class SimRun:
                 yield ep.t, "gnss/epoch", ep
 
 
+def build_world(scn: Scenario) -> tuple[City, TruthTrack]:
+    """A scenario's city and true trajectory; a city or route that cannot be built (an OSM node off
+    the roads, a one-way street driven the wrong way, a turn too tight) is a :class:`ScenarioError`."""
+    try:
+        city = build_city(scn.city, scn.seed)
+        return city, drive(scn, city.height, city)
+    except ScenarioError:
+        raise
+    except ValueError as err:
+        raise ScenarioError(f"scenario {scn.name!r}: {err}") from None
+
+
 def simulate(scn: Scenario) -> SimRun:
     """Generate everything a scenario describes (deterministic: the scenario's seed fixes it all)."""
-    city = build_city(scn.city, scn.seed)
-    track = drive(scn, city.height, city)
+    city, track = build_world(scn)
     rng = np.random.default_rng([scn.seed, 1])
     epochs, diag = simulate_gnss(scn, city, track, rng)
     odometry = simulate_odometry(scn, track, np.random.default_rng([scn.seed, 2]))

@@ -240,10 +240,10 @@ def file_bounds(path: str | Path) -> tuple[float, float, float, float] | None:
 
     try:
         reader = osmium.io.Reader(str(path), osmium.osm.osm_entity_bits.NOTHING)
+        box = reader.header().box()
+        reader.close()
     except RuntimeError as err:
         raise OsmError(f"{path}: not readable as OSM: {err}") from None
-    box = reader.header().box()
-    reader.close()
     if not box.valid():
         return None
     return (box.bottom_left.lon, box.bottom_left.lat, box.top_right.lon, box.top_right.lat)
