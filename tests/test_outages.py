@@ -1,5 +1,6 @@
-"""Sensor outages through the one pipeline (the live schedule offline): a 60 s GNSS outage (a tunnel,
-``paris-tunnel``) and a 10 s odometry gap (``paris-odometry-gap``). During the tunnel the pose
+"""Sensor outages and a map fault through the one pipeline (the live schedule offline): a 60 s GNSS
+outage (a tunnel, ``paris-tunnel``), a 10 s odometry gap (``paris-odometry-gap``) and a street missing
+from the map (``paris-offmap``). During the tunnel the pose
 degrades, its domain grows and keeps the truth, the alarms say why, and the rounds resume after it;
 across the odometry gap no domain is carried and none claims a risk for it. Each prints its figures."""
 
@@ -7,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import shapely
 
 from shared.estimators.horizon import RobustConfig
 from shared.estimators.pipeline import SmhfPipeline
@@ -96,4 +98,44 @@ def test_nothing_is_carried_across_an_odometry_gap():
         f"\nodometry gap {a:g}–{b:g} s: no pose and no round inside it; initializing for {resumed:.1f} s "
         f"after it (the run's own start: {start:.1f} s; first round on {len(first.fix_t)} fixes, all "
         f"after the gap); {len(claimed)} poses with a claim, 0 misses"
+    )
+
+
+DETECT_S = 8.0  # stated: the alarm off_map comes within this of the truth leaving the map
+
+
+def test_a_street_missing_from_the_map_is_detected_and_no_pose_claims_its_risk_elsewhere():
+    from shared.integrity.risk import misses_allowed
+
+    run, pipe, out = run_scenario("paris-offmap")
+    mapped = shapely.union_all([shapely.Polygon(s.outline) for s in run.city.published_segments])
+    tr = run.track
+    on_map = shapely.contains_xy(mapped.buffer(0.05), tr.e, tr.n)
+    k_leave = int(np.argmax(~on_map))
+    k_back = k_leave + int(np.argmax(on_map[k_leave:]))
+    t_leave, t_back = float(tr.t[k_leave]), float(tr.t[k_back])
+    assert 0.0 < t_leave < t_back < tr.t[-1]
+    integrity = out["integrity"]
+    raised = [m.t for m in integrity if "off_map" in m.alarms]
+    assert raised, "no off_map alarm"
+    t_alarm = raised[0]
+    assert t_leave <= t_alarm <= t_leave + DETECT_S, (t_leave, t_alarm)
+    claims = [p for p in out["pose"] if p.mode != "initializing"]
+    wrong = [p for p in claims if not pose_contains(p.boxes, truth(run, p.t))]
+    assert all(t_leave <= p.t < t_alarm for p in wrong), "a miss outside the detection delay"
+    after = [p for p in claims if p.t >= t_alarm]
+    late = [p for p in wrong if p.t >= t_alarm]
+    allowed = misses_allowed(len(after), max(p.R for p in after))
+    assert len(late) <= allowed
+    dr = [p for p in out["pose"] if p.off_map]
+    assert dr and all(p.mode == "degraded" for p in dr)
+    back = next(p.t for p in out["pose"] if p.t > dr[-1].t and p.mode == "robust")
+    cleared = next(m.t for m in integrity if m.t > back and "off_map" not in m.alarms)
+    print(
+        f"\nparis-offmap: the truth leaves the map at {t_leave:.2f} s, is back on it at {t_back:.2f} s; "
+        f"off_map raised at {t_alarm:.2f} s ({t_alarm - t_leave:.2f} s later); {len(wrong)} poses "
+        f"before it claimed R with the truth outside (the detection delay), {len(late)} after it of "
+        f"{len(after)} (allowed {allowed}); dead reckoning without the map for {dr[-1].t - dr[0].t:.1f} s, "
+        f"all {len(dr)} domains holding the truth; robust again at {back:.2f} s, alarm cleared at "
+        f"{cleared:.2f} s; predictor {pipe.predictor.counts}"
     )

@@ -66,6 +66,8 @@ class HorizonService(Service):
         self.reset_due = threading.Event()  # the data clock was reset: the round thread starts again
         self.subscribe_data("odom", Odometry, self._on_odometry)
         self.subscribe_data("fix", Fix, self._on_fix)
+        self.off_map_t: float | None = None  # the newest pose flagged off the map (its fixes go)
+        self.subscribe_data("pose", PoseDomain, self._on_pose)
 
     def warm_up(self) -> None:
         self.stage.core.warm_up()
@@ -97,6 +99,11 @@ class HorizonService(Service):
     def _on_odometry(self, odo: Odometry, _key: str) -> None:
         self.odo_in.append(odo)  # deque appends are atomic; the round thread drains them
 
+    def _on_pose(self, pose: PoseDomain, _key: str) -> None:
+        if pose.off_map:
+            self.off_map_t = pose.t  # read by the round thread
+            self.wake.set()
+
     def _on_fix(self, fix: Fix, _key: str) -> None:
         self.counters.inc("in")
         self.fix_in.append(fix)
@@ -110,6 +117,9 @@ class HorizonService(Service):
             if self.reset_due.is_set():
                 self.reset_due.clear()
                 self.stage.reset()
+            off, self.off_map_t = self.off_map_t, None
+            if off is not None:
+                self.stage.off_map(off)
             fixes = []  # the fixes first: odometry that came meanwhile is then in for their round
             while self.fix_in:
                 fixes.append(self.fix_in.popleft())

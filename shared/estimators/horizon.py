@@ -273,6 +273,17 @@ class RobustEstimator:
         self.last_round = None
         self.position_t = -math.inf
 
+    def forget_fixes(self, t: float) -> int:
+        """Drop the buffered fixes of data time ≤ ``t`` (built with the map while the vehicle may have
+        been off it); how many. The odometry stays: the next rounds start from the fixes after ``t``."""
+        recs = self.positions.records
+        keep = [r for r in recs if r.t > t]
+        dropped = len(recs) - len(keep)
+        self.positions.records = keep
+        if dropped:
+            self.last = None
+        return dropped
+
     def local_solver(self) -> LocalSolver:
         return LocalSolver(self.road, self.raster, self.config.max_boxes)
 

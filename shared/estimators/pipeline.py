@@ -118,6 +118,18 @@ class HorizonStage:
             self.log.warning("odometry gap before t = %.3f s: the horizon starts again from there", odo.t)
         return ok
 
+    def on_pose(self, pose: PoseDomain) -> None:
+        """A predictor's pose: one flagged ``off_map`` makes every buffered fix up to its time suspect
+        (the positioner built them with the map): they are dropped, the rounds start again after it."""
+        if pose.off_map:
+            self.off_map(pose.t)
+
+    def off_map(self, t: float) -> None:
+        """The vehicle was off the map at ``t``: forget the fixes up to it."""
+        n = self.core.forget_fixes(t)
+        if n:
+            self.counters.inc("fixes_forgotten_off_map", n)
+
     def offer(self, fixes: Sequence[Fix]) -> bool:
         """Offer the fixes that arrived since the last round, in order; whether a round is due (also
         when none of them has a position: the horizon's fixes, carried to now by the odometry,
@@ -278,6 +290,7 @@ class SmhfPipeline:
                 yield from advance(t)
                 pose = self.predictor.on_odometry(msg)
                 if pose is not None:
+                    self.horizon.on_pose(pose)
                     if self.positioner is not None and self.pose_prior:
                         self.positioner.on_pose(pose)
                     yield "pose", pose

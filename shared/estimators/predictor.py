@@ -60,7 +60,7 @@ class PredictorConfig(BaseModel):
     raster_cell: float | None = Field(0.25, gt=0.0)  # the road raster's cell (m); None: exact road only
     exact_road: bool = False  # also with the exact facet contractor after the raster (slower, tighter)
     off_map_lookback_s: float = Field(10.0, gt=0.0)  # the vehicle left the map at most this before it emptied
-    off_map_max_s: float = Field(60.0, gt=0.0)  # dead reckoning without the map for at most this long
+    off_map_max_s: float = Field(30.0, gt=0.0)  # dead reckoning without the map for at most this long
 
 
 def protection_levels(boxes: Array, point: Array) -> ProtectionLevels:
