@@ -66,7 +66,7 @@ def test_the_domain_empties_in_the_gap_and_the_predictor_says_off_map(drive):
     t_detect = flagged[0]
     # the domain's front is cut by the end of the road: it empties within a few seconds
     assert t_leave < t_detect < t_leave + 4.0
-    for t, p, integ, _ in out:
+    for _, p, integ, _ in out:
         if p.off_map:
             assert p.mode == "degraded" and "off_map" in integ.alarms
     # while off the map, every domain holds the truth (dead reckoning without the map)
@@ -108,5 +108,6 @@ def test_no_pose_claims_a_domain_without_the_truth_after_the_detection(drive):
         if t < t_detect and p.mode != "initializing" and not pose_contains(p.boxes, truth(t))
     ]
     print(
-        f"\noff the map at 18.00 s, detected at {t_detect:.2f} s; {len(before)} poses before it miss the truth"
+        f"\noff the map at 18.00 s, detected at {t_detect:.2f} s; "
+        f"{len(before)} poses before it miss the truth"
     )
