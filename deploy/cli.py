@@ -13,7 +13,7 @@ from urllib.parse import quote
 
 from shared.protocol import keys
 from shared.protocol.config import ConfigError, load_config
-from shared.protocol.messages import PoseDomain, ServiceStatus, to_jsonable
+from shared.protocol.messages import PoseDomain, RoadMatch, ServiceStatus, to_jsonable
 from shared.transport.bus import Bus, BusError, stop_event
 from shared.transport.service import ServiceConfig, setup_logging
 
@@ -110,6 +110,7 @@ def cmd_pose(args: argparse.Namespace) -> int:
     try:
         with Bus(base.bus) as bus:
             replies = bus.get(selector, PoseDomain, timeout=args.timeout, wait=True)
+            road = _road_at(bus, base.vehicle, replies[0][1].t) if replies else None
     except BusError as err:
         print(f"setloc pose: {err}", file=sys.stderr)
         return 1
@@ -122,10 +123,27 @@ def cmd_pose(args: argparse.Namespace) -> int:
         return 1
     for k, pose in replies:
         if args.json:
-            print(json.dumps({"key": k, **to_jsonable(pose)}))
+            extra = {"road": to_jsonable(road)} if road is not None else {}
+            print(json.dumps({"key": k, **to_jsonable(pose), **extra}))
         else:
             _print_pose(k, pose)
+            if road is not None:
+                _print_road(road)
     return 0
+
+
+def _road_at(bus: Bus, vehicle: str, t: float) -> RoadMatch | None:
+    """The integrity monitor's road match of the pose at ``t`` (None without a map with road
+    segments, or when none answers)."""
+    key = keys.stream(vehicle, "road")
+    replies = bus.get(f"{key}?t={quote(repr(t))}", RoadMatch, timeout=2.0)
+    return replies[0][1] if replies else None
+
+
+def _print_road(m: RoadMatch) -> None:
+    from deploy.watch import road_text
+
+    print(f"  road   {road_text(m)}")
 
 
 def cmd_watch(args: argparse.Namespace) -> int:

@@ -20,7 +20,7 @@ from rich.live import Live
 from rich.table import Table
 
 from shared.protocol import keys
-from shared.protocol.messages import Fix, Integrity, Odometry, PoseDomain
+from shared.protocol.messages import Fix, Integrity, Odometry, PoseDomain, RoadMatch
 from shared.transport.bus import Bus
 
 STREAMS = {
@@ -29,10 +29,24 @@ STREAMS = {
     "pose/robust": PoseDomain,
     "pose": PoseDomain,
     "integrity": Integrity,
+    "road": RoadMatch,
 }
 WINDOW_S = 5.0
 WARMUP_S = 2.0  # latencies of the samples that arrive this soon after subscribing are not counted
 HEAVY = ("pose/robust",)  # decoded when drawn, never on a sample's arrival
+
+
+def road_text(m: RoadMatch) -> str:
+    """A road match in one line: the segments the domain touches (names, lanes), or off the map."""
+    if m.mode == "initializing":
+        return f"– (t {m.t:.2f} s: no domain yet)"
+    if m.off_map:
+        return f"OFF THE MAP (t {m.t:.2f} s): the domain touches no road segment of the map"
+    what = ", ".join(
+        f"{s} {n!r} ({k} lane{'s' * (k > 1)})" if n else f"{s} ({k} lane{'s' * (k > 1)})"
+        for s, n, k in zip(m.segments, m.names, m.lanes, strict=True)
+    )
+    return f"{'unique' if m.unique else f'{len(m.segments)} segments'} (t {m.t:.2f} s, R {m.R:.3g}): {what}"
 
 
 class Latest:
@@ -107,6 +121,7 @@ class Watch:
         with self.lock:
             pose: PoseDomain | None = self.last.get("pose")  # type: ignore[assignment]
             integ: Integrity | None = self.last.get("integrity")  # type: ignore[assignment]
+            road: RoadMatch | None = self.last.get("road")  # type: ignore[assignment]
             rates = {s: len(q) / WINDOW_S for s, q in self.arrivals.items()}
             lat = np.array(self.latency) * 1e3
         robust = self.heavy["pose/robust"].get()
@@ -138,6 +153,8 @@ class Watch:
             head.add_row("alarms", ", ".join(integ.alarms) or "none")
             if integ.true_error is not None:
                 head.add_row("true error (sim)", f"{integ.true_error:.2f} m  inside: {integ.truth_inside}")
+        if road is not None:
+            head.add_row("road", road_text(road))
         if robust is not None:
             head.add_row(
                 "last robust round",

@@ -18,8 +18,9 @@ import pytest
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from shared.intervals.interval import pose_contains
+from shared.map.segments import RoadNetwork
 from shared.protocol import keys
-from shared.protocol.messages import Integrity, Odometry, PoseDomain, Truth
+from shared.protocol.messages import Integrity, Odometry, PoseDomain, RoadMatch, Truth
 from shared.protocol.runlog import write_info
 from tests.conftest import setloc_cli
 from tests.foxglove_ws import FoxgloveClient
@@ -52,7 +53,11 @@ def start_stack(
             ["-m", "services.predictor", "--vehicle", V, "--set", scn],
             keys.alive(V, "predictor", "0"),
         ),
-        ("integrity", ["-m", "services.integrity", "--vehicle", V], keys.alive(V, "integrity", "0")),
+        (
+            "integrity",
+            ["-m", "services.integrity", "--vehicle", V, "--set", scn],
+            keys.alive(V, "integrity", "0"),
+        ),
     ):
         started[name] = procs.start(*argv)
         assert bus.wait_alive(ready, timeout=120), procs.stop(started[name])
@@ -86,7 +91,9 @@ class Listener:
         self.truth: dict[float, Truth] = {}
         self.poses: list[tuple[float, PoseDomain]] = []
         self.integrity: list[Integrity] = []
+        self.roads: dict[float, RoadMatch] = {}
         bus.subscribe(keys.stream(V, "odom"), Odometry, self._odom)
+        bus.subscribe(keys.stream(V, "road"), RoadMatch, self._road)
         bus.subscribe(keys.stream(V, "truth"), Truth, self._truth)
         bus.subscribe(keys.stream(V, "pose"), PoseDomain, self._pose)
         bus.subscribe(keys.stream(V, "integrity"), Integrity, self._integrity)
@@ -106,6 +113,10 @@ class Listener:
     def _integrity(self, m, _k):
         with self.lock:
             self.integrity.append(m)
+
+    def _road(self, m, _k):
+        with self.lock:
+            self.roads[m.t] = m
 
 
 def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_for, tmp_path):
@@ -149,7 +160,7 @@ def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_fo
     assert view.wait(timeout=30) == 0 and probe.wait(timeout=30) == 0
     assert "Traceback" not in procs.stop(viewer)
     shown = view.stdout.read().decode()
-    for what in ("mode", "protection levels", "alarms", "odom → pose p50", "last robust round"):
+    for what in ("mode", "protection levels", "alarms", "road", "odom → pose p50", "last robust round"):
         assert what in shown, f"setloc watch shows no {what!r}:\n{shown}"
     # the latency the view shows is the stack's: the independent subscriber's, within the noise
     shown_p99 = float(re.search(r"odom → pose p99\s*│\s*([0-9.]+) ms", shown).group(1))
@@ -187,6 +198,24 @@ def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_fo
     )
     [(_, q)] = bus.get(keys.stream(V, "integrity"), Integrity, timeout=5)
     assert q.counters["poses"] >= len(by_t)
+    # road identification: a match for every pose, holding the segments under the truth
+    roads = RoadNetwork.build(offline_run("paris-short")[0].map_data().roads)
+    with lis.lock:
+        matches = dict(lis.roads)
+    assert set(matches) == set(by_t), "not one road match per pose"
+    claimed = [t for t, (_, p) in by_t.items() if p.mode != "initializing"]
+    held = sum(
+        set(roads.segments[i].id for i in roads.under(lis.truth[t].e, lis.truth[t].n))
+        <= set(matches[t].segments)
+        for t in claimed
+    )
+    unique = sum(matches[t].unique for t in claimed)
+    print(
+        f"\nroad: {len(matches)} matches; of {len(claimed)} claimed, {unique} unique, {held} hold the truth's"
+    )
+    assert held == len(claimed) and all(matches[t].R == by_t[t][1].R for t in claimed)
+    shown = setloc_cli("pose", "--vehicle", V, timeout=60)
+    assert shown.returncode == 0 and "road " in shown.stdout, shown.stdout + shown.stderr
 
     # the recording makes a report: latency measured at the recorder, the CPF beside the SMHF
     procs.stop(started["recorder"])
@@ -205,6 +234,7 @@ def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_fo
     assert smhf["latency_ms"]["p50"] > 0 and smhf["latency_ms"]["n"] >= after_init
     assert smhf["deadline_misses"] is not None
     assert cpf["epochs"] > 0.5 * n_odo and cpf["latency_ms"]["p99"] > 0
+    assert summary["roads"]["smhf_q1"]["true_in_set_share"] == 1.0  # the recorder kept the map's roads
 
     # the same run replayed through the pipeline (setloc eval --live-run): the live rounds' inputs
     # (the same fixes in the same horizons) and their misses within the binomial bound

@@ -18,7 +18,8 @@ the rules of :mod:`shared.integrity.monitor` (the report applies the same ones).
 
 With a map (``scenario``, ``map_id`` or ``map_file`` with its ``roads.json``) that has road segments,
 it also publishes a :class:`RoadMatch` per pose on ``setloc/<veh>/road``: the road segments the pose
-domain touches (:mod:`shared.map.segments`), holding the true one with the pose's risk.
+domain touches (:mod:`shared.map.segments`), holding the true one with the pose's risk, and answers
+queries on that key (the newest, or ``?t=T`` from the last ``road_ring_s``: ``setloc pose``).
 """
 
 from __future__ import annotations
@@ -33,11 +34,13 @@ from shared.protocol import keys
 from shared.protocol.messages import Fix, Integrity, Odometry, PoseDomain, RoadMatch, Truth
 from shared.transport.bus import QueryRejected, Request
 from shared.transport.map_source import MapSource, load_roads
+from shared.transport.ring import TimeRing
 from shared.transport.service import Service, ServiceConfig
 
 
 class IntegrityConfig(ServiceConfig, MonitorConfig, MapSource):
     odometry_period_s: float = Field(0.05, gt=0.0)  # until measured from the odometry stream
+    road_ring_s: float = Field(300.0, gt=0.0)  # the road matches answered by ``setloc/<veh>/road?t=``
 
 
 class IntegrityService(Service):
@@ -62,8 +65,10 @@ class IntegrityService(Service):
         self.pub = self.bus.publisher(keys.stream(v, "integrity"), Integrity)
         self.roads = load_roads(self.bus, cfg) if (cfg.map_file or cfg.map_id or cfg.scenario) else None
         self.road_pub = self.bus.publisher(keys.stream(v, "road"), RoadMatch) if self.roads else None
+        self.road_ring: TimeRing[RoadMatch] = TimeRing(cfg.road_ring_s, "road match")
         if self.roads:
             self.log.info("road identification on %d road segments", len(self.roads))
+            self.bus.queryable(keys.stream(v, "road"), self.road_ring.answer)
         self.subscribe_data("pose", PoseDomain, self._on_pose)
         self.subscribe_data("pose/robust", PoseDomain, self._locked(self.core.on_robust))
         self.subscribe_data("fix", Fix, self._locked(self.core.on_fix))
@@ -99,6 +104,7 @@ class IntegrityService(Service):
         with self.lock:
             self.core.reset()
             self.last_odo_t = None
+        self.road_ring.clear()
 
     def _own_alarms(self) -> list[str]:
         """The alarms only this process knows: services gone, and the data clock's faults."""
@@ -113,6 +119,7 @@ class IntegrityService(Service):
         self.counters.inc("out")
         if self.roads is not None and self.road_pub is not None:
             match = self.roads.match(pose)
+            self.road_ring.append(match)
             self.road_pub.put(match)
             self.counters.inc("road_unique" if match.unique else "road_ambiguous")
 

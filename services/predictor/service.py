@@ -11,9 +11,6 @@ A pose is in the ring buffer before it is published, so a query after a pose arr
 
 from __future__ import annotations
 
-import bisect
-import collections
-import math
 import threading
 import time
 
@@ -22,8 +19,8 @@ from pydantic import Field
 from shared.estimators.predictor import Predictor, PredictorConfig
 from shared.protocol import keys
 from shared.protocol.messages import Odometry, PoseDomain
-from shared.transport.bus import QueryRejected, Request
 from shared.transport.map_source import MapSource, load_map
+from shared.transport.ring import TimeRing
 from shared.transport.service import Service, ServiceConfig
 
 
@@ -46,15 +43,13 @@ class PredictorService(Service):
         cfg: PredictorServiceConfig = self.config  # type: ignore[assignment]
         bounds = cfg.odometry_bounds()
         self.core = Predictor(bounds, load_map(self.bus, cfg), cfg.predictor)
-        self.ring: collections.deque[PoseDomain] = collections.deque()
-        self.ring_t: collections.deque[float] = collections.deque()
-        self.ring_lock = threading.Lock()
+        self.ring: TimeRing[PoseDomain] = TimeRing(cfg.ring_s, "pose")
         self.core_lock = threading.Lock()  # odometry and robust estimates come on two callback threads
         self.pub = self.bus.publisher(keys.stream(cfg.vehicle, "pose"), PoseDomain)
         # handled right in the subscribers' callbacks: a hop to another thread costs a wake-up per sample
         self.subscribe_data("odom", Odometry, self._on_message)
         self.subscribe_data("pose/robust", PoseDomain, self._on_message)
-        self.bus.queryable(keys.stream(cfg.vehicle, "pose"), self._answer)
+        self.bus.queryable(keys.stream(cfg.vehicle, "pose"), self.ring.answer)
         if cfg.probe:
             root = f"{keys.ROOT}/{cfg.vehicle}/probe"
             self.bus.echo(f"{root}/ping", f"{root}/pong")
@@ -65,12 +60,9 @@ class PredictorService(Service):
     def on_clock_reset(self) -> None:
         with self.core_lock:
             self.core.reset()
-        with self.ring_lock:
-            self.ring.clear()
-            self.ring_t.clear()
+        self.ring.clear()
 
     def _on_message(self, msg: Odometry | PoseDomain, _key: str) -> None:
-        cfg: PredictorServiceConfig = self.config  # type: ignore[assignment]
         if self.stop.is_set():
             return
         try:
@@ -87,12 +79,7 @@ class PredictorService(Service):
                 if pose is None:
                     self.counters.inc("odometry_out_of_order")
                     return
-                with self.ring_lock:
-                    self.ring.append(pose)
-                    self.ring_t.append(pose.t)
-                    while self.ring_t and self.ring_t[0] < pose.t - cfg.ring_s:
-                        self.ring.popleft()
-                        self.ring_t.popleft()
+                self.ring.append(pose)
                 self.pub.put(pose)
                 self.counters.inc("out")
                 self.counters.inc(f"mode_{pose.mode}")
@@ -106,21 +93,3 @@ class PredictorService(Service):
         except Exception:
             self.log.exception("failed on %s at t=%.3f", type(msg).__name__, msg.t)
             self.counters.inc("errors")
-
-    def _answer(self, req: Request) -> PoseDomain:
-        with self.ring_lock:
-            if not self.ring:
-                raise QueryRejected("no pose yet")
-            if "t" not in req.params:
-                return self.ring[-1]
-            try:
-                t = float(req.params["t"])
-            except ValueError:
-                t = math.nan
-            if not math.isfinite(t):
-                raise QueryRejected(f"t={req.params['t']!r} is not a time")
-            i = bisect.bisect_right(self.ring_t, t) - 1
-            if i < 0 or t > self.ring_t[-1] + 1.0:
-                held = f"{self.ring_t[0]:g} to {self.ring_t[-1]:g} s"
-                raise QueryRejected(f"t={t:g} is not in the pose buffer (it holds {held})")
-            return self.ring[i]

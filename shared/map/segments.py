@@ -55,7 +55,7 @@ class RoadNetwork:
 
     def under(self, e: float, n: float) -> Array:
         """Indices of the segments whose surface holds the point (e, n): the true segments there."""
-        return np.sort(self.tree.query(shapely.Point(e, n), predicate="intersects"))
+        return np.sort(self.tree.query(shapely.Point(e, n), predicate="dwithin", distance=self.delta + 1e-9))
 
     def nearest_under(self, e: float, n: float) -> int | None:
         """The segment under (e, n) whose centre line is nearest (the one driven), None off the map."""
