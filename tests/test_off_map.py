@@ -82,6 +82,7 @@ def test_robust_estimates_are_refused_until_the_domain_is_back_on_the_map(drive)
     t_enter = (GAP[1] - 10.0) / SPEED  # the truth is on the map again at 24 s
     assert pred.counts["back_on_map"] == 1
     assert t_enter < t_back < t_enter + 4.0
+    print(f"\nthe truth is on the map again at {t_enter:.2f} s; the map is taken again at {t_back:.2f} s")
     refused = [t for t, _, _, taken in out if taken is False and flagged[0] <= t]
     assert refused and pred.counts["off_map_refused"] >= len([t for t in refused if t <= t_back])
     # the first estimate taken after it has all its fixes after the domain came back

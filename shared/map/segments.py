@@ -85,5 +85,5 @@ class RoadNetwork:
             names=[s.name for s in segs],
             lanes=[s.lanes for s in segs],
             unique=len(segs) == 1,
-            off_map=not segs,
+            off_map=pose.off_map or not segs,
         )
