@@ -15,7 +15,7 @@ Modes: ``initializing`` until the first robust estimate, ``robust`` for the firs
 **Off the map.** When propagation and the road leave nothing (the domain empties), the map and the
 motion disagree: the vehicle drives where the map has no road (a street missing from it), or a robust
 estimate was wrong. Every estimate built with the map since the vehicle left it is then suspect. The
-state becomes the dead reckoning *without the map* of the newest robust estimate at least
+state becomes the dead reckoning *without the map* of the newest state (kept every 0.5 s) at least
 ``off_map_lookback_s`` older than the detection (sound if the vehicle left the map at most that long
 before the domain emptied: the detection delay, measured by the off-map scenario's test), flagged
 ``off_map`` (mode ``degraded``); robust estimates are refused meanwhile. It ends when the domain lies
@@ -47,6 +47,7 @@ from shared.protocol.clock import SampleGaps
 from shared.protocol.messages import Odometry, PoseDomain, PoseMode, ProtectionLevels
 
 Array = np.ndarray
+HISTORY_STEP_S = 0.5  # data seconds between two states kept for an off-map start
 
 
 class PredictorConfig(BaseModel):
@@ -174,7 +175,8 @@ class Predictor:
         self.fresh = False  # a robust estimate was taken since the last pose
         self.gaps = SampleGaps()
         self.valid_from = -math.inf  # the first sample after the last odometry gap: nothing before counts
-        self.history: deque[tuple[float, Array, PoseDomain]] = deque()  # robust estimates taken
+        # the state every HISTORY_STEP_S of data time (an off-map start is among them)
+        self.history: deque[tuple[float, Array, PoseDomain]] = deque()
         self.off_map_since: float | None = None  # when the domain emptied (dead reckoning without map)
         self.back_t = -math.inf  # when the domain was last back on the map: older fixes do not count
         self.counts = {
@@ -250,7 +252,6 @@ class Predictor:
             self.counts["off_map_refused"] += 1  # built with the map while the vehicle may have been off it
             return False
         boxes = iv.merge_boxes(np.array(boxes, dtype=float), self.config.max_boxes)
-        self._remember(pose, boxes)
         if self.t is None or pose.t >= self.t:
             self.boxes, self.t, self.robust, self.fresh = boxes, pose.t, pose, True
             return True
@@ -298,16 +299,22 @@ class Predictor:
                     self.boxes, self.t, self.robust = None, None, None
                     return self.initializing(odo.t)
                 self.boxes, self.t = nxt, odo.t
+                self._remember()
         return self.pose()
 
-    def _remember(self, pose: PoseDomain, boxes: Array) -> None:
-        """Keep the robust estimates of the last ``odometry_buffer_s`` (an off-map start is among them)."""
-        self.history.append((pose.t, boxes, pose))
-        while self.history and self.history[0][0] < pose.t - self.config.odometry_buffer_s:
+    def _remember(self) -> None:
+        """Keep the state every ``HISTORY_STEP_S`` over the last ``odometry_buffer_s``: built with the
+        map and the odometry, its heading is tighter than a robust estimate's (the road cut the boxes
+        whose heading led off it)."""
+        assert self.t is not None and self.boxes is not None and self.robust is not None
+        if self.history and self.t - self.history[-1][0] < HISTORY_STEP_S:
+            return
+        self.history.append((self.t, self.boxes, self.robust))
+        while self.history and self.history[0][0] < self.t - self.config.odometry_buffer_s:
             self.history.popleft()
 
     def _leave_map(self, t: float) -> bool:
-        """The domain emptied at ``t``: dead-reckon, without the map, the newest robust estimate at least
+        """The domain emptied at ``t``: dead-reckon, without the map, the newest state at least
         ``off_map_lookback_s`` older. False when there is none (or it cannot be carried to now)."""
         start = [h for h in self.history if h[0] <= t - self.config.off_map_lookback_s]
         if not start:
