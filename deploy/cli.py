@@ -7,6 +7,7 @@ import json
 import logging
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -133,11 +134,19 @@ def cmd_pose(args: argparse.Namespace) -> int:
 
 
 def _road_at(bus: Bus, vehicle: str, t: float) -> RoadMatch | None:
-    """The integrity monitor's road match of the pose at ``t`` (None without a map with road
-    segments, or when none answers)."""
+    """The integrity monitor's road match of the pose at ``t``; None without a map with road segments,
+    when none answers, or when it has not judged that pose (a query is asked again once, 0.2 s later)."""
     key = keys.stream(vehicle, "road")
-    replies = bus.get(f"{key}?t={quote(repr(t))}", RoadMatch, timeout=2.0)
-    return replies[0][1] if replies else None
+    for attempt in range(2):
+        try:
+            replies = bus.get(f"{key}?t={quote(repr(t))}", RoadMatch, timeout=2.0)
+        except BusError:  # not in its buffer, or no match yet: the pose is printed without it
+            return None
+        if replies and abs(replies[0][1].t - t) < 1e-6:
+            return replies[0][1]
+        if attempt == 0:
+            time.sleep(0.2)
+    return None
 
 
 def _print_road(m: RoadMatch) -> None:

@@ -77,11 +77,19 @@ def build_world(scn: Scenario) -> tuple[City, TruthTrack]:
     the roads, a one-way street driven the wrong way, a turn too tight) is a :class:`ScenarioError`."""
     try:
         city = build_city(scn.city, scn.seed)
-        return city, drive(scn, city.height, city)
+        track = drive(scn, city.height, city)
     except ScenarioError:
         raise
     except ValueError as err:
         raise ScenarioError(f"scenario {scn.name!r}: {err}") from None
+    off = ~np.isfinite(track.u)  # the height comes from the true drivable space: NaN off it
+    if off.any():
+        k = int(np.argmax(off))
+        raise ScenarioError(
+            f"scenario {scn.name!r}: the route leaves the drivable space at t = {track.t[k]:.2f} s "
+            f"(e {track.e[k]:.1f} m, n {track.n[k]:.1f} m): a larger turn radius, or other route nodes"
+        )
+    return city, track
 
 
 def simulate(scn: Scenario) -> SimRun:

@@ -70,18 +70,23 @@ def parse_length(text: str | None) -> float | None:
     if not m:
         return None
     value = float(m.group(1)) * {"km": 1000.0, "ft": 0.3048, "'": 0.3048}.get(m.group(2) or "m", 1.0)
-    return value if value > 0.0 else None
+    return value if 0.0 < value < math.inf else None
 
 
-def parse_count(text: str | None) -> int | None:
-    """A positive count (``2``; ``2;3`` → the largest); None if unreadable."""
+MAX_LANES = 32
+MAX_WIDTH_M = 100.0  # a carriageway wider than this is a tagging error
+MAX_HEIGHT_M = 1000.0
+
+
+def parse_count(text: str | None, most: int = 1000) -> int | None:
+    """A positive count up to ``most`` (``2``; ``2;3`` → the largest); None if unreadable."""
     if text is None:
         return None
     try:
         values = [int(float(x)) for x in text.split(";")]
-    except ValueError:
+    except (ValueError, OverflowError):
         return None
-    return max(values) if values and max(values) > 0 else None
+    return max(values) if values and 0 < max(values) <= most else None
 
 
 @dataclass
@@ -118,8 +123,9 @@ class OsmNetwork:
     skipped: Counter[str] = field(default_factory=Counter)
 
     def footprint(self) -> Polygon | MultiPolygon:
-        """The drivable area: the union of the road surfaces."""
-        return shapely.union_all([r.surface for r in self.roads])
+        """The drivable area: the union of the road segments' outlines (so that the map's drivable
+        space and its segments are the same set: a point on it is on a segment)."""
+        return shapely.make_valid(shapely.union_all([Polygon(s.outline) for s in self.segments()]))
 
     def junctions(self) -> set[int]:
         """Nodes where a segment ends: shared by two roads, met twice by one, or a road's end."""
@@ -195,7 +201,7 @@ def _segment(seg_id: str, r: Road, line: LineString) -> RoadSegment:
     return RoadSegment(
         id=seg_id,
         name=r.name[:200],
-        lanes=min(r.lanes, 32),
+        lanes=min(r.lanes, MAX_LANES),
         oneway=r.oneway,
         width_m=r.width_m,
         centre=[[float(x), float(y)] for x, y in line.coords],
@@ -208,10 +214,12 @@ def _road_tags(tags: dict[str, str], skipped: Counter[str]) -> tuple[float, int,
     hw = tags.get("highway")
     if hw not in DEFAULT_WIDTH_M or tags.get("area") == "yes":
         return None
-    lanes = parse_count(tags.get("lanes"))
+    lanes = parse_count(tags.get("lanes"), MAX_LANES)
     if "lanes" in tags and lanes is None:
         skipped["unreadable lanes"] += 1
     width = parse_length(tags.get("width"))
+    if width is not None and width > MAX_WIDTH_M:
+        width = None
     if "width" in tags and width is None:
         skipped["unreadable width"] += 1
     if width is None:
@@ -224,10 +232,12 @@ def _road_tags(tags: dict[str, str], skipped: Counter[str]) -> tuple[float, int,
 
 def _building_height(tags: dict[str, str], skipped: Counter[str]) -> float | None:
     h = parse_length(tags.get("height"))
+    if h is not None and h > MAX_HEIGHT_M:
+        h = None
     if "height" in tags and h is None:
         skipped["unreadable height"] += 1
     if h is None:
-        levels = parse_count(tags.get("building:levels"))
+        levels = parse_count(tags.get("building:levels"), 300)
         if "building:levels" in tags and levels is None:
             skipped["unreadable building:levels"] += 1
         h = levels * LEVEL_HEIGHT_M if levels else None

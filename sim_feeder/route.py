@@ -120,9 +120,12 @@ class TruthTrack:
     lap_length: float
 
 
-def simplify_corners(points: np.ndarray, min_turn_deg: float = 2.0, min_gap_m: float = 0.5) -> np.ndarray:
+def simplify_corners(
+    points: np.ndarray, min_turn_deg: float = 2.0, min_gap_m: float = 0.5, max_offset_m: float = 0.25
+) -> np.ndarray:
     """A closed polyline without repeated points, points closer than ``min_gap_m`` to the one kept
-    before, and points where it turns by less than ``min_turn_deg``."""
+    before, and points where it turns by less than ``min_turn_deg`` while lying within
+    ``max_offset_m`` of the line joining its neighbours (so that the path stays on its street)."""
     pts = [np.asarray(p, dtype=float) for p in points]
     keep = [pts[0]]
     for p in pts[1:]:
@@ -136,7 +139,12 @@ def simplify_corners(points: np.ndarray, min_turn_deg: float = 2.0, min_gap_m: f
         for i in range(len(keep)):
             a, b, c = keep[i - 1], keep[i], keep[(i + 1) % len(keep)]
             h1, h2 = np.arctan2(*(b - a)[::-1]), np.arctan2(*(c - b)[::-1])
-            if abs((h2 - h1 + np.pi) % (2 * np.pi) - np.pi) < np.radians(min_turn_deg):
+            chord = c - a
+            offset = abs(chord[0] * (b - a)[1] - chord[1] * (b - a)[0]) / max(np.hypot(*chord), 1e-12)
+            if (
+                abs((h2 - h1 + np.pi) % (2 * np.pi) - np.pi) < np.radians(min_turn_deg)
+                and offset < max_offset_m
+            ):
                 del keep[i]
                 changed = True
                 break

@@ -21,11 +21,11 @@ SPEED, RATE, GAP = 5.0, 20.0, (100.0, 130.0)
 BOUNDS = {"dv_rel": 0.01, "dv_abs": 0.03, "dw": 0.004}
 
 
-def road_with_a_gap() -> DrivableMap:
-    """A 20 m wide road along n = 0 from e = −20 to 300 m, without e ∈ (100, 130) m."""
-    road = shapely.union_all(
-        [shapely.box(-20.0, -10.0, GAP[0], 10.0), shapely.box(GAP[1], -10.0, 300.0, 10.0)]
-    )
+def road_with_gaps(*gaps: tuple[float, float], end: float = 300.0) -> DrivableMap:
+    """A 20 m wide road along n = 0 from e = −20 m to ``end``, without the ``gaps`` (e from, to)."""
+    road = shapely.box(-20.0, -10.0, end, 10.0)
+    for a, b in gaps:
+        road = road.difference(shapely.box(a, -11.0, b, 11.0))
     verts, faces = _triangulate(road, 8.0)
     mesh = trimesh.Trimesh(np.column_stack([verts, np.full(len(verts), 1.9)]), faces, process=False)
     return DrivableMap.from_mesh(mesh, "gap")
@@ -42,13 +42,15 @@ def robust_at(t: float, fix_t: list[float]) -> PoseDomain:
     return PoseDomain(t=t, source="horizon", mode="robust", boxes=box[None], R=1e-3, fix_t=fix_t)
 
 
-@pytest.fixture(scope="module")
-def drive():
-    pred = Predictor(BOUNDS, road_with_a_gap(), PredictorConfig(off_map_lookback_s=6.0))
+def drive_on(drivable: DrivableMap, duration: float, odometry_gap: tuple[float, float] | None = None, **cfg):
+    """The predictor and the monitor along the road at 5 m/s: (t, pose, integrity, robust taken?)."""
+    pred = Predictor(BOUNDS, drivable, PredictorConfig(off_map_lookback_s=6.0, **cfg))
     mon = IntegrityMonitor()
     out = []
-    for k in range(int(50 * RATE)):
+    for k in range(int(duration * RATE)):
         t = k / RATE
+        if odometry_gap is not None and odometry_gap[0] <= t < odometry_gap[1]:
+            continue
         pose = pred.on_odometry(Odometry(t=t, speed=SPEED, yaw_rate=0.0))
         integ = mon.judge(pose)
         taken = None
@@ -56,6 +58,20 @@ def drive():
             taken = pred.on_robust(robust_at(t - 0.5, [t - 2.5, t - 1.5, t - 0.5]))
         out.append((t, pose, integ, taken))
     return pred, out
+
+
+@pytest.fixture(scope="module")
+def drive():
+    return drive_on(road_with_gaps(GAP), 50.0)
+
+
+def claims_without_truth(out, since: float = -1.0) -> list[float]:
+    """Times of the poses from ``since`` that claim a domain without the truth."""
+    return [
+        t
+        for t, p, _, _ in out
+        if t >= since and p.mode != "initializing" and not pose_contains(p.boxes, truth(t))
+    ]
 
 
 def test_the_domain_empties_in_the_gap_and_the_predictor_says_off_map(drive):
@@ -112,3 +128,49 @@ def test_no_pose_claims_a_domain_without_the_truth_after_the_detection(drive):
         f"\noff the map at 18.00 s, detected at {t_detect:.2f} s; "
         f"{len(before)} poses before it miss the truth"
     )
+
+
+def test_a_second_gap_starts_from_a_state_built_after_the_return():
+    # back on the map at ~24.5 s; a second gap at e ∈ (160, 175) m, which the truth enters at 30 s:
+    # the dead reckoning starts from a state after the return (those of the first detection delay
+    # were dropped) and holds the truth
+    pred, out = drive_on(road_with_gaps(GAP, (160.0, 175.0)), 45.0)
+    flagged = [t for t, p, _, _ in out if p.off_map]
+    assert pred.counts["off_map"] == 2 and pred.counts["back_on_map"] == 2, pred.counts
+    second = [t for t in flagged if t > 29.0]
+    assert second and 30.0 < second[0] < 34.0
+    assert claims_without_truth(out, since=second[0]) == []
+
+
+def test_giving_up_then_a_probation_before_any_claim():
+    # the road ends at e = 100 m for good: dead reckoning for off_map_max_s, then no claim; every
+    # estimate taken later empties on its probation (the vehicle is off the road): never a claim
+    pred, out = drive_on(road_with_gaps(end=GAP[0]), 45.0, off_map_max_s=8.0)
+    t_detect = next(t for t, p, _, _ in out if p.off_map)
+    gave_up = next(t for t, p, _, _ in out if t > t_detect and p.mode == "initializing")
+    assert gave_up == pytest.approx(t_detect + 8.0, abs=0.2)
+    later = [(p, i) for t, p, i, _ in out if t > gave_up]
+    assert all(p.mode == "initializing" and p.R == 1.0 and p.off_map for p, _ in later)
+    assert all("off_map" in i.alarms for _, i in later)
+    assert pred.counts["probations"] >= 1 and claims_without_truth(out, since=t_detect) == []
+
+
+def test_an_odometry_gap_while_off_the_map_keeps_the_estimates_after_it_on_probation():
+    pred, out = drive_on(road_with_gaps(end=GAP[0]), 40.0, odometry_gap=(21.0, 23.0))
+    after = [p for t, p, _, _ in out if t >= 23.0]
+    assert pred.counts["odometry_gaps"] == 1 and pred.counts["probations"] >= 1
+    assert all(p.mode == "initializing" and p.off_map for p in after)  # still off the road
+    assert claims_without_truth(out, since=19.0) == []
+
+
+def test_after_giving_up_a_right_estimate_claims_again_after_its_probation():
+    # give up 2 s into the 30 m gap: the truth comes back onto the road at 24 s, a new estimate
+    # lasts its probation there, and claims again, holding the truth
+    pred, out = drive_on(road_with_gaps(GAP), 55.0, off_map_max_s=2.0)  # the road ends at 58 s
+    t_detect = next(t for t, p, _, _ in out if p.off_map)
+    back = [t for t, p, _, _ in out if t > t_detect and p.mode != "initializing" and not p.off_map]
+    assert back, "never claimed again"
+    assert claims_without_truth(out, since=t_detect) == []
+    on_probation = [t for t, p, _, _ in out if t_detect + 2.0 < t < back[0] and p.boxes.shape[0]]
+    assert on_probation and pred.counts["probations"] >= 1
+    print(f"\ngave up at {t_detect + 2.0:.2f} s; claims again at {back[0]:.2f} s after a probation")

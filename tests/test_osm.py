@@ -40,6 +40,8 @@ def test_lengths_and_counts_are_read_with_their_units() -> None:
         assert parse_length(bad) is None
     assert parse_count("2") == 2 and parse_count("2;3") == 3
     assert parse_count("two") is None and parse_count("0") is None
+    assert parse_count("inf") is None and parse_count("1e6", 32) is None  # a tagging error, not a road
+    assert parse_length("inf") is None
 
 
 def test_widths_come_from_width_then_lanes_then_the_highway(net) -> None:
@@ -72,9 +74,12 @@ def test_junctions_split_roads_into_segments_and_unite_their_surfaces(net) -> No
     assert fp.geom_type == "Polygon"  # one drivable area: the roads meet
     # the crossing square (the wider road's half width around the junction) is drivable
     assert fp.covers(shapely.box(-4.5, -4.5, 4.5, 4.5))
-    # the union of the segments' outlines is the footprint (up to the arcs' polygonal sagitta)
+    # the drivable footprint is the union of the segments' outlines: a point on it is on a segment
     segs_union = shapely.union_all([shapely.Polygon(s.outline) for s in segs.values()])
-    assert segs_union.symmetric_difference(fp).area < 1e-3 * fp.area
+    assert segs_union.symmetric_difference(fp).area < 1e-9 * fp.area
+    # and it covers every road's own surface but for the arcs' polygonal sagitta (< 1 cm)
+    for r in net.roads:
+        assert r.surface.difference(fp.buffer(0.01)).area < 1e-9
     # a segment's outline holds its centre line
     for s in segs.values():
         assert shapely.Polygon(s.outline).buffer(1e-6).covers(shapely.LineString(s.centre))

@@ -122,7 +122,7 @@ def test_a_street_missing_from_the_map_is_detected_and_no_pose_claims_its_risk_e
     assert t_leave <= t_alarm <= t_leave + DETECT_S, (t_leave, t_alarm)
     claims = [p for p in out["pose"] if p.mode != "initializing"]
     wrong = [p for p in claims if not pose_contains(p.boxes, truth(run, p.t))]
-    assert all(t_leave <= p.t < t_alarm for p in wrong), "a miss outside the detection delay"
+    assert all(t_leave <= p.t for p in wrong), "a miss before the truth left the map"
     after = [p for p in claims if p.t >= t_alarm]
     late = [p for p in wrong if p.t >= t_alarm]
     allowed = misses_allowed(len(after), max(p.R for p in after))

@@ -146,7 +146,10 @@ def test_scenario_errors_name_the_key(tmp_path: Path):
     f.write_text('extends = "paris-short"\n[route]\nloop = [[0, 0], [1, 1], [0, 1]]\n')
     with pytest.raises(ScenarioError, match="not along one street"):
         load_scenario(f)
-    builtin = "paris-lap, paris-lap-fast, paris-loop, paris-odometry-gap, paris-short, paris-tunnel"
+    builtin = (
+        "paris-lap, paris-lap-fast, paris-loop, paris-odometry-gap, paris-offmap, paris-short, "
+        "paris-tunnel, west-oakland"
+    )
     with pytest.raises(ScenarioError, match=f"built-in: {builtin}"):
         load_scenario("nowhere")
     f.write_text("name = \n")

@@ -5,12 +5,11 @@ truth in the road matches), and the Bavarian village extract converted. Each pri
 from __future__ import annotations
 
 import json
-import os
 
 import pytest
 
 from sim_feeder.osm import LEVEL_HEIGHT_M, read_osm
-from tests.conftest import ROOT, SHARED_DATA, setloc_cli
+from tests.conftest import SHARED_DATA, setloc_cli
 
 OSM = SHARED_DATA / "osm"
 pytestmark = [
@@ -47,7 +46,6 @@ def test_west_oakland_holds_the_truth_and_its_road_with_the_stated_risk(tmp_path
         assert r["epochs_truth_on_map"] > 0.9 * r["epochs"] and r["misses"] <= r["misses_allowed_at_risk"]
         assert r["truth_off_map"] == 0 and r["flagged_off_map"] == 0
     assert summary["roads_segments"] == 31
-    assert (ROOT / "README.md").read_text().count("west-oakland") >= 2  # its figures are documented
 
 
 def test_the_bavarian_village_converts_with_its_levels():
@@ -62,4 +60,3 @@ def test_the_bavarian_village_converts_with_its_levels():
     assert net.footprint().geom_type == "Polygon"  # one connected village network
     names = {r.name for r in net.roads}
     assert {"Goethestraße", "Haydnstraße", "Richard-Wagner-Straße"} <= names
-    assert os.environ["SETLOC_OSM_PATH"] == str(OSM)

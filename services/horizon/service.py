@@ -67,6 +67,7 @@ class HorizonService(Service):
         self.subscribe_data("odom", Odometry, self._on_odometry)
         self.subscribe_data("fix", Fix, self._on_fix)
         self.off_map_t: float | None = None  # the newest pose flagged off the map (its fixes go)
+        self.off_map_lock = threading.Lock()
         self.subscribe_data("pose", PoseDomain, self._on_pose)
 
     def warm_up(self) -> None:
@@ -101,7 +102,8 @@ class HorizonService(Service):
 
     def _on_pose(self, pose: PoseDomain, _key: str) -> None:
         if pose.off_map:
-            self.off_map_t = pose.t  # read by the round thread
+            with self.off_map_lock:  # read and cleared by the round thread
+                self.off_map_t = max(pose.t, self.off_map_t if self.off_map_t is not None else pose.t)
             self.wake.set()
 
     def _on_fix(self, fix: Fix, _key: str) -> None:
@@ -117,7 +119,8 @@ class HorizonService(Service):
             if self.reset_due.is_set():
                 self.reset_due.clear()
                 self.stage.reset()
-            off, self.off_map_t = self.off_map_t, None
+            with self.off_map_lock:
+                off, self.off_map_t = self.off_map_t, None
             if off is not None:
                 self.stage.off_map(off)
             fixes = []  # the fixes first: odometry that came meanwhile is then in for their round

@@ -239,6 +239,7 @@ class RobustEstimator:
         self.risk_mismatches = 0
         self.last: PoseDomain | None = None  # the last non-empty robust domain
         self.position_t = -math.inf  # the newest fix with a position (whether the buffer kept it)
+        self.forget_t = -math.inf  # fixes of this time or older are refused (the vehicle was off the map)
         self.last_round: tuple[HorizonProblem, Array] | None = None
         self.counts = {
             "rounds": 0,
@@ -272,15 +273,19 @@ class RobustEstimator:
         self.last = None
         self.last_round = None
         self.position_t = -math.inf
+        self.forget_t = -math.inf
 
     def forget_fixes(self, t: float) -> int:
         """Drop the buffered fixes of data time ≤ ``t`` (built with the map while the vehicle may have
-        been off it); how many. The odometry stays: the next rounds start from the fixes after ``t``."""
+        been off it), and refuse any that comes later for a time ≤ ``t``; how many were dropped. The
+        last domain (the next round's prior) goes too when it is that old. The odometry stays: the
+        next rounds start from the fixes after ``t``."""
+        self.forget_t = max(self.forget_t, t)
         recs = self.positions.records
         keep = [r for r in recs if r.t > t]
         dropped = len(recs) - len(keep)
         self.positions.records = keep
-        if dropped:
+        if self.last is not None and self.last.t <= t:
             self.last = None
         return dropped
 
@@ -292,6 +297,8 @@ class RobustEstimator:
         stopped (a coarser domain, as guaranteed), with a hull."""
         if fix.status not in ("ok", "timeout") or fix.hull is None:
             return "ignored"
+        if fix.t <= self.forget_t:
+            return "forgotten"  # of a time the vehicle may have been off the map
         if abs(fix.risk - self.r) > 1e-6 * self.r:
             self.risk_mismatches += 1  # the positioner works at another risk: an alarm, not a silent error
         self.position_t = max(self.position_t, fix.t)

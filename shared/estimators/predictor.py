@@ -20,8 +20,13 @@ state becomes the dead reckoning *without the map* of the newest state (kept eve
 before the domain emptied: the detection delay, measured by the off-map scenario's test), flagged
 ``off_map`` (mode ``degraded``); robust estimates are refused meanwhile. It ends when the domain lies
 on the map again (:meth:`RoadRaster.covers`): the road contracts it again, and a robust estimate is
-taken only if all its fixes are younger than that moment. After ``off_map_max_s`` of it the predictor
-gives up (initializing). Each prediction
+taken only if all its fixes are younger than that moment. After ``off_map_max_s`` of it (or when no
+state is old enough to start from) the predictor gives up: ``initializing`` flagged ``off_map``, and
+the next robust estimate (of fixes after that) is on probation for ``off_map_lookback_s``: its poses
+are drawn but claim nothing (``initializing``, R = 1, ``off_map``), so that one built while the
+vehicle is still off the map and emptying within that time never claims its risk. One that lasts
+(a wrong one can, where streets repeat) is taken: an unmapped stretch longer than ``off_map_max_s``
+is beyond what this shows. Each prediction
 is a :class:`PoseDomain` with its protection levels (§VII-C): horizontal, the largest distance
 from the point estimate to the domain; along- and cross-track, the same projected on the heading
 of the point estimate and across it; heading, the largest heading distance.
@@ -36,7 +41,7 @@ from dataclasses import dataclass, field
 
 import numba
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.estimators.horizon_contractor import macro_segments, propagate_boxes
 from shared.intervals import interval as iv
@@ -62,6 +67,12 @@ class PredictorConfig(BaseModel):
     exact_road: bool = False  # also with the exact facet contractor after the raster (slower, tighter)
     off_map_lookback_s: float = Field(10.0, gt=0.0)  # the vehicle left the map at most this before it emptied
     off_map_max_s: float = Field(30.0, gt=0.0)  # dead reckoning without the map for at most this long
+
+    @model_validator(mode="after")
+    def _lookback_in_buffer(self) -> PredictorConfig:
+        if self.off_map_lookback_s >= self.odometry_buffer_s:
+            raise ValueError("off_map_lookback_s must be shorter than odometry_buffer_s (its start is in it)")
+        return self
 
 
 def protection_levels(boxes: Array, point: Array) -> ProtectionLevels:
@@ -179,10 +190,15 @@ class Predictor:
         self.history: deque[tuple[float, Array, PoseDomain]] = deque()
         self.off_map_since: float | None = None  # when the domain emptied (dead reckoning without map)
         self.back_t = -math.inf  # when the domain was last back on the map: older fixes do not count
+        # the vehicle may still be off the map (the fallback gave up or could not start, or odometry
+        # stopped meanwhile): the next robust estimate taken is on probation until this data time
+        self.suspect = False
+        self.probation_until = -math.inf
         self.counts = {
             "off_map": 0,
             "back_on_map": 0,
             "off_map_refused": 0,
+            "probations": 0,
             "odometry": 0,
             "out_of_order": 0,
             "catch_ups": 0,
@@ -198,6 +214,7 @@ class Predictor:
         self.valid_from = -math.inf
         self.history.clear()
         self.off_map_since, self.back_t = None, -math.inf
+        self.suspect, self.probation_until = False, -math.inf
 
     def warm_up(self) -> None:
         b = np.array([[[0.0, 1.0], [0.0, 1.0], [0.0, 0.1]]])
@@ -254,6 +271,7 @@ class Predictor:
         boxes = iv.merge_boxes(np.array(boxes, dtype=float), self.config.max_boxes)
         if self.t is None or pose.t >= self.t:
             self.boxes, self.t, self.robust, self.fresh = boxes, pose.t, pose, True
+            self._start_probation()
             return True
         rows = self._odometry_since(pose.t)
         if rows is None:
@@ -265,7 +283,16 @@ class Predictor:
             return False
         self.boxes, self.t, self.robust, self.fresh = caught, float(rows[-1, 0]), pose, True
         self.counts["catch_ups"] += 1
+        self._start_probation()
         return True
+
+    def _start_probation(self) -> None:
+        """A robust estimate taken while the vehicle may still be off the map: no claim from it until
+        it has lasted ``off_map_lookback_s`` against the road (a wrong one empties, as at the start)."""
+        if self.suspect and self.t is not None:
+            self.suspect = False
+            self.probation_until = self.t + self.config.off_map_lookback_s
+            self.counts["probations"] += 1
 
     def on_odometry(self, odo: Odometry) -> PoseDomain | None:
         """Buffer the sample and predict to its time; None until a robust estimate exists."""
@@ -276,15 +303,18 @@ class Predictor:
         if self.gaps.observe(odo.t) is not None:
             # no odometry over the gap: the motion is unknown, the state cannot be carried across it
             self.counts["odometry_gaps"] += 1
+            off = self.off_map_since is not None or self.suspect or self._in_probation()
             self.reset()
             self.valid_from = odo.t
+            if off:  # it may still be off the map: the estimates after the gap go on probation
+                self.suspect, self.back_t = True, odo.t
         self.odo.t.append(odo.t)
         self.odo.rows.append((odo.t, odo.speed, odo.yaw_rate))
         cut = bisect.bisect_left(self.odo.t, odo.t - self.config.odometry_buffer_s)
         if cut > 1:
             del self.odo.t[: cut - 1], self.odo.rows[: cut - 1]
         if self.boxes is None or self.t is None:
-            return self.initializing(odo.t)
+            return self.initializing(odo.t, off_map=self.suspect)
         if odo.t > self.t:
             rows = self._odometry_since(self.t)
             if rows is not None and rows.shape[0] >= 2:
@@ -296,8 +326,7 @@ class Predictor:
                     self.counts["emptied"] += 1
                     if self._leave_map(odo.t):
                         return self.pose()
-                    self.boxes, self.t, self.robust = None, None, None
-                    return self.initializing(odo.t)
+                    return self._give_up(odo.t)
                 self.boxes, self.t = nxt, odo.t
                 self._remember()
         return self.pose()
@@ -307,7 +336,7 @@ class Predictor:
         map and the odometry, its heading is tighter than a robust estimate's (the road cut the boxes
         whose heading led off it)."""
         assert self.t is not None and self.boxes is not None and self.robust is not None
-        if self.history and self.t - self.history[-1][0] < HISTORY_STEP_S:
+        if self._in_probation() or (self.history and self.t - self.history[-1][0] < HISTORY_STEP_S):
             return
         self.history.append((self.t, self.boxes, self.robust))
         while self.history and self.history[0][0] < self.t - self.config.odometry_buffer_s:
@@ -326,10 +355,20 @@ class Predictor:
         free = self._step(boxes, rows, road=False)
         if not free.shape[0]:
             return False
+        while self.history and self.history[-1][0] > t0:  # built with the map since: suspect
+            self.history.pop()
         self.boxes, self.t, self.robust, self.fresh = free, t, pose, False
         self.off_map_since = t
         self.counts["off_map"] += 1
         return True
+
+    def _give_up(self, t: float) -> PoseDomain:
+        """No sound domain is left (the fallback could not start, or ran ``off_map_max_s``): no claim,
+        and the robust estimates to come need fixes after ``t`` and a probation."""
+        self.boxes, self.t, self.robust, self.off_map_since = None, None, None, None
+        self.history.clear()
+        self.back_t, self.suspect = t, True
+        return self.initializing(t, off_map=True)
 
     def _off_map_step(self, free: Array, t: float) -> PoseDomain:
         """One step of the dead reckoning without the map; back to normal once it lies on the map."""
@@ -339,13 +378,16 @@ class Predictor:
             self.off_map_since, self.back_t = None, t
             self.counts["back_on_map"] += 1
         elif t - self.off_map_since > self.config.off_map_max_s:
-            self.boxes, self.t, self.robust, self.off_map_since = None, None, None, None
-            self.back_t = t
-            return self.initializing(t)
+            return self._give_up(t)
         return self.pose()
 
-    def initializing(self, t: float) -> PoseDomain:
-        return PoseDomain(t=t, source="predictor", mode="initializing", boxes=np.zeros((0, 6)), R=1.0)
+    def _in_probation(self) -> bool:
+        return self.t is not None and self.t < self.probation_until
+
+    def initializing(self, t: float, off_map: bool = False) -> PoseDomain:
+        return PoseDomain(
+            t=t, source="predictor", mode="initializing", boxes=np.zeros((0, 6)), R=1.0, off_map=off_map
+        )
 
     def pose(self) -> PoseDomain:
         assert self.boxes is not None and self.t is not None and self.robust is not None
@@ -357,6 +399,9 @@ class Predictor:
         mode: PoseMode = "robust" if fresh or age <= self.config.robust_mode_s else "predicting"
         if (age > self.config.degraded_after_s and not fresh) or self.off_map_since is not None:
             mode = "degraded"
+        probation = self._in_probation()
+        if probation:  # a domain to look at, no claim: it may have been built off the map
+            mode = "initializing"
         self.fresh = False
         # built from values this code just made (finite, ordered): validated on receipt, not here, where
         # it would cost a tenth of a millisecond per sample
@@ -370,9 +415,9 @@ class Predictor:
             pl=ProtectionLevels.model_construct(
                 horizontal=float(pl[0]), along=float(pl[1]), cross=float(pl[2]), heading=float(pl[3])
             ),
-            R=self.robust.R,
+            R=1.0 if probation else self.robust.R,
             age_s=age,
-            off_map=self.off_map_since is not None,
+            off_map=self.off_map_since is not None or probation,
             o=self.robust.o,
             q=self.robust.q,
         )

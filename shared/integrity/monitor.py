@@ -90,8 +90,8 @@ class IntegrityMonitor:
     satellites, a tunnel), ``odometry_gap`` (for ``odometry_gap_alarm_s`` after odometry resumed from
     a gap: the state was dropped, nothing is carried across it), ``off_map`` (the pose domain emptied
     against the map: the vehicle drives where the map has no road, or an estimate was wrong; raised
-    while the predictor dead-reckons without the map, while it starts again after that, and for
-    ``off_map_alarm_s`` after). With a truth at the pose's time:
+    while the predictor flags its poses so — dead reckoning without the map, no domain after giving
+    up, a new estimate on probation — and for ``off_map_alarm_s`` after). With a truth at the pose's time:
     the true horizontal error, whether the truth is in the domain, the Stanford regions and
     misleading information."""
 
@@ -117,14 +117,13 @@ class IntegrityMonitor:
         self.gaps = SampleGaps()
         self.gap_end_t: float | None = None  # the first odometry sample after the last gap
         self.off_map_t: float | None = None  # the last pose flagged off the map
-        self.off_map_restart = False  # the predictor gave up off the map: initializing since
 
     def reset(self) -> None:
         """Forget the truth and the last robust estimate (the counts stay): the data clock changed."""
         self.truth_t.clear()
         self.truth.clear()
         self.last_robust = None
-        self.off_map_t, self.off_map_restart = None, False
+        self.off_map_t = None
 
     def on_fix(self, fix: Fix) -> None:
         self.fixes.append(fix.status)
@@ -180,17 +179,14 @@ class IntegrityMonitor:
         return out
 
     def _off_map(self, pose: PoseDomain) -> bool:
+        """Raised while the poses are flagged ``off_map`` and for ``off_map_alarm_s`` after."""
         if pose.off_map:
-            self.off_map_t, self.off_map_restart = pose.t, False
+            self.off_map_t = pose.t
             return True
-        if self.off_map_t is None:
-            return False
-        if pose.mode == "initializing":
-            self.off_map_restart = True
+        if self.off_map_t is not None and 0.0 <= pose.t - self.off_map_t <= self.config.off_map_alarm_s:
             return True
-        if self.off_map_restart:  # the first claim after giving up: the alarm's hold starts again
-            self.off_map_t, self.off_map_restart = pose.t, False
-        return pose.t - self.off_map_t <= self.config.off_map_alarm_s
+        self.off_map_t = None
+        return False
 
     def judge(self, pose: PoseDomain, extra_alarms: Sequence[str] = ()) -> Integrity:
         """The pose against the alert limit (and the truth, where there is one), counted."""

@@ -44,14 +44,17 @@ class RoadNetwork:
     def touched(self, boxes: Array) -> Array:
         """Indices (sorted, unique) of the segments whose outline meets one of ``boxes`` (k, ≥2, 2)
         in (e, n), each box grown by δ and the rounding margin."""
+        return np.unique(self.touched_pairs(boxes)[1])
+
+    def touched_pairs(self, boxes: Array) -> Array:
+        """(2, m): box index, segment index, for every segment outline a box (grown) meets."""
         b = np.asarray(boxes, dtype=float).reshape(len(boxes), -1, 2)
         if not b.shape[0]:
-            return np.zeros(0, dtype=np.int64)
+            return np.zeros((2, 0), dtype=np.int64)
         scale = float(np.abs(b[:, :2]).max()) + 1.0
         grow = self.delta + MARGIN_REL * scale
         rects = shapely.box(b[:, 0, 0] - grow, b[:, 1, 0] - grow, b[:, 0, 1] + grow, b[:, 1, 1] + grow)
-        hits = self.tree.query(rects, predicate="intersects")
-        return np.unique(hits[1])
+        return self.tree.query(rects, predicate="intersects")
 
     def under(self, e: float, n: float) -> Array:
         """Indices of the segments whose surface holds the point (e, n): the true segments there."""
@@ -85,5 +88,5 @@ class RoadNetwork:
             names=[s.name for s in segs],
             lanes=[s.lanes for s in segs],
             unique=len(segs) == 1,
-            off_map=pose.off_map or not segs,
+            off_map=not segs,
         )

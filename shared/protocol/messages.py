@@ -433,9 +433,9 @@ class MapData(Message):
 
 class RoadMatch(Message):
     """Road identification at the pose rate (``setloc/<vehicle>/road``): the road segments the pose
-        domain touches. The true segment is among them with the pose's risk ``R``; ``unique`` when one
-        segment is left. ``off_map``: the domain is empty or touches no segment, or the predictor found the
-    vehicle off the map (the map may be wrong: :attr:`PoseDomain.off_map`)."""
+    domain touches. The true segment is among them with the pose's risk ``R``; ``unique`` when one
+    segment is left. ``off_map``: the domain is empty or touches no segment of the map (the map may be
+    wrong; the predictor's own finding is :attr:`PoseDomain.off_map`, the monitor's alarm ``off_map``)."""
 
     source: Name = "road"
     mode: PoseMode
