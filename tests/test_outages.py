@@ -127,15 +127,18 @@ def test_a_street_missing_from_the_map_is_detected_and_no_pose_claims_its_risk_e
     late = [p for p in wrong if p.t >= t_alarm]
     allowed = misses_allowed(len(after), max(p.R for p in after))
     assert len(late) <= allowed
-    dr = [p for p in out["pose"] if p.off_map]
-    assert dr and all(p.mode == "degraded" for p in dr)
-    back = next(p.t for p in out["pose"] if p.t > dr[-1].t and p.mode == "robust")
+    flagged = [p for p in out["pose"] if p.off_map]
+    dr = [p for p in flagged if p.mode != "initializing"]  # dead reckoning without the map
+    assert dr and all(p.mode == "degraded" and pose_contains(p.boxes, truth(run, p.t)) for p in dr)
+    assert all(p.R == 1.0 for p in flagged if p.mode == "initializing")  # no claim: gave up, probation
+    back = next(p.t for p in out["pose"] if p.t > flagged[-1].t and p.mode == "robust")
     cleared = next(m.t for m in integrity if m.t > back and "off_map" not in m.alarms)
     print(
         f"\nparis-offmap: the truth leaves the map at {t_leave:.2f} s, is back on it at {t_back:.2f} s; "
         f"off_map raised at {t_alarm:.2f} s ({t_alarm - t_leave:.2f} s later); {len(wrong)} poses "
         f"before it claimed R with the truth outside (the detection delay), {len(late)} after it of "
         f"{len(after)} (allowed {allowed}); dead reckoning without the map for {dr[-1].t - dr[0].t:.1f} s, "
-        f"all {len(dr)} domains holding the truth; robust again at {back:.2f} s, alarm cleared at "
-        f"{cleared:.2f} s; predictor {pipe.predictor.counts}"
+        f"all {len(dr)} domains holding the truth; no claim from {dr[-1].t:.2f} s to {flagged[-1].t:.2f} s "
+        f"(gave up, then a probation); robust again at {back:.2f} s, alarm cleared at {cleared:.2f} s; "
+        f"predictor {pipe.predictor.counts}"
     )

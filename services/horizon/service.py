@@ -17,7 +17,7 @@ import collections
 import threading
 
 from shared.estimators.horizon import RobustConfig
-from shared.estimators.pipeline import HorizonStage
+from shared.estimators.pipeline import HorizonStage, off_map_reckoning
 from shared.protocol import keys
 from shared.protocol.messages import Fix, Odometry, PoseDomain, ServiceStatus
 from shared.transport.map_source import MapSource, load_map
@@ -101,7 +101,7 @@ class HorizonService(Service):
         self.odo_in.append(odo)  # deque appends are atomic; the round thread drains them
 
     def _on_pose(self, pose: PoseDomain, _key: str) -> None:
-        if pose.off_map:
+        if off_map_reckoning(pose):
             with self.off_map_lock:  # read and cleared by the round thread
                 self.off_map_t = max(pose.t, self.off_map_t if self.off_map_t is not None else pose.t)
             self.wake.set()

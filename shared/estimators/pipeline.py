@@ -82,6 +82,11 @@ class Run(Protocol):
         ...
 
 
+def off_map_reckoning(pose: PoseDomain) -> bool:
+    """A pose the predictor dead-reckons without the map (the vehicle may be off it)."""
+    return pose.off_map and pose.mode != "initializing"
+
+
 class HorizonStage:
     """The horizon's schedule around :class:`RobustEstimator` (§V, §VII-B), live and offline."""
 
@@ -119,9 +124,11 @@ class HorizonStage:
         return ok
 
     def on_pose(self, pose: PoseDomain) -> None:
-        """A predictor's pose: one flagged ``off_map`` makes every buffered fix up to its time suspect
-        (the positioner built them with the map): they are dropped, the rounds start again after it."""
-        if pose.off_map:
+        """A predictor's pose: one dead-reckoned off the map (flagged ``off_map``, with a domain) makes
+        every buffered fix up to its time suspect (the positioner built them with the map): they are
+        dropped, the rounds start again after it. The flagged poses without a claim (the predictor
+        gave up, or a new estimate is on probation) need the rounds: their fixes stay."""
+        if off_map_reckoning(pose):
             self.off_map(pose.t)
 
     def off_map(self, t: float) -> None:
