@@ -264,9 +264,7 @@ def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict
 def _road_network(run: RunLog) -> RoadNetwork | None:
     """The road segments of the run's map (kept in its folder), None without them."""
     msg = read_map(run.folder)
-    if msg is None or not msg.roads:
-        return None
-    return RoadNetwork.build(msg.roads, msg.vertex_sigma_h)
+    return RoadNetwork.from_map_data(msg) if msg is not None else None
 
 
 def _fmt(x: Any, unit: str = "", pct: bool = False) -> str:

@@ -33,7 +33,6 @@ class City:
     buildings: trimesh.Trimesh
     footprints: list[tuple[Polygon, float]]  # (footprint in (e, n), top u) per building
     segments: list[RoadSegment] = field(default_factory=list)
-    nodes: dict[int, tuple[float, float]] = field(default_factory=dict)  # OSM road nodes (e, n)
     network: object | None = None  # the OsmNetwork of an OSM city (routes are planned on it)
     world: trimesh.Trimesh | None = None  # the true drivable space, where the map lacks streets
 
@@ -79,41 +78,34 @@ class City:
 
 def grid_segments(cfg: CityConfig) -> list[RoadSegment]:
     """A grid city's road segments: each street between two consecutive crossings (its crossings
-    included), and its ends past the outermost crossings."""
+    included), and its ends past the outermost crossings; ``e<i>.<j>`` along ``e = grid_e[i]``,
+    ``n<j>.<i>`` along ``n = grid_n[j]``."""
     e0, n0, e1, n1 = _extent(cfg)
     out: list[RoadSegment] = []
-
-    def add(seg_id: str, name: str, width: float, centre: list[list[float]], rect: Polygon) -> None:
-        lanes = max(1, round(width / 3.25))
-        outline = [[float(x), float(y)] for x, y in rect.exterior.coords]
-        out.append(
-            RoadSegment(id=seg_id, name=name, lanes=lanes, width_m=width, centre=centre, outline=outline)
-        )
-
-    stops_n = [n0, *cfg.grid_n, n1]
-    half_n = [0.0, *(w / 2 for w in cfg.width_n), 0.0]
-    for i, (e, w) in enumerate(zip(cfg.grid_e, cfg.width_e, strict=True)):
-        for j in range(len(stops_n) - 1):
-            a, b = stops_n[j] - half_n[j], stops_n[j + 1] + half_n[j + 1]
-            add(
-                f"e{i}.{j}",
-                f"street e{i}",
-                w,
-                [[e, stops_n[j]], [e, stops_n[j + 1]]],
-                box(e - w / 2, a, e + w / 2, b),
-            )
-    stops_e = [e0, *cfg.grid_e, e1]
-    half_e = [0.0, *(w / 2 for w in cfg.width_e), 0.0]
-    for j, (n, w) in enumerate(zip(cfg.grid_n, cfg.width_n, strict=True)):
-        for i in range(len(stops_e) - 1):
-            a, b = stops_e[i] - half_e[i], stops_e[i + 1] + half_e[i + 1]
-            add(
-                f"n{j}.{i}",
-                f"street n{j}",
-                w,
-                [[stops_e[i], n], [stops_e[i + 1], n]],
-                box(a, n - w / 2, b, n + w / 2),
-            )
+    # per axis: the streets' name, their lines and widths, and the stops along them (crossing lines)
+    for axis, lines, widths, ends, across, across_w in (
+        ("e", cfg.grid_e, cfg.width_e, (n0, n1), cfg.grid_n, cfg.width_n),
+        ("n", cfg.grid_n, cfg.width_n, (e0, e1), cfg.grid_e, cfg.width_e),
+    ):
+        stops = [ends[0], *across, ends[1]]
+        half = [0.0, *(w / 2 for w in across_w), 0.0]
+        for i, (c, w) in enumerate(zip(lines, widths, strict=True)):
+            for j in range(len(stops) - 1):
+                a, b = stops[j] - half[j], stops[j + 1] + half[j + 1]
+                if axis == "e":
+                    centre, rect = [[c, stops[j]], [c, stops[j + 1]]], box(c - w / 2, a, c + w / 2, b)
+                else:
+                    centre, rect = [[stops[j], c], [stops[j + 1], c]], box(a, c - w / 2, b, c + w / 2)
+                out.append(
+                    RoadSegment(
+                        id=f"{axis}{i}.{j}",
+                        name=f"street {axis}{i}",
+                        lanes=max(1, round(w / 3.25)),
+                        width_m=w,
+                        centre=centre,
+                        outline=[[float(x), float(y)] for x, y in rect.exterior.coords],
+                    )
+                )
     return out
 
 
@@ -153,8 +145,9 @@ def _splits(lo: float, hi: float, rng: np.random.Generator, frontage: tuple[floa
     return cuts
 
 
-def _drivable_mesh(city: City) -> trimesh.Trimesh:
-    verts2, faces = _triangulate(city.footprint, city.config.segment_m)
+def _drivable_mesh(city: City, footprint: Polygon | MultiPolygon | None = None) -> trimesh.Trimesh:
+    """The mesh of ``footprint`` (default: the city's) on the terrain, at antenna height."""
+    verts2, faces = _triangulate(city.footprint if footprint is None else footprint, city.config.segment_m)
     u = city.relief(verts2[:, 0], verts2[:, 1]) + city.config.antenna_height
     return trimesh.Trimesh(np.column_stack([verts2, u]), faces, process=False)
 
@@ -170,10 +163,7 @@ def build_city(cfg: CityConfig, seed: int) -> City:
             raise ValueError(f"[city] unmapped: no road segment {', '.join(unknown)} (see setloc map build)")
         kept = [Polygon(s.outline) for s in city.published_segments]
         city.world = city.drivable
-        mapped = City(
-            cfg, shapely.make_valid(shapely.union_all(kept)), trimesh.Trimesh(), trimesh.Trimesh(), []
-        )
-        city.drivable = _drivable_mesh(mapped)
+        city.drivable = _drivable_mesh(city, shapely.make_valid(shapely.union_all(kept)))
     return city
 
 
@@ -231,8 +221,9 @@ def build_osm_city(cfg: CityConfig, seed: int) -> City:
     origin = tuple(cfg.origin) if cfg.origin is not None else None
     net = read_osm(resolve_osm(cfg.osm), origin=origin, bbox=bbox)  # type: ignore[arg-type]
     cfg.origin = list(net.origin)
-    footprint = shapely.make_valid(net.footprint())
-    city = City(cfg, footprint, trimesh.Trimesh(), trimesh.Trimesh(), [], net.segments(), net.nodes, net)
+    segments = net.segments()
+    footprint = net.footprint(segments)
+    city = City(cfg, footprint, trimesh.Trimesh(), trimesh.Trimesh(), [], segments, net)
     city.drivable = _drivable_mesh(city)
     setback = footprint.buffer(cfg.sidewalk, quad_segs=4)
     meshes, foot = [], []

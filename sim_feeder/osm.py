@@ -25,8 +25,10 @@ import itertools
 import math
 import re
 from collections import Counter, defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import shapely
@@ -62,20 +64,22 @@ class OsmError(ValueError):
     """An OSM file that cannot be read, or a request it cannot answer (unknown node, no path)."""
 
 
-def parse_length(text: str | None) -> float | None:
-    """Metres from an OSM length (``7``, ``7.5 m``, ``0.01 km``, ``24 ft``, ``24'``); None if unreadable."""
+def parse_length(text: str | None, most: float = math.inf) -> float | None:
+    """Metres from an OSM length (``7``, ``7.5 m``, ``0.01 km``, ``24 ft``, ``24'``) up to ``most``;
+    None if unreadable."""
     if text is None:
         return None
     m = _LENGTH.match(text)
     if not m:
         return None
     value = float(m.group(1)) * {"km": 1000.0, "ft": 0.3048, "'": 0.3048}.get(m.group(2) or "m", 1.0)
-    return value if 0.0 < value < math.inf else None
+    return value if 0.0 < value <= most and value < math.inf else None
 
 
 MAX_LANES = 32
 MAX_WIDTH_M = 100.0  # a carriageway wider than this is a tagging error
 MAX_HEIGHT_M = 1000.0
+MAX_LEVELS = 300
 
 
 def parse_count(text: str | None, most: int = 1000) -> int | None:
@@ -122,10 +126,11 @@ class OsmNetwork:
     buildings: list[Building]
     skipped: Counter[str] = field(default_factory=Counter)
 
-    def footprint(self) -> Polygon | MultiPolygon:
+    def footprint(self, segments: list[RoadSegment] | None = None) -> Polygon | MultiPolygon:
         """The drivable area: the union of the road segments' outlines (so that the map's drivable
         space and its segments are the same set: a point on it is on a segment)."""
-        return shapely.make_valid(shapely.union_all([Polygon(s.outline) for s in self.segments()]))
+        segs = self.segments() if segments is None else segments
+        return shapely.make_valid(shapely.union_all([Polygon(s.outline) for s in segs]))
 
     def junctions(self) -> set[int]:
         """Nodes where a segment ends: shared by two roads, met twice by one, or a road's end."""
@@ -209,19 +214,23 @@ def _segment(seg_id: str, r: Road, line: LineString) -> RoadSegment:
     )
 
 
+def _tag(tags: dict[str, str], key: str, parse: Callable[[str], Any], skipped: Counter[str]) -> Any:
+    """``tags[key]`` read by ``parse``; None when absent, or unreadable (then counted in ``skipped``)."""
+    if key not in tags:
+        return None
+    value = parse(tags[key])
+    if value is None:
+        skipped[f"unreadable {key}"] += 1
+    return value
+
+
 def _road_tags(tags: dict[str, str], skipped: Counter[str]) -> tuple[float, int, bool, bool] | None:
     """(width m, lanes, oneway, reversed) of a drivable way, None if the way is not drivable."""
     hw = tags.get("highway")
     if hw not in DEFAULT_WIDTH_M or tags.get("area") == "yes":
         return None
-    lanes = parse_count(tags.get("lanes"), MAX_LANES)
-    if "lanes" in tags and lanes is None:
-        skipped["unreadable lanes"] += 1
-    width = parse_length(tags.get("width"))
-    if width is not None and width > MAX_WIDTH_M:
-        width = None
-    if "width" in tags and width is None:
-        skipped["unreadable width"] += 1
+    lanes = _tag(tags, "lanes", lambda v: parse_count(v, MAX_LANES), skipped)
+    width = _tag(tags, "width", lambda v: parse_length(v, MAX_WIDTH_M), skipped)
     if width is None:
         width = lanes * LANE_WIDTH_M if lanes else DEFAULT_WIDTH_M[hw]
     if lanes is None:
@@ -231,15 +240,10 @@ def _road_tags(tags: dict[str, str], skipped: Counter[str]) -> tuple[float, int,
 
 
 def _building_height(tags: dict[str, str], skipped: Counter[str]) -> float | None:
-    h = parse_length(tags.get("height"))
-    if h is not None and h > MAX_HEIGHT_M:
-        h = None
-    if "height" in tags and h is None:
-        skipped["unreadable height"] += 1
+    """``height``, else ``building:levels`` × :data:`LEVEL_HEIGHT_M`, else None."""
+    h = _tag(tags, "height", lambda v: parse_length(v, MAX_HEIGHT_M), skipped)
     if h is None:
-        levels = parse_count(tags.get("building:levels"), 300)
-        if "building:levels" in tags and levels is None:
-            skipped["unreadable building:levels"] += 1
+        levels = _tag(tags, "building:levels", lambda v: parse_count(v, MAX_LEVELS), skipped)
         h = levels * LEVEL_HEIGHT_M if levels else None
     return h
 

@@ -44,9 +44,8 @@ class CityConfig(_Section):
     origin: Annotated[list[float], Field(min_length=3, max_length=3)] | None = None
     grid_e: Annotated[list[float], Field(min_length=2)] | None = None
     grid_n: Annotated[list[float], Field(min_length=2)] | None = None
-    width_e: Annotated[list[Pos], Field(min_length=2)] | None = (
-        None  # width of each street along e = const (m)
-    )
+    # the width of each street along e = const, and along n = const (m)
+    width_e: Annotated[list[Pos], Field(min_length=2)] | None = None
     width_n: Annotated[list[Pos], Field(min_length=2)] | None = None
     osm: str | None = None  # an OpenStreetMap XML extract (.osm or .osm.bz2)
     osm_bbox: tuple[float, float, float, float] | None = None  # min lon, min lat, max lon, max lat

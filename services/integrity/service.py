@@ -63,7 +63,7 @@ class IntegrityService(Service):
         self.odo_period = cfg.odometry_period_s
         self.latest: Integrity | None = None
         self.pub = self.bus.publisher(keys.stream(v, "integrity"), Integrity)
-        self.roads = load_roads(self.bus, cfg) if (cfg.map_file or cfg.map_id or cfg.scenario) else None
+        self.roads = load_roads(self.bus, cfg)
         self.road_pub = self.bus.publisher(keys.stream(v, "road"), RoadMatch) if self.roads else None
         self.road_ring: TimeRing[RoadMatch] = TimeRing(cfg.road_ring_s, "road match")
         if self.roads:

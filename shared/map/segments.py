@@ -18,7 +18,7 @@ import shapely
 from shapely import STRtree
 from shapely.geometry import Polygon
 
-from shared.protocol.messages import PoseDomain, RoadMatch, RoadSegment
+from shared.protocol.messages import MapData, PoseDomain, RoadMatch, RoadSegment
 
 Array = np.ndarray
 MARGIN_REL = 2.0**-40
@@ -37,6 +37,11 @@ class RoadNetwork:
     def build(cls, segments: Sequence[RoadSegment], delta: float = 0.05) -> RoadNetwork:
         outlines = tuple(shapely.make_valid(Polygon(s.outline)) for s in segments)
         return cls(tuple(segments), outlines, STRtree(outlines), float(delta))
+
+    @classmethod
+    def from_map_data(cls, msg: MapData) -> RoadNetwork | None:
+        """A served map's road segments with its vertex uncertainty; None when it has none."""
+        return cls.build(msg.roads, msg.vertex_sigma_h) if msg.roads else None
 
     def __len__(self) -> int:
         return len(self.segments)
@@ -59,15 +64,6 @@ class RoadNetwork:
     def under(self, e: float, n: float) -> Array:
         """Indices of the segments whose surface holds the point (e, n): the true segments there."""
         return np.sort(self.tree.query(shapely.Point(e, n), predicate="dwithin", distance=self.delta + 1e-9))
-
-    def nearest_under(self, e: float, n: float) -> int | None:
-        """The segment under (e, n) whose centre line is nearest (the one driven), None off the map."""
-        idx = self.under(e, n)
-        if not idx.size:
-            return None
-        p = shapely.Point(e, n)
-        d = [shapely.LineString(self.segments[i].centre).distance(p) for i in idx]
-        return int(idx[int(np.argmin(d))])
 
     def match(self, pose: PoseDomain) -> RoadMatch:
         """The :class:`RoadMatch` of a pose domain (same time, mode and risk)."""

@@ -124,4 +124,4 @@ def load_roads(bus: Bus, src: MapSource) -> RoadNetwork | None:
         msg = scenario_provider().map_data(src.scenario)
     else:
         return None
-    return RoadNetwork.build(msg.roads, msg.vertex_sigma_h) if msg.roads else None
+    return RoadNetwork.from_map_data(msg)
