@@ -271,9 +271,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             name = Path(args.obs).stem
             measured = [Path(f) for f in (args.obs, args.truth) if f]
         else:
-            from sim_feeder.generate import build_world
-
-            build_world(load_scenario(args.scenario))
+            load_scenario(args.scenario)
         model_path = _error_model_path(args.error_model, real=bool(measured))
         if args.flat_height is not None and not args.flat_height[1] > 0:
             raise ValueError("--flat-height H DH: the margin DH must be positive")
@@ -324,7 +322,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     try:
         evaluate(settings, show_progress=not args.quiet)
         summary = write_report(settings.out, alert_limit=args.alert_limit)
-    except SelfEvaluation as err:  # refused before anything is written
+    except (SelfEvaluation, ScenarioError) as err:  # refused before anything is written
         print(f"setloc eval: {err}", file=sys.stderr)
         return 2
     except (EvalError, ReportError, RunLogError) as err:
@@ -706,7 +704,7 @@ def cmd_map_build(args: argparse.Namespace) -> int:
         "bounds": city.drivable.bounds.tolist(),
     }
     if net is not None:
-        meta["skipped"] = dict(net.skipped)  # type: ignore[attr-defined]
+        meta["skipped"] = dict(net.skipped)
     (out / "map.json").write_text(json.dumps(meta, indent=2, ensure_ascii=False) + "\n")
     print(
         f"map {city.map_id}: {len(roads)} road segments, {len(city.footprints)} buildings → "

@@ -377,10 +377,10 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
             "evaluated here: an error model is judged on other data. Give a model learned elsewhere "
             "(--error-model F), or --allow-self-eval to run anyway (marked in report.md and summary.json)"
         )
+    run = _simulate(settings)  # a scenario that cannot be built says so before anything is written
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("*.msgpack"):
         old.unlink()  # a re-run of an evaluation replaces its logs
-    run = _simulate(settings)
     span = run.duration_s or 1.0
     with contextlib.suppress(ValueError):  # a run without a map (--no-map): its views draw no streets
         write_map(out, run.map_data())

@@ -22,6 +22,7 @@ import trimesh
 from shapely.geometry import MultiPolygon, Polygon, box
 
 from shared.protocol.messages import RoadSegment
+from sim_feeder.osm import OsmNetwork, read_osm
 from sim_feeder.scenario import CityConfig, resolve_osm
 
 
@@ -33,7 +34,7 @@ class City:
     buildings: trimesh.Trimesh
     footprints: list[tuple[Polygon, float]]  # (footprint in (e, n), top u) per building
     segments: list[RoadSegment] = field(default_factory=list)
-    network: object | None = None  # the OsmNetwork of an OSM city (routes are planned on it)
+    network: OsmNetwork | None = None  # an OSM city's network (routes are planned on it)
     world: trimesh.Trimesh | None = None  # the true drivable space, where the map lacks streets
 
     @property
@@ -214,8 +215,6 @@ def build_osm_city(cfg: CityConfig, seed: int) -> City:
 
     A building without a mapped height draws one from ``building_height`` (seeded by its OSM id).
     """
-    from sim_feeder.osm import read_osm
-
     assert cfg.osm is not None
     bbox = tuple(cfg.osm_bbox) if cfg.osm_bbox is not None else None
     origin = tuple(cfg.origin) if cfg.origin is not None else None

@@ -159,7 +159,7 @@ def route_corners(scn: Scenario, city=None) -> tuple[np.ndarray, float | None]:
     if rc.loop is not None:
         assert cc.grid_e is not None and cc.grid_n is not None
         return np.array([[cc.grid_e[i], cc.grid_n[j]] for i, j in rc.loop], dtype=float), None
-    net = getattr(city, "network", None)
+    net = city.network if city is not None else None
     if net is None:
         raise ValueError("an OSM route needs the city built from its OSM file")
     if rc.osm_nodes is not None:
