@@ -35,6 +35,7 @@ def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str
     )
 
 
+@pytest.mark.realdata  # 80 s of real drives through the replay: with the other real-data tests
 def test_replay_offline_states_its_odometry_and_map(tmp_path):
     out = run_cli(
         "replay", *DRIVE_ARGS, "--duration", "60", "--offline", "--record", str(tmp_path / "hk.mcap")
