@@ -13,6 +13,9 @@ import queue
 import threading
 import time
 
+import numba
+from pydantic import Field
+
 from shared.estimators.positioner import Positioner, PositionerConfig
 from shared.protocol import keys
 from shared.protocol.messages import Fix, GnssEpoch, PoseDomain
@@ -23,6 +26,10 @@ from shared.transport.service import Service, ServiceConfig
 class PositionerServiceConfig(ServiceConfig, MapSource):
     queue_depth: int = 4
     positioner: PositionerConfig = PositionerConfig()
+    # the epoch thread's kernel threads: an epoch's kernels run on small batches, whose parallel
+    # regions wait for a core another process holds (one busy process beside it: 40 ms p50 and
+    # 277 ms at worst an epoch on two threads, 20 and 45 ms on one; idle, 12 and 13 ms)
+    threads: int = Field(1, ge=1, le=64)
 
 
 class PositionerService(Service):
@@ -71,6 +78,8 @@ class PositionerService(Service):
             self.queue.put_nowait(epoch)
 
     def _work(self) -> None:
+        # numba's thread count is per calling thread: set it on the one that solves the epochs
+        numba.set_num_threads(min(self.config.threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
         while not self.stop.is_set():
             try:
                 epoch = self.queue.get(timeout=0.2)

@@ -253,9 +253,11 @@ def _one_slice(
     y0: float,
     cell: float,
     out: Array,
+    root_only: bool,
 ) -> tuple[int, int, int]:  # pragma: no cover
     """The quadtree of one slice into ``out`` (cap, 2, 2): returns (cells kept, of which pending,
-    cells judged)."""
+    cells judged). ``root_only``: only the root, cut to the regions' q-relaxed intersection and the
+    road along its chain, and judged once: kept whole (pending) or dropped."""
     o = fix_node.shape[0]
     need = o - q
     j_min = fix_node.min()
@@ -300,6 +302,11 @@ def _one_slice(
                 flo, fhi = max(fix_box[k, d, 0], ch[j, d, 0]), min(fix_box[k, d, 1], ch[j, d, 1])
                 reg[k, d, 0] = dn(flo - a[d, 1])
                 reg[k, d, 1] = up(fhi - a[d, 0])
+    if root_only:
+        if _judge(r, reg, fix_node, acc, ch, j_dead, need, use_road, s, x0, y0, cell, j_min) < 0:
+            return 0, 0, 1
+        out[0] = r
+        return 1, 1, 1
     cap = out.shape[0]
     stack = np.empty((cap, 2, 2))
     stack[0] = r
@@ -354,9 +361,11 @@ def slices_kernel(
     y0: float,
     cell: float,
     cap: int,
+    root_only: bool = False,
 ) -> tuple[Array, Array, Array, Array]:  # pragma: no cover
     """Every slice ``psi`` (m, 2) of its root (m, 2, 2) in parallel: cells (m, cap, 2, 2), their
-    counts, the pending among them and the cells judged, per slice."""
+    counts, the pending among them and the cells judged, per slice (``root_only``: each root cut and
+    judged once, see :func:`_one_slice`)."""
     m = psi.shape[0]
     out = np.empty((m, cap, 2, 2))
     count = np.zeros(m, dtype=np.int64)
@@ -380,6 +389,7 @@ def slices_kernel(
             y0,
             cell,
             out[i],
+            root_only,
         )
         count[i], pending[i], judged[i] = n, p, j
     return out, count, pending, judged
@@ -403,6 +413,7 @@ def warm_up(hc: HorizonContractor) -> None:
         0.0,
         1.0,
         16,
+        False,
     )
 
 
@@ -437,16 +448,23 @@ def solve_slices(
     raster: RoadRaster | None,
     budget_s: float | None = None,
     max_boxes: int | None = None,
-    chunk: int = 4,
+    chunk: int | None = None,
+    root_chunk: int = 8,
+    max_calls: int | None = None,
 ) -> Subpaving:
     """The round of ``problem`` (a :class:`~shared.estimators.horizon.HorizonProblem`) on the initial
     domain ``x0`` (3, 2) or boxes (k, 3, 2), by heading slices of width ε_ψ, as a :class:`Subpaving`.
 
-    Slices are solved ``chunk`` at a time (in parallel; a few, so that the budget is checked often),
-    the next only if the slowest so far still fits; a budget that runs out leaves the unsolved
-    slices whole (pending). The road raster serves the tests along the path; the exact road
-    contractor then contracts the result. Cells of one (e, n) cell in several slices are merged
-    (their headings hulled). With ``max_boxes``, a result holding more is merged further (coarser).
+    First every slice's root is cut to the regions' q-relaxed intersection and the road along its
+    chain, and judged once (``root_chunk`` slices at a time): the slices no pose can hold go, and a
+    round cut short keeps these cut roots rather than the initial domain. Then the surviving slices'
+    quadtrees, ``chunk`` at a time (in parallel; one per kernel thread by default, so that the budget
+    is checked often), the next only if the slowest so far still fits; a budget that runs out leaves
+    the unsolved slices pending (their cut roots, or their roots when not even cut). The road raster
+    serves the tests along the path; the exact road contractor then contracts the result. Cells of
+    one (e, n) cell in several slices are merged (their headings hulled). With ``max_boxes``, a
+    result holding more is merged further (coarser). ``max_calls`` stops it after that many kernel
+    calls (a budget in work, not time: the same cut on every machine, for tests).
     """
     t0 = time.perf_counter()
     eps = np.asarray(problem.eps, dtype=float)
@@ -457,25 +475,16 @@ def solve_slices(
     )
     roots = iv.as_boxes(x0)
     roots = roots[~iv.box_empty(roots)]
-    work = [(r, sl) for r in roots for sl in heading_slices(r[2, 0], r[2, 1], eps[2])]
+    work = [(r[:2], sl) for r in roots for sl in heading_slices(r[2, 0], r[2, 1], eps[2])]
     kept: list[Array] = []
     pending: list[Array] = []
     judged = 0
     stopped = "done"
-    i = 0
-    slowest = 0.0  # the longest chunk so far: the next one must fit in what is left
-    while i < len(work):
-        if budget_s is not None and time.perf_counter() - t0 + slowest >= budget_s:
-            stopped = "time"
-            break
-        tc = time.perf_counter()
-        part = work[i : i + chunk]
-        i += len(part)
-        roots_k = np.stack([r[:2] for r, _ in part])
-        psi = np.array([sl for _, sl in part])
+
+    def run(part: list[tuple[Array, Array]], cap: int, root_only: bool) -> tuple[Array, ...]:
         out, count, pend, jd = slices_kernel(
-            kernel_array(roots_k),
-            kernel_array(psi),
+            kernel_array(np.stack([r for r, _ in part])),
+            kernel_array(np.array([sl for _, sl in part])),
             hc.gam,
             hc.disp,
             hc.fix_node,
@@ -488,24 +497,64 @@ def solve_slices(
             rx0,
             ry0,
             rcell,
-            SLICE_CAP,
+            cap,
+            root_only,
         )
+        return out, count, pend, jd
+
+    calls = 0
+
+    def over(slowest: float) -> bool:
+        nonlocal calls
+        if max_calls is not None and calls >= max_calls:
+            return True
+        calls += 1
+        return budget_s is not None and time.perf_counter() - t0 + slowest >= budget_s
+
+    # a slice's quadtree per kernel thread a call (2 in a process on both cores, 1 on a pool worker):
+    # the budget is checked between calls, and a call runs only if the slowest so far still fits
+    chunk = chunk or max(1, numba.get_num_threads())
+    cut: list[tuple[Array, Array]] = []  # the slices that survive their root test, cut
+    i, slowest = 0, 0.0
+    while i < len(work):
+        if over(slowest):
+            stopped = "time"
+            break
+        tc = time.perf_counter()
+        part = work[i : i + root_chunk]
+        i += len(part)
+        out, count, _, jd = run(part, 1, True)
         judged += int(jd.sum())
-        for k in range(psi.shape[0]):
-            n, p = int(count[k]), int(pend[k])
-            if not n:
-                continue
-            b = np.empty((n, 3, 2))
-            b[:, :2] = out[k, :n]
-            b[:, 2] = psi[k]
-            kept.append(b[: n - p])
-            if p:
-                pending.append(b[n - p :])
+        cut += [(out[k, 0].copy(), part[k][1]) for k in range(len(part)) if count[k]]
         slowest = max(slowest, time.perf_counter() - tc)
-    for r, sl in work[i:]:
-        b = r.copy()
-        b[2] = sl
-        pending.append(b[None])
+    unsolved = cut + work[i:]  # cut, or not even cut (their roots): whole
+    if stopped == "done":
+        i, slowest = 0, 0.0
+        while i < len(cut):
+            if over(slowest):
+                stopped = "time"
+                break
+            tc = time.perf_counter()
+            part = cut[i : i + chunk]
+            i += len(part)
+            out, count, pend, jd = run(part, SLICE_CAP, False)
+            judged += int(jd.sum())
+            for k in range(len(part)):
+                n, p = int(count[k]), int(pend[k])
+                if not n:
+                    continue
+                b = np.empty((n, 3, 2))
+                b[:, :2] = out[k, :n]
+                b[:, 2] = part[k][1]
+                kept.append(b[: n - p])
+                if p:
+                    pending.append(b[n - p :])
+            slowest = max(slowest, time.perf_counter() - tc)
+        unsolved = cut[i:]
+    for r, sl in unsolved:
+        b = np.empty((1, 3, 2))
+        b[0, :2], b[0, 2] = r, sl
+        pending.append(b)
     sol = np.concatenate(kept) if kept else np.empty((0, 3, 2))
     pen = np.concatenate(pending) if pending else np.empty((0, 3, 2))
     if stopped == "done" and pen.shape[0]:

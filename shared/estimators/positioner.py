@@ -88,6 +88,11 @@ class PositionerConfig(BaseModel):
     # bisection width of the clocks (None: eps[3], or not bisected with an error model: its test
     # eliminates them)
     clock_eps: float | None = Field(None, gt=0.0)
+    # also with a pose prior, solve an epoch with the satellites for it in the whole region (an
+    # independent fix, which a restart of the horizon may use and a cut round may hedge with); about
+    # ten times the work of a fix in the prior. False: the pose prior whenever there is one (such fixes
+    # count only for the pose's lineage); the fixes are independent only when there is no pose
+    independent_fixes: bool = False
 
 
 def choose_risk(m_at: dict[float, int], r: float, need: int, q_max: int) -> tuple[float, int] | None:
@@ -111,6 +116,7 @@ class _Clock:
     t: float
     lo: float
     hi: float
+    chain: float | None = None  # the lineage of the fix it comes from (None: an independent fix)
 
 
 class Positioner:
@@ -239,16 +245,37 @@ class Positioner:
         )
 
     def on_epoch(self, epoch: GnssEpoch, budget_s: float | None = None) -> Fix:
-        """The position domain of one epoch (never raises on a valid epoch)."""
+        """The position domain of one epoch (never raises on a valid epoch).
+
+        With a recent pose the epoch is solved inside the pose prior, with the clock propagated from
+        the last fix of the same lineage: a *conditional* fix (``prior``, ``chain`` = the pose's
+        lineage), which the horizon counts only in rounds that descend from that pose — a fix solved
+        inside a domain is no evidence for it. Without one (the start, a claim given up), or with
+        ``independent_fixes`` and the satellites for it, the epoch is solved in the whole region from
+        its own pseudoranges alone (no clock from an earlier fix): an *independent* fix, evidence for
+        or against any pose domain."""
         t0 = time.perf_counter()
         cfg = self.config
         budget = cfg.budget_s if budget_s is None else budget_s
         used = [s for s in epoch.sats if s.cn0 >= cfg.cn0_mask]
         en, from_pose = self._prior_en(epoch.t)
+        alone = cfg.min_sats_without_prior if self.road is not None else cfg.min_sats_without_map
+        if from_pose and cfg.independent_fixes and len(used) >= alone:
+            fix = self._solve(epoch, used, self.region[:2].copy(), False, t0, budget)
+            if fix.status != "insufficient":
+                return fix  # solved (or proven inconsistent) without the pose: nothing to add
+        return self._solve(epoch, used, en, from_pose, t0, budget)
+
+    def _solve(
+        self, epoch: GnssEpoch, used: list, en: Array, from_pose: bool, t0: float, budget: float
+    ) -> Fix:
+        """One epoch in the (e, n) prior ``en`` (the pose's when ``from_pose``, else the region)."""
+        cfg = self.config
         need = cfg.min_sats_with_prior if from_pose else cfg.min_sats_without_prior
         if self.road is None:
             need = max(need, cfg.min_sats_without_map)
         prns = [s.prn for s in used]
+        chain = self.pose.chain if from_pose and self.pose is not None else None
 
         def fix(status: str, hull: Array | None = None, boxes: Array | None = None) -> Fix:
             return Fix(
@@ -260,6 +287,8 @@ class Positioner:
                 hull=None if hull is None else hull.reshape(-1),
                 boxes=np.empty((0, 4)) if boxes is None else boxes,
                 compute_ms=(time.perf_counter() - t0) * 1e3,
+                prior=from_pose,
+                chain=chain,
             )
 
         if not used:
@@ -273,7 +302,9 @@ class Positioner:
         systems = sorted({p[0] for p in prns}) if cfg.clock_per_system else ["*"]
         clock_of = np.array([systems.index(p[0]) if cfg.clock_per_system else 0 for p in prns])
         m, k = len(used), len(systems)
-        # each system's clock: the q-relaxed hull over the prior box, narrowed by its drift from the last fix
+        # each system's clock: the q-relaxed hull over the prior box, narrowed by its drift from the
+        # last fix (a fix in the pose prior only, and only from a fix of the same lineage or an
+        # independent one: the clock carries its fix's errors forward)
         wide, narrow = [], []
         for c, name in enumerate(systems):
             idx = np.flatnonzero(clock_of == c)
@@ -284,9 +315,9 @@ class Positioner:
                 self.clock = {}
                 return fix("inconsistent")
             wide.append(b)
-            last = self.clock.get(name) if self._clock_prior else None
+            last = self.clock.get(name) if self._clock_prior and from_pose else None
             nb = b
-            if last is not None and epoch.t >= last.t:
+            if last is not None and epoch.t >= last.t and last.chain in (None, chain):
                 g = cfg.clock_drift_max_mps * (epoch.t - last.t) + cfg.clock_margin_m
                 lo, hi = max(last.lo - g, b[0]), min(last.hi + g, b[1])
                 nb = (lo, hi) if lo <= hi else b
@@ -327,11 +358,13 @@ class Positioner:
         clock_eps = cfg.clock_eps or (math.inf if self.error_model is not None else cfg.eps[3])
         eps = np.array([*cfg.eps[:3], *([clock_eps] * k)])
         sp = None
-        for clocks in priors:
+        for i, clocks in enumerate(priors):
             x0 = np.concatenate([box, np.array(clocks, dtype=float)])
             left = budget - (time.perf_counter() - t0)
             sp = sivia(x0, ctc, eps, time_budget_s=max(left, 1e-3), max_boxes=cfg.max_boxes)
-            if not sp.empty:
+            # the narrow clock holds only on a finished answer: empty (proven) or cut by the budget,
+            # the wide clock follows (a cut answer cannot tell that the narrow one was right)
+            if not sp.empty and (not sp.timed_out or i == len(priors) - 1):
                 break
         assert sp is not None
         if (
@@ -340,17 +373,13 @@ class Positioner:
             and _cut_by(sp.hull if not sp.empty else None, en, self.region, eps)
         ):
             self.prior_cut += 1
-            held, self.pose = self.pose, None
-            try:
-                return self.on_epoch(epoch, budget_s=max(budget - (time.perf_counter() - t0), 1e-3))
-            finally:
-                self.pose = held
+            return self._solve(epoch, used, self.region[:2].copy(), False, t0, budget)
         if sp.empty:
             self.clock = {}
             return fix("inconsistent")
         hull = sp.hull
         self.clock = {
-            name: _Clock(epoch.t, float(hull[3 + c, 0]), float(hull[3 + c, 1]))
+            name: _Clock(epoch.t, float(hull[3 + c, 0]), float(hull[3 + c, 1]), chain)
             for c, name in enumerate(systems)
         }
         en_boxes = _merge_en(sp.boxes[:, :2])

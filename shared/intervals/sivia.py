@@ -114,6 +114,13 @@ class Subpaving:
         return self.stopped_by != "done"
 
     @property
+    def converged(self) -> bool:
+        """No box left pending: every box is a solution (narrower than ε, or proven inside), whether
+        or not the result was merged afterwards. A converged result is what any longer budget would
+        return; only then may its emptiness (or not) decide anything."""
+        return self.n_pending == 0
+
+    @property
     def empty(self) -> bool:
         return self.boxes.shape[0] == 0
 
@@ -146,6 +153,7 @@ def sivia(
     max_boxes: int | None = None,
     inside: Callable[[Array], Array] | None = None,
     chunk: int = 4096,
+    max_steps: int | None = None,
 ) -> Subpaving:
     """Outer approximation of ``{x ∈ [x0] : constraints}`` (Alg. 2), batched and largest box first.
 
@@ -153,7 +161,8 @@ def sivia(
     ``bisector`` chooses the component to split (default :class:`LargestFirst`), at
     ``lo + ratio·width``; ``inside(boxes)`` may flag boxes proven to lie inside the solution set
     (Alg. 2, line 5), which are kept without contraction. ``time_budget_s`` and ``max_boxes`` (the
-    most boxes the result may hold) stop the run early, keeping every pending box.
+    most boxes the result may hold) stop the run early, keeping every pending box; so does
+    ``max_steps``, a budget in contractor calls (the same cut on every machine, for tests).
     """
     t0 = time.perf_counter()
     pending = iv.as_boxes(x0).copy()
@@ -173,6 +182,11 @@ def sivia(
     per_box_s = 0.0
     while queue.size:
         size = chunk
+        if max_steps is not None and max_steps <= 0:
+            stopped = "time"
+            break
+        if max_steps is not None:
+            max_steps -= 1
         if time_budget_s is not None:
             left = time_budget_s - (time.perf_counter() - t0)
             if left <= 0.0:
