@@ -68,6 +68,7 @@ class HorizonService(Service):
         self.subscribe_data("fix", Fix, self._on_fix)
         self.off_map_t: float | None = None  # the newest pose flagged off the map (its fixes go)
         self.off_map_lock = threading.Lock()
+        self.pose_in: PoseDomain | None = None
         self.subscribe_data("pose", PoseDomain, self._on_pose)
 
     def warm_up(self) -> None:
@@ -92,6 +93,7 @@ class HorizonService(Service):
             self.worker_pool.close()
 
     def on_clock_reset(self) -> None:
+        self.pose_in = None  # of the old clock: never a prior on the new one
         self.odo_in.clear()
         self.fix_in.clear()
         self.reset_due.set()
@@ -101,6 +103,7 @@ class HorizonService(Service):
         self.odo_in.append(odo)  # deque appends are atomic; the round thread drains them
 
     def _on_pose(self, pose: PoseDomain, _key: str) -> None:
+        self.pose_in = pose  # the newest: the prior of a horizon that has none (read by the round thread)
         if off_map_reckoning(pose):
             with self.off_map_lock:  # read and cleared by the round thread
                 self.off_map_t = max(pose.t, self.off_map_t if self.off_map_t is not None else pose.t)
@@ -128,6 +131,9 @@ class HorizonService(Service):
                 fixes.append(self.fix_in.popleft())
             while self.odo_in:
                 self.stage.on_odometry(self.odo_in.popleft())
+            pose_in = self.pose_in
+            if pose_in is not None:
+                self.stage.adopt(pose_in)  # taken only while there is no last domain
             if not self.stage.offer(fixes):
                 continue
             try:

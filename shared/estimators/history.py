@@ -6,10 +6,17 @@ stop and position errors are less correlated:
 
 1. a new box that meets the last buffered box is not added;
 2. unless it is included in the last box and does not meet the penultimate one: then it replaces the
-   last box (a smaller, more informative box must not be locked out by a large one).
+   last box (a smaller, more informative box must not be locked out by a large one);
+3. or it is an independent fix (solved without the pose prior) and the last one is not, and it does
+   not meet the penultimate one: then it replaces the last box too (a fix solved inside a pose
+   domain counts only for that domain's lineage; an independent one counts for every round).
 
 Intersections are tested on boxes scaled about their centres by the ``density`` ratio (2 in the
-paper): a larger ratio spaces the stored positions further apart. The buffer holds at most ``o``
+paper): a larger ratio spaces the stored positions further apart; and at least ``spacing`` metres
+wide, so that fixes too sharp for the ratio to space them still lie that far apart: reflections
+depend on where the antenna is (the same facade, the same error), and two fixes of one reflected
+satellite a metre apart are one error counted twice, which the q-relaxation and Eq. 12 take for two
+independent ones. The buffer holds at most ``o``
 boxes, the oldest leaving first. Records carry their data time: a fix that arrives late is placed by
 its time, under the same rules against its neighbours in time.
 """
@@ -28,15 +35,23 @@ Action = Literal["appended", "replaced", "skipped", "inserted", "too_old"]
 
 @dataclass(frozen=True)
 class PositionRecord:
-    """A buffered position: data time ``t`` and its (e, n) box ``(2, 2)``."""
+    """A buffered position: data time ``t``, its (e, n) box ``(2, 2)``, and whether it was solved
+    inside a pose prior, of which lineage (``chain``)."""
 
     t: float
     box: Array
+    prior: bool = False
+    chain: float | None = None
+
+    def counts_for(self, chain: float | None) -> bool:
+        """Whether the fix is evidence in a round of lineage ``chain`` (None: a round from the fixes
+        alone, which only independent fixes may start)."""
+        return not self.prior or (chain is not None and self.chain == chain)
 
 
-def _scaled(box: Array, ratio: float) -> Array:
+def _scaled(box: Array, ratio: float, spacing: float = 0.0) -> Array:
     c = 0.5 * (box[:, 0] + box[:, 1])
-    h = 0.5 * (box[:, 1] - box[:, 0]) * ratio
+    h = np.maximum(0.5 * (box[:, 1] - box[:, 0]) * ratio, 0.5 * spacing)
     return np.stack([c - h, c + h], axis=-1)
 
 
@@ -54,11 +69,12 @@ class PositionBuffer:
 
     o: int = 10
     density: float = 2.0
+    spacing: float = 0.0
     records: list[PositionRecord] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        if self.o < 1 or self.density <= 0:
-            raise ValueError("need o >= 1 and density > 0")
+        if self.o < 1 or self.density <= 0 or self.spacing < 0:
+            raise ValueError("need o >= 1, density > 0 and spacing >= 0")
 
     def __len__(self) -> int:
         return len(self.records)
@@ -73,11 +89,12 @@ class PositionBuffer:
         return np.array([r.box for r in self.records]).reshape(-1, 2, 2)
 
     def _meets(self, a: PositionRecord, b: PositionRecord) -> bool:
-        return _meet(_scaled(a.box, self.density), _scaled(b.box, self.density))
+        return _meet(_scaled(a.box, self.density, self.spacing), _scaled(b.box, self.density, self.spacing))
 
-    def add(self, t: float, box: Array) -> Action:
-        """Offer one position box of data time ``t``; says what the buffer did with it."""
-        rec = PositionRecord(float(t), np.asarray(box, dtype=float).reshape(2, 2).copy())
+    def add(self, t: float, box: Array, prior: bool = False, chain: float | None = None) -> Action:
+        """Offer one position box of data time ``t`` (solved inside a pose prior of lineage ``chain``
+        when ``prior``); says what the buffer did with it."""
+        rec = PositionRecord(float(t), np.asarray(box, dtype=float).reshape(2, 2).copy(), prior, chain)
         recs = self.records
         if not recs or rec.t > recs[-1].t:
             return self._add_newest(rec)
@@ -100,7 +117,8 @@ class PositionBuffer:
         recs = self.records
         if recs and self._meets(rec, recs[-1]):
             penultimate = recs[-2] if len(recs) >= 2 else None
-            if _inside(rec.box, recs[-1].box) and (penultimate is None or not self._meets(rec, penultimate)):
+            better = _inside(rec.box, recs[-1].box) or (recs[-1].prior and not rec.prior)
+            if better and (penultimate is None or not self._meets(rec, penultimate)):
                 recs[-1] = rec
                 return "replaced"
             return "skipped"

@@ -6,15 +6,41 @@ sample: the q-relaxed set of Alg. 5 over Alg. 6 and the road, by heading slices
 (:mod:`shared.estimators.heading_slices`, the default) or by the paper's SIVIA on (e, n, ψ) with the
 horizon contractor then the planar road contractor, bisecting the heading first (``method="sivia"``).
 
-The initial domain is the newest fix box grown by the farthest the odometry allows since its time,
-with ψ ∈ [−π, π] (the heading is not measured: the history makes it observable). Once a domain
-exists, the previous domain propagated to now box by box (Eq. 1) is the prior, one box per heading
-slice, each intersected with the former. When a round comes out empty the prior is dropped first; if it is
-still empty more than q buffered fixes are wrong (the q-relaxed set is empty, §V-B): a round relaxed
-by one or two more names the fixes that reject its whole domain (fault exclusion), or else the
-oldest fix is dropped; the round is retried, and the pose says which fixes went. Fixes that reject the whole
-domain (tested on its hull) are the outliers the relaxation identified; they leave the buffer so
-that the next wrong fix finds the relaxation free.
+The initial domain is each buffered fix grown by the farthest the odometry allows since its time,
+then their q-relaxed intersection on each axis (Appendix A: every pose consistent with o − q fixes
+lies in it, whichever q are wrong — the newest among them), with ψ ∈ [−π, π] (the heading is not
+measured: the history makes it observable).
+
+**Anytime soundness.** A round's budget may stop a solver early; its answer then holds every pending
+box, so it is coarser, never wrong. Only a *finished* (converged) answer decides — keeps a prior,
+proves a set empty — and every fix a round drops rejects every box of its answer. A round is made of
+steps:
+
+1. *The chain*: inside the prior — the last answer propagated to now box by box (Eq. 1), one box per
+   heading slice — with the fixes that count for its lineage (below). Finished and non-empty: the
+   answer. Proven empty at q: the same relaxed by one more fix, still inside the prior, is the answer
+   when every fix that rejects it is newer than the prior (which was then built without them).
+   Proven empty at q + 1: the fixes reject the prior.
+2. *The restart*, from the independent fixes alone (a new lineage): at q, then — proven empty — at
+   q + 1 (its rejecting fixes named and dropped), the oldest fix dropped while it is proven empty.
+   It is the answer when the chain rejects its prior (or there is none). When the chain step was
+   cut, it could not tell whether its prior held: the restart then *hedges* it, at q + 1 with what
+   is left of the time, and the answer is the union of both (every answer a longer budget could
+   give lies in it). A lineage is questioned only by independent fixes it has not used, those
+   after its first round (before, they were that round's own); too few of them for a restart: the
+   cut chain step is the answer.
+3. A round proven empty (the prior rejected and no restart possible, or the restart empty at q + 1)
+   is returned with no boxes: nothing can be claimed from these fixes.
+
+**Lineage.** A fix the positioner solved inside the pose prior (too few satellites without it) is
+no evidence for or against that pose's domain: it counts only in rounds that descend from that
+domain without a restart (``chain``, the data time of the lineage's first round). A restart uses
+independent fixes only, and the fixes of other lineages leave the buffer when a new one starts. A
+horizon without a last domain (started, or restarted, beside a running stack) takes the predictor's
+pose of a lineage it has not ended itself as its prior (:meth:`RobustEstimator.adopt`): the positioner
+solves its fixes inside that pose, and only that lineage may use them. Fixes
+that reject every box of an answer are the outliers the relaxation identified; they leave the
+buffer so that the next wrong fix finds the relaxation free.
 
 The risk of the result is ``pose_risk(o, q, r)`` for the ``o`` fixes actually used (Eq. 12); the
 configuration is by target ``R``, ``o`` and ``q``, from which the position risk ``r`` is derived and
@@ -29,6 +55,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -38,7 +65,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from shared.estimators.heading_slices import heading_slices, solve_slices
 from shared.estimators.history import OdometryBuffer, PositionBuffer
-from shared.estimators.horizon_contractor import HorizonContractor, propagate
+from shared.estimators.horizon_contractor import HorizonContractor, propagate, relaxed_bounds
 from shared.integrity.risk import pose_risk, position_risk_for
 from shared.intervals import interval as iv
 from shared.intervals.contractors import Chain, Contractor
@@ -60,6 +87,9 @@ class RobustConfig(BaseModel):
     o: int = Field(10, ge=1, le=64)
     q: int = Field(1, ge=0)
     density: float = Field(2.0, gt=0.0)
+    #: buffered fixes lie at least this far apart (m; the boxes compared at least this wide): errors
+    #: of reflections are alike where the antenna is alike (the simulator draws them per 15 m cell)
+    spacing_m: float = Field(15.0, ge=0.0)
     eps: tuple[float, float, float] = (0.5, 0.5, math.radians(2.0))
     heading_first_below: float = Field(math.radians(5.0), gt=0.0)  # bisect ψ first while wider
     budget_s: float = Field(0.4, gt=0.0)
@@ -75,6 +105,12 @@ class RobustConfig(BaseModel):
     #: (0: a round per fix, the live default; longer spacings make long offline evaluations cheaper)
     round_every_s: float = Field(0.0, ge=0.0)
     drop_outliers: bool = True
+    #: the share of a round's time the step inside the prior may take when a restart could follow it
+    #: (a cut step is hedged by the restart, with the rest of the time)
+    chain_share: float = Field(0.7, gt=0.0, le=1.0)
+    #: a cut step inside the prior is hedged by a restart (its answer ∪ the restart's); False: the cut
+    #: step is the answer (the prior, the last answer, is trusted; only a finished round rejects it)
+    hedge: bool = True
 
     @property
     def r(self) -> float:
@@ -119,12 +155,14 @@ class HorizonProblem:
         raster: RoadRaster | None = None,
         budget_s: float | None = None,
         max_boxes: int | None = None,
+        max_calls: int | None = None,
     ) -> Subpaving:
         """The round on boxes (k, 3, 2): by heading slices (:mod:`shared.estimators.heading_slices`), or
-        SIVIA (Alg. 2) under C_relax and the road, heading first, largest first."""
+        SIVIA (Alg. 2) under C_relax and the road, heading first, largest first. ``max_calls``: a
+        budget in kernel calls besides the one in time (the same cut on every machine)."""
         eps = np.asarray(self.eps, dtype=float)
         if self.method == "slices":
-            return solve_slices(self, boxes, road, raster, budget_s, max_boxes)
+            return solve_slices(self, boxes, road, raster, budget_s, max_boxes, max_calls=max_calls)
         return sivia(
             boxes,
             self.contractor(road, raster),
@@ -132,6 +170,7 @@ class HorizonProblem:
             bisector=DimensionFirst(2, self.heading_first_below, LargestFirst(eps)),
             time_budget_s=budget_s,
             max_boxes=max_boxes,
+            max_steps=max_calls,
         )
 
     def split(self, x0: Array, n: int) -> list[Array]:
@@ -197,6 +236,9 @@ class RoundResult:
     n_processed: int = 0
     workers_used: int = 0
     workers_lost: int = 0
+    #: every box narrower than ε or settled (or none left): the answer a longer budget would give too,
+    #: so that it may decide (an empty converged result is a proof); a cut one only covers it
+    converged: bool = False
 
 
 # solver(problem, x0 (3, 2), budget_s) -> RoundResult; the pool's solver has this signature too
@@ -207,19 +249,63 @@ class LocalSolver:
     """Solve a round in this process (also the pool's fallback when no worker is alive)."""
 
     def __init__(
-        self, road: RoadContractor | None, raster: RoadRaster | None = None, max_boxes: int = 20000
+        self,
+        road: RoadContractor | None,
+        raster: RoadRaster | None = None,
+        max_boxes: int = 20000,
+        max_calls: int | None = None,
     ) -> None:
-        self.road, self.raster, self.max_boxes = road, raster, max_boxes
+        """``max_calls``: each solve also stops after that many kernel calls (a budget in work)."""
+        self.road, self.raster, self.max_boxes, self.max_calls = road, raster, max_boxes, max_calls
 
     def __call__(self, problem: HorizonProblem, x0: Array, budget_s: float) -> RoundResult:
-        sp = problem.solve(x0, self.road, self.raster, budget_s=budget_s, max_boxes=self.max_boxes)
-        return RoundResult(sp.boxes, sp.timed_out, sp.n_processed)
+        sp = problem.solve(
+            x0, self.road, self.raster, budget_s=budget_s, max_boxes=self.max_boxes, max_calls=self.max_calls
+        )
+        return RoundResult(sp.boxes, sp.timed_out, sp.n_processed, converged=sp.converged)
 
 
 def _heading_shift(box: Array) -> float:
     """The multiple of 2π that brings the midpoint of the box's heading interval into [−π, π)."""
     mid = 0.5 * (box[2, 0] + box[2, 1])
     return -math.floor((mid + math.pi) / (2 * math.pi)) * 2 * math.pi
+
+
+@dataclass
+class _Step:
+    """One step's answer in a round: boxes (k, 3, 2), its problem, whether it finished (converged:
+    it may decide), the lineage it belongs to, the fixes it used, and the fixes it names wrong."""
+
+    boxes: Array
+    problem: HorizonProblem
+    finished: bool
+    lineage: float | None
+    fix_t: list[float]
+    excluded: list[float] = dataclasses.field(default_factory=list)
+
+
+class _Round:
+    """A round's solver calls under one deadline, and what they used and lost."""
+
+    def __init__(self, solver: Solver, deadline: float) -> None:
+        self.solver, self.deadline = solver, deadline
+        self.used = self.lost = 0
+        self.dropped: list[float] = []
+        self.x0: Array | None = None
+
+    def left(self) -> float:
+        return self.deadline - time.perf_counter()
+
+    def solve(self, p: HorizonProblem, x0: Array, share: float) -> RoundResult:
+        """Solve on ``share`` of the time left (at least 1 ms: a round out of time still returns its
+        initial domain, whole). An empty initial domain is a proof already: no solver call."""
+        self.x0 = x0
+        boxes = iv.as_boxes(x0)
+        if not (~iv.box_empty(boxes)).any():
+            return RoundResult(np.empty((0, 3, 2)), False, converged=True)
+        res = self.solver(p, x0, max(share * self.left(), 1e-3))
+        self.used, self.lost = max(self.used, res.workers_used), self.lost + res.workers_lost
+        return res
 
 
 class RobustEstimator:
@@ -231,13 +317,17 @@ class RobustEstimator:
     ) -> None:
         self.config = config or RobustConfig()
         self.bounds = bounds
-        self.positions = PositionBuffer(self.config.o, self.config.density)
+        self.positions = PositionBuffer(self.config.o, self.config.density, self.config.spacing_m)
         self.odometry = OdometryBuffer()
         self.map_id = drivable.map_id if drivable is not None else None
         self.road, self.raster = pose_road(drivable, self.config.raster_cell) if drivable else (None, None)
         self.r = self.config.r  # position risk of the fixes, from R, o and q (Eq. 12 inverted)
         self.risk_mismatches = 0
         self.last: PoseDomain | None = None  # the last non-empty robust domain
+        # the lineages this horizon ended (rejected, or left for another), never adopted again: the
+        # newest ones (a pose of an ended lineage is in flight for a round at most, until the
+        # predictor takes what ended it)
+        self.ended: deque[float] = deque(maxlen=64)
         self.position_t = -math.inf  # the newest fix with a position (whether the buffer kept it)
         self.forget_t = -math.inf  # fixes of this time or older are refused (the vehicle was off the map)
         self.last_round: tuple[HorizonProblem, Array] | None = None
@@ -250,6 +340,7 @@ class RobustEstimator:
             "outliers": 0,
             "overruns": 0,
             "odometry_gaps": 0,
+            "priors_adopted": 0,
         }
         self.gaps = SampleGaps()
         #: Time kept back from each round's solvers for what follows them (the union, the outlier
@@ -268,7 +359,7 @@ class RobustEstimator:
 
     def reset(self) -> None:
         """Forget the horizon (fixes, odometry, the last domain): the data clock changed."""
-        self.positions = PositionBuffer(self.config.o, self.config.density)
+        self.positions = PositionBuffer(self.config.o, self.config.density, self.config.spacing_m)
         self.odometry = OdometryBuffer()
         self.last = None
         self.last_round = None
@@ -289,6 +380,34 @@ class RobustEstimator:
             self.last = None
         return dropped
 
+    def adopt(self, pose: PoseDomain) -> bool:
+        """Take a predictor's pose as the prior of the next round while there is no last domain (this
+        horizon started, or restarted, beside a running stack): the positioner solves its fixes inside
+        the predictor's poses, and they count only for that pose's lineage, so a horizon that waited
+        for independent fixes would wait as long as the lineage lives. The pose is that lineage's own
+        claim carried by the odometry: a round inside it continues the lineage as the horizon that
+        began it would. Not taken: a pose without a lineage or a domain (``initializing``), one
+        dead-reckoned off the map, one from before the fixes forgotten, one of a lineage this horizon
+        ended, or one outside the odometry buffer. Whether it was taken."""
+        odo = self.odometry.samples
+        if (
+            self.last is not None
+            or not self.config.prior
+            or pose.chain is None
+            or pose.chain in self.ended
+            or pose.hull is None
+            or not pose.boxes.shape[0]
+            or pose.mode == "initializing"
+            or pose.off_map
+            or pose.t <= self.forget_t
+            or not odo
+            or not odo[0][0] <= pose.t <= odo[-1][0]
+        ):
+            return False
+        self.last = pose
+        self.counts["priors_adopted"] += 1
+        return True
+
     def local_solver(self) -> LocalSolver:
         return LocalSolver(self.road, self.raster, self.config.max_boxes)
 
@@ -302,7 +421,7 @@ class RobustEstimator:
         if abs(fix.risk - self.r) > 1e-6 * self.r:
             self.risk_mismatches += 1  # the positioner works at another risk: an alarm, not a silent error
         self.position_t = max(self.position_t, fix.t)
-        return self.positions.add(fix.t, fix.hull.reshape(3, 2)[:2])
+        return self.positions.add(fix.t, fix.hull.reshape(3, 2)[:2], fix.prior, fix.chain)
 
     def on_odometry(self, odo: Odometry) -> bool:
         """Buffer a sample; after an odometry gap the horizon starts again from it (the fixes before
@@ -315,29 +434,43 @@ class RobustEstimator:
 
     # ------------------------------------------------------------------------------------------------
 
-    def problem(self) -> HorizonProblem | None:
-        """This round's data, or None while the history is too short (fewer than ``min_fixes`` or
-        ≤ q fixes within the odometry, fewer than 2 samples)."""
-        cfg = self.config
+    def _prune(self) -> None:
+        """Drop the odometry no buffered fix (nor the last domain, the prior's start) needs."""
         odo = self.odometry.array()
-        need = max(cfg.q + 1, cfg.min_fixes)
+        if odo.shape[0] < 2:
+            return
+        times = [r.t for r in self.positions.records if r.t >= odo[0, 0]]
+        if self.last is not None and self.last.t >= odo[0, 0]:
+            times.append(self.last.t)  # the prior is propagated from the last domain's time
+        if times:
+            self.odometry.prune(min(times))
+
+    def problem(
+        self, chain: float | None = None, q: int | None = None, since: float = -math.inf
+    ) -> HorizonProblem | None:
+        """The data of a round of lineage ``chain`` that tolerates ``q`` wrong fixes (the configured
+        q by default): the buffered fixes that are evidence for it (the independent ones, and those
+        solved inside the poses of that lineage; ``chain`` None: a restart, from the independent
+        fixes alone, those after ``since``); None while they are too few (fewer than ``min_fixes``
+        or ≤ q within the odometry, fewer than 2 samples)."""
+        cfg = self.config
+        q = cfg.q if q is None else q
+        odo = self.odometry.array()
+        need = max(q + 1, cfg.min_fixes)
         if len(self.positions) < need or odo.shape[0] < 2:
             return None
         t_now = float(odo[-1, 0])
-        recs = [r for r in self.positions.records if odo[0, 0] <= r.t <= t_now]
+        lo = max(float(odo[0, 0]), math.nextafter(since, math.inf)) if math.isfinite(since) else odo[0, 0]
+        recs = [r for r in self.positions.records if lo <= r.t <= t_now and r.counts_for(chain)]
         if len(recs) < need:
             return None
-        keep = recs[0].t
-        if self.last is not None and self.last.t >= odo[0, 0]:
-            keep = min(keep, self.last.t)  # the prior is propagated from the last domain's time
-        self.odometry.prune(keep)
         return HorizonProblem(
             t=t_now,
-            odom=self.odometry.array(),
+            odom=odo,
             bounds=self.bounds,
             fix_t=np.array([r.t for r in recs]),
             fixes=np.array([r.box for r in recs]),
-            q=cfg.q,
+            q=q,
             eps=np.array(cfg.eps),
             heading_first_below=cfg.heading_first_below,
             macro=cfg.macro,
@@ -346,24 +479,31 @@ class RobustEstimator:
             method=cfg.method,
         )
 
-    def _wide_x0(self, p: HorizonProblem, i: int = -1) -> Array:
-        """Fix ``i`` (the newest by default) grown by the farthest the odometry allows since then,
-        ψ ∈ [−π, π]."""
+    def _reach(self, p: HorizonProblem) -> Array:
+        """The farthest (m) the odometry allows the vehicle to go from each fix's time to now (o,)."""
         odo = p.odom
         t_seg = odo[:, 0]
-        start = np.maximum(t_seg[:-1], p.fix_t[i])
-        dt = np.clip(t_seg[1:] - start, 0.0, None)  # time of each odometry interval after fix i
+        start = np.maximum(t_seg[None, :-1], p.fix_t[:, None])
+        dt = np.clip(t_seg[None, 1:] - start, 0.0, None)  # time of each odometry interval after each fix
         speed = np.abs(odo[:-1, 1]) * (1.0 + self.bounds["dv_rel"]) + self.bounds["dv_abs"]
-        reach = float(np.sum(dt * speed)) * (1.0 + 1e-12) + 0.1
-        box = p.fixes[i]
-        x0 = np.array(
-            [
-                [box[0, 0] - reach, box[0, 1] + reach],
-                [box[1, 0] - reach, box[1, 1] + reach],
-                [-math.pi, math.pi],
-            ]
-        )
-        x0[:2, 0], x0[:2, 1] = iv.down(x0[:2, 0]), iv.up(x0[:2, 1])
+        return (dt * speed[None, :]).sum(axis=1) * (1.0 + 1e-12) + 0.1
+
+    def _wide_x0(self, p: HorizonProblem, q: int | None = None) -> Array:
+        """The initial domain of a round that tolerates ``q`` wrong fixes (the problem's by default):
+        each fix grown by the farthest the odometry allows since its time, then their q-relaxed
+        intersection on each axis (Appendix A; every pose consistent with o − q fixes lies in it,
+        whichever q are wrong — the newest fix among them), ψ ∈ [−π, π]."""
+        q = p.q if q is None else q
+        reach = self._reach(p)
+        lo = iv.down(p.fixes[:, :, 0] - reach[:, None])  # (o, 2)
+        hi = iv.up(p.fixes[:, :, 1] + reach[:, None])
+        need = max(p.o - q, 1)
+        x0 = np.empty((3, 2))
+        for d in range(2):
+            x0[d] = relaxed_bounds(lo[:, d].copy(), hi[:, d].copy(), need)
+        x0[2] = (-math.pi, math.pi)
+        if not np.isfinite(x0).all():  # no point lies in o − q of them: proven empty
+            x0[:2] = (1.0, -1.0)
         return x0
 
     def _prior(self, p: HorizonProblem, wide: Array) -> Array | None:
@@ -399,8 +539,9 @@ class RobustEstimator:
         return roots[~iv.box_empty(roots)]  # none left: the prior disagrees with the history
 
     def estimate(self, budget_s: float | None = None, solver: Solver | None = None) -> PoseDomain | None:
-        """One round: the robust pose domain at the last odometry time, or None while the history is
-        too short. An empty domain (more than q wrong fixes) is returned with no boxes.
+        """One round (see the module): the robust pose domain at the last odometry time, or None while
+        the history is too short. A proven-empty round (no answer the fixes allow: nothing can be
+        claimed) is returned with no boxes.
 
         The round ends within ``budget_s``: its solvers get the budget less :attr:`reserve_s`, which
         grows by 1.5 times the overrun (+ 2 ms) of a round that ended late and decays by 1 % a round
@@ -409,84 +550,153 @@ class RobustEstimator:
         cfg = self.config
         t0 = time.perf_counter()
         full = cfg.budget_s if budget_s is None else budget_s
-        budget = full - self.reserve_s
-        solver = solver or self.local_solver()
-        p = self.problem()
-        if p is None:
+        rnd = _Round(solver or self.local_solver(), t0 + full - self.reserve_s)
+        self._prune()
+        last = self.last if cfg.prior else None
+        pa = self.problem(last.chain) if last is not None else None
+        prior = self._prior(pa, self._wide_x0(pa)) if pa is not None else None
+        # a lineage can only be questioned by independent evidence it has not already used: the
+        # independent fixes after its first round (those before were that round's own)
+        since = last.chain if prior is not None and last is not None and last.chain is not None else -math.inf
+        pc = self.problem(None, since=since)
+        if prior is None and pc is None:
             return None
         self.counts["rounds"] += 1
-        wide = self._wide_x0(p)
-        # (e, n) from both; the heading from the prior alone: the wide box's [−π, π] is the whole
-        # circle, and cutting the prior at ±π would lose the poses in its other branch
-        prior = self._prior(p, wide)
-        if prior is not None and not prior.shape[0]:
-            prior = None
-            self.counts["prior_rejected"] += 1
-        x0 = wide if prior is None else prior
-        dropped: list[float] = []
-        used = lost = 0
-        escalated = False
-        self.last_round = (p, x0)  # the round's data and initial domain, for benches and replays
+        chain = None
+        if prior is not None:
+            assert pa is not None and last is not None
+            chain = self._chain_step(rnd, pa, prior, last, share=1.0 if pc is None else cfg.chain_share)
+            if chain is None:
+                self.counts["prior_rejected"] += 1  # proven: no pose of the prior satisfies the fixes
+        if chain is not None and chain.finished:
+            return self._finish(rnd, t0, full, chain, pa, chain.lineage)
+        # a restart from the independent fixes: the answer when the chain's prior is rejected (or
+        # there is none), the hedge when the chain step was cut (it cannot tell the prior held)
+        if chain is not None and not cfg.hedge:
+            return self._finish(rnd, t0, full, chain, pa, chain.lineage)
+        restart = self._restart(rnd, pc, chain is not None, since) if pc is not None else None
+        if chain is None:
+            return self._finish(rnd, t0, full, restart, pc, None if restart is None else restart.lineage)
+        if restart is None:  # no restart possible: the cut chain step is all there is
+            return self._finish(rnd, t0, full, chain, pa, chain.lineage)
+        if not restart.boxes.shape[0]:  # proven empty at q + 1: so is the chain step (a subset)
+            return self._finish(rnd, t0, full, restart, pc, None)
+        both = _Step(
+            np.concatenate([chain.boxes, restart.boxes]),
+            restart.problem,
+            finished=False,
+            lineage=restart.lineage,
+            fix_t=sorted(set(chain.fix_t) | set(restart.fix_t)),
+        )
+        return self._finish(rnd, t0, full, both, pc, both.lineage)
+
+    def _chain_step(
+        self, rnd: _Round, p: HorizonProblem, prior: Array, last: PoseDomain, share: float
+    ) -> _Step | None:
+        """The round inside the prior (the lineage goes on): its answer, finished or cut; None when it
+        is proven empty (the fixes reject the prior). Proven empty at q, a round relaxed by one more
+        fix, still inside the prior, may name the fixes that reject it: it is the answer when every
+        one of them is newer than the prior (which was then built without them)."""
+        cfg = self.config
+        if prior.shape[0]:  # (none left: the fixes' reach already rejects every pose of the prior)
+            res = rnd.solve(p, prior, share)
+            if res.boxes.shape[0] or not res.converged:
+                return _Step(res.boxes, p, res.converged, last.chain, list(p.fix_t))
+        q1 = p.q + 1
+        if p.o - q1 < cfg.min_fixes:
+            return None
+        p1 = dataclasses.replace(p, q=q1)
+        prior1 = self._prior(p1, self._wide_x0(p1))
+        if prior1 is None or not prior1.shape[0]:
+            return None
+        res = rnd.solve(p1, prior1, share)
+        if not res.converged:
+            return _Step(res.boxes, p1, False, last.chain, list(p.fix_t))
+        if not res.boxes.shape[0]:
+            return None
+        named = self._rejecting(p1, res.boxes)
+        if not named or min(named) <= last.t:
+            return None
+        return _Step(res.boxes, p1, True, last.chain, list(p.fix_t), excluded=named)
+
+    def _restart(self, rnd: _Round, p: HorizonProblem, hedge: bool, since: float) -> _Step | None:
+        """The round from the independent fixes alone (those after ``since``; a new lineage): at q,
+        then — proven empty, or as a ``hedge`` for a cut chain step — at q + 1. An empty step (no
+        boxes) is a proof that no pose satisfies q + 1 of them; None: too few fixes for q + 1."""
+        cfg = self.config
+        cut: _Step | None = None
+        if not hedge:
+            alone = self.problem(None, p.q + 1, since) is None  # no q + 1 round to follow: all the time
+            res = rnd.solve(p, self._wide_x0(p), 1.0 if alone else cfg.chain_share)
+            step = _Step(res.boxes, p, res.converged, p.t, list(p.fix_t))
+            if res.boxes.shape[0] and res.converged:
+                return step
+            cut = step if res.boxes.shape[0] else None
+        p1 = self.problem(None, p.q + 1, since)
+        if p1 is None:
+            return cut  # the cut q-round, or (proven empty) nothing to claim from
         while True:
-            left = budget - (time.perf_counter() - t0)
-            res = solver(p, x0, max(left, 1e-3))
-            used, lost = max(used, res.workers_used), lost + res.workers_lost
-            if res.boxes.shape[0] or time.perf_counter() - t0 >= budget:
-                break
-            if prior is not None:  # the prior disagrees with the history: forget it
-                x0, prior = wide, None
-                self.counts["prior_rejected"] += 1
-                continue
-            if p.o <= max(cfg.q + 1, cfg.min_fixes):
-                break
-            if not escalated:
-                # more than q wrong fixes: let a more relaxed round name them
-                escalated = True
-                named = self._exclude(p, solver, t0 + budget)
-                if named:
-                    dropped += named
-                    for t in named:
-                        self._remove_fix(t)
-                    self.counts["fixes_excluded"] += len(named)
-                    p = self.problem()
-                    if p is None:
-                        break
-                    wide = x0 = self._wide_x0(p)
-                    # a last domain older than every named fix was built without them: its prior holds
-                    if self.last is not None and min(named) > self.last.t:
-                        kept = self._prior(p, wide)
-                        if kept is not None and kept.shape[0]:
-                            x0 = prior = kept
-                    continue
-            # none named: drop the oldest and try again
-            dropped.append(float(p.fix_t[0]))
-            self._remove_fix(float(p.fix_t[0]))
+            res = rnd.solve(p1, self._wide_x0(p1), 1.0)
+            if res.boxes.shape[0] or not res.converged:
+                return _Step(res.boxes, p1, res.converged, p.t, list(p.fix_t))
+            # proven empty at q + 1: the oldest fix may be the culprit (the odometry's reach), once
+            rnd.dropped.append(float(p1.fix_t[0]))
+            self._remove_fix(float(p1.fix_t[0]))
             self.counts["fixes_dropped"] += 1
-            p = self.problem()
-            if p is None:
-                break
-            wide = x0 = self._wide_x0(p)
-        boxes = res.boxes.reshape(-1, 3, 2)
+            nxt = self.problem(None, p1.q, since)
+            if nxt is None or rnd.left() <= 0.0:
+                return _Step(np.empty((0, 3, 2)), p1, True, p.t, list(p1.fix_t))
+            p1 = nxt
+
+    def _rejecting(self, p: HorizonProblem, boxes: Array) -> list[float]:
+        """The buffered fixes of ``p`` that reject every box of a finished answer (tested on its hull:
+        inclusion monotonicity), at most q of them; [] when the test names more (the hull itself is
+        then empty for C_relax and the flags name nothing)."""
+        if not boxes.shape[0] or p.q == 0:
+            return []
+        hc = p.horizon()
+        hc(iv.box_hull(boxes)[None])
+        rejected = hc.last_failed[0]
+        if rejected.sum() > p.q:
+            return []
+        return [float(t) for t in p.fix_t[rejected]]
+
+    def _finish(
+        self,
+        rnd: _Round,
+        t0: float,
+        full: float,
+        step: _Step | None,
+        p: HorizonProblem | None,
+        lineage: float | None,
+    ) -> PoseDomain:
+        """The round's pose; a finished answer's decisions (the fixes it names leave the buffer)."""
+        cfg = self.config
+        boxes = step.boxes.reshape(-1, 3, 2) if step is not None else np.empty((0, 3, 2))
         outliers: list[float] = []
-        if boxes.shape[0] and p is not None and p.q > 0:
-            # a fix rejecting the hull rejects every box in it (inclusion monotonicity): one call,
-            # conservative (a fix that only rejects each box separately is not named)
-            hc = p.horizon()
-            hc(iv.box_hull(boxes)[None])
-            rejected = hc.last_failed[0]
-            if rejected.sum() > p.q:
-                # only when the hull is itself empty for C_relax (a domain of unprocessed boxes cut
-                # by the deadline): the kernel stopped early and the flags name nothing
-                rejected[:] = False
-            outliers = [float(t) for t in p.fix_t[rejected]]
-            self.counts["outliers"] += len(outliers)
-            if cfg.drop_outliers:
-                for t in outliers:
+        if step is not None and boxes.shape[0]:
+            # the fixes that reject every box of the answer (cut or not: its boxes hold every pose the
+            # round allows, so this is a proof over them) are wrong if the answer holds the truth:
+            # outliers of a q-round, exclusions of a more relaxed one; they leave the buffer
+            named = step.excluded or self._rejecting(step.problem, boxes)
+            if step.excluded or step.problem.q > cfg.q:
+                rnd.dropped += named
+                self.counts["fixes_excluded"] += len(named)
+                for t in named:
                     self._remove_fix(t)
+            else:
+                outliers = named
+                self.counts["outliers"] += len(outliers)
+                if cfg.drop_outliers:
+                    for t in outliers:
+                        self._remove_fix(t)
         if not boxes.shape[0]:
             self.counts["empty"] += 1
-        o = p.o if p is not None else len(self.positions)
-        pose = self._pose(p.t if p is not None else float(self.odometry.array()[-1, 0]), boxes, o, res)
+        q_p = step.problem if step is not None else p
+        o = q_p.o if q_p is not None else len(self.positions)
+        t = q_p.t if q_p is not None else float(self.odometry.array()[-1, 0])
+        pose = self._pose(t, boxes, o, not (step is not None and step.finished))
+        self.last_round = (q_p, rnd.x0) if q_p is not None and rnd.x0 is not None else self.last_round
         elapsed = time.perf_counter() - t0
         pose.compute_ms = elapsed * 1e3
         if elapsed > full:
@@ -494,43 +704,32 @@ class RobustEstimator:
             self.reserve_s = min(0.3 * full, self.reserve_s + 1.5 * (elapsed - full) + 0.002)
         else:
             self.reserve_s *= 0.99
-        pose.workers_used, pose.workers_lost = used, lost
-        pose.outlier_t, pose.dropped_t = outliers, dropped
-        pose.fix_t = [float(t) for t in p.fix_t] if p is not None else []
+        pose.workers_used, pose.workers_lost = rnd.used, rnd.lost
+        pose.outlier_t, pose.dropped_t = outliers, rnd.dropped
+        used_t = step.fix_t if step is not None else (list(p.fix_t) if p is not None else [])
+        pose.fix_t = [float(x) for x in used_t]
+        pose.chain = lineage if boxes.shape[0] else None
         # how old the newest fix with a position is at the round's time: rounds also run on fixes
         # without one (a tunnel), on the horizon's older fixes; the pose must not pass for fresh then
         pose.age_s = max(pose.t - self.position_t, 0.0) if math.isfinite(self.position_t) else 0.0
-        if boxes.shape[0]:
-            self.last = pose
+        if step is not None and step.finished and not boxes.shape[0]:
+            self.counts["rounds_no_claim"] = self.counts.get("rounds_no_claim", 0) + 1
+        if (
+            self.last is not None
+            and self.last.chain is not None
+            and (not boxes.shape[0] or self.last.chain != lineage)
+        ):
+            self.ended.append(self.last.chain)  # rejected, or left for a new lineage: not adopted again
+        if boxes.shape[0] and (self.last is None or self.last.chain != lineage):
+            # a new lineage: the fixes solved inside the poses of any other never count again
+            self.positions.records = [r for r in self.positions.records if not r.prior or r.chain == lineage]
+        self.last = pose if boxes.shape[0] else None
         return pose
-
-    def _exclude(self, p: HorizonProblem, solver: Solver, deadline: float) -> list[float]:
-        """Fault exclusion when the q-relaxed set is empty: the fixes that a (q + k)-relaxed round
-        (k = 1, 2), started from the hull of every fix grown by the odometry since its time (the
-        newest fix may be the wrong one), names as rejecting its whole domain; [] when none does."""
-        cfg = self.config
-        span = np.stack([self._wide_x0(p, i) for i in range(p.o)])
-        x0 = iv.box_hull(span)
-        for k in (1, 2):
-            qk = p.q + k
-            if p.o - qk < cfg.min_fixes or time.perf_counter() >= deadline:
-                break
-            pk = dataclasses.replace(p, q=qk)
-            res = solver(pk, x0, max(0.5 * (deadline - time.perf_counter()), 1e-3))
-            boxes = res.boxes.reshape(-1, 3, 2)
-            if not boxes.shape[0]:
-                continue
-            hc = pk.horizon()
-            hc(iv.box_hull(boxes)[None])
-            rejected = hc.last_failed[0]
-            if 0 < rejected.sum() <= qk:
-                return [float(t) for t in p.fix_t[rejected]]
-        return []
 
     def _remove_fix(self, t: float) -> None:
         self.positions.records = [r for r in self.positions.records if r.t != t]
 
-    def _pose(self, t: float, boxes: Array, o: int, res: RoundResult) -> PoseDomain:
+    def _pose(self, t: float, boxes: Array, o: int, timed_out: bool) -> PoseDomain:
         cfg = self.config
         hull = iv.box_hull(boxes) if boxes.shape[0] else None
         point = None
@@ -546,7 +745,7 @@ class RobustEstimator:
             hull=None if hull is None else hull.reshape(-1),
             point=point,
             R=pose_risk(max(o, cfg.q + 1), cfg.q, self.r),
-            timed_out=res.timed_out,
+            timed_out=timed_out,
             o=o,
             q=cfg.q,
         )

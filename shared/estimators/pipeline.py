@@ -127,9 +127,24 @@ class HorizonStage:
         """A predictor's pose: one dead-reckoned off the map (flagged ``off_map``, with a domain) makes
         every buffered fix up to its time suspect (the positioner built them with the map): they are
         dropped, the rounds start again after it. The flagged poses without a claim (the predictor
-        gave up, or a new estimate is on probation) need the rounds: their fixes stay."""
+        gave up, or a new estimate is on probation) need the rounds: their fixes stay. Any other is
+        the prior of a horizon that has none (:meth:`adopt`)."""
         if off_map_reckoning(pose):
             self.off_map(pose.t)
+        else:
+            self.adopt(pose)
+
+    def adopt(self, pose: PoseDomain) -> bool:
+        """The predictor's pose as the prior while there is none (:meth:`RobustEstimator.adopt`)."""
+        if self.core.adopt(pose):
+            self.counters.inc("priors_adopted")
+            self.log.info(
+                "no last domain: the predictor's pose at t = %.3f s is the prior (lineage %s)",
+                pose.t,
+                pose.chain,
+            )
+            return True
+        return False
 
     def off_map(self, t: float) -> None:
         """The vehicle was off the map at ``t``: forget the fixes up to it."""

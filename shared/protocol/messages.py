@@ -275,6 +275,10 @@ class Fix(Message):
     hull: Box(3) | None = None
     boxes: Boxes(2)
     compute_ms: NonNeg = 0.0
+    # solved inside the pose prior (too few satellites to fix the position without it), and the
+    # lineage of that pose (``PoseDomain.chain``): evidence only for the domains of that lineage
+    prior: bool = False
+    chain: float | None = None
 
 
 class ProtectionLevels(_Model):
@@ -312,6 +316,9 @@ class PoseDomain(Message):
     dropped_t: Annotated[list[float], Field(max_length=256)] = []
     # and the data times of the fixes the round's horizon held (its inputs, for replays to compare)
     fix_t: Annotated[list[float], Field(max_length=256)] = []
+    # the lineage: the data time of the robust round this domain descends from without a restart
+    # (a round started from the fixes alone); fixes solved inside its poses count only in its rounds
+    chain: float | None = None
     # Gaussian estimators (cpf/pose, §II-C): the covariance of (e, n, ψ), row-major 3×3; the boxes are
     # then the point ± k·σ per axis, with the k the risk R stands for
     cov: Vector | None = None
