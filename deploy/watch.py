@@ -3,10 +3,13 @@ alarms, message rates and the odometry → pose latency measured here (arrival o
 arrival of the odometry sample of the same data time). ``setloc watch --fleet``: one line per
 vehicle of the stack (every vehicle with a live process), and the shared worker pool.
 
-The latency is the stack's, not the viewer's: arrival times are taken before a sample is decoded,
-the heavy robust domains (up to 20,000 boxes) are decoded only when the view is drawn (the newest
-one), and the samples of the view's first ``WARMUP_S`` seconds are left out (the ones queued while
-it subscribed would count its own start)."""
+The latency is the stack's, not the viewer's: it is the time between the two *puts* — the wall
+times their publishers' sessions stamped on the samples (HLC timestamps; on one host, one clock;
+across hosts, as synchronised as their clocks) — so that a viewer whose callbacks run late (a loaded
+host, its own start) does not count its own delay. A stack whose samples carry no timestamp is
+measured by arrival instead (taken before a sample is decoded); the heavy robust domains (up to
+20,000 boxes) are decoded only when the view is drawn (the newest one), and the samples of the
+view's first ``WARMUP_S`` seconds are left out."""
 
 from __future__ import annotations
 
@@ -76,7 +79,7 @@ class Watch:
         self.vehicle = vehicle
         self.lock = threading.Lock()
         self.arrivals: dict[str, collections.deque[float]] = {s: collections.deque() for s in STREAMS}
-        self.odom_at: collections.OrderedDict[float, float] = collections.OrderedDict()
+        self.odom_at: collections.OrderedDict[float, tuple[float | None, float]] = collections.OrderedDict()
         self.latency: collections.deque[float] = collections.deque(maxlen=2000)
         self.last: dict[str, object] = {}
         self.heavy = {s: Latest(bus, STREAMS[s]) for s in HEAVY}  # type: ignore[arg-type]
@@ -86,7 +89,7 @@ class Watch:
             if stream in self.heavy:
                 bus.subscribe_raw(key, self._on_heavy(stream))
             else:
-                bus.subscribe(key, model, self._on(stream), arrival=True)
+                bus.subscribe(key, model, self._on(stream), published=True)
 
     def _arrived(self, stream: str, now: float) -> None:
         q = self.arrivals[stream]
@@ -103,17 +106,21 @@ class Watch:
         return handle
 
     def _on(self, stream: str):
-        def handle(msg, _key: str, now: float) -> None:
+        def handle(msg, _key: str, now: float, put_at: float | None) -> None:
             with self.lock:
                 self._arrived(stream, now)
                 self.last[stream] = msg
+                # the publishers' put times when both samples carry them; the arrivals otherwise
+                at = (put_at, now)
                 if stream == "odom":
                     if now - self.t_start >= WARMUP_S:
-                        self.odom_at[msg.t] = now
+                        self.odom_at[msg.t] = at
                     while len(self.odom_at) > 400:
                         self.odom_at.popitem(last=False)
                 elif stream == "pose" and msg.t in self.odom_at:
-                    self.latency.append(now - self.odom_at[msg.t])
+                    (o_put, o_now), (p_put, p_now) = self.odom_at[msg.t], at
+                    stamped = o_put is not None and p_put is not None
+                    self.latency.append(p_put - o_put if stamped else p_now - o_now)  # type: ignore[operator]
 
         return handle
 

@@ -8,9 +8,10 @@ the exact facet contractor too with ``exact_road``) and emptied ones dropped; th
 A robust estimate for a past time is re-propagated ("caught up") through the buffered odometry from
 its data time to now and becomes the state. Ages count from the newest fix with a position (a
 round in a tunnel runs on the horizon's older fixes: its ``age_s`` says how old they are).
-Modes: ``initializing`` until the first robust estimate, ``robust`` for the first pose after one
-(of fixes younger than ``robust_mode_s``) and while that age is under ``robust_mode_s``,
-``predicting`` after that, ``degraded`` once it is over ``degraded_after_s``.
+Modes: ``initializing`` until the first robust estimate, ``robust`` while the age of its newest
+fix (now minus the fix's time, however late the round came) is under ``robust_mode_s``,
+``predicting`` after that, ``degraded`` once it is over ``degraded_after_s``: a round that comes
+late (a loaded host, stopped workers) never makes an old domain pass for robust.
 
 **Off the map.** When propagation and the road leave nothing (the domain empties), the map and the
 motion disagree: the vehicle drives where the map has no road (a street missing from it), or a robust
@@ -183,7 +184,6 @@ class Predictor:
         self.boxes: Array | None = None  # the state, at self.t
         self.t: float | None = None
         self.robust: PoseDomain | None = None  # the robust estimate the state derives from
-        self.fresh = False  # a robust estimate was taken since the last pose
         self.gaps = SampleGaps()
         self.valid_from = -math.inf  # the first sample after the last odometry gap: nothing before counts
         # the state every HISTORY_STEP_S of data time (an off-map start is among them)
@@ -203,6 +203,7 @@ class Predictor:
             "out_of_order": 0,
             "catch_ups": 0,
             "stale_robust": 0,
+            "robust_empty": 0,
             "emptied": 0,
             "odometry_gaps": 0,
         }
@@ -210,7 +211,7 @@ class Predictor:
     def reset(self) -> None:
         """Forget the state and the odometry buffer (the data clock changed, or odometry had a gap)."""
         self.odo = _Odo()
-        self.boxes, self.t, self.robust, self.fresh = None, None, None, False
+        self.boxes, self.t, self.robust = None, None, None
         self.valid_from = -math.inf
         self.history.clear()
         self.off_map_since, self.back_t = None, -math.inf
@@ -258,19 +259,23 @@ class Predictor:
         """Take a robust estimate (for a past time) as the state, caught up to now. False when it
         cannot be used: empty, older than the state's own robust estimate, or than the odometry buffer."""
         boxes = pose.boxes.reshape(-1, 3, 2)
-        if (
-            not boxes.shape[0]
-            or (self.robust is not None and pose.t <= self.robust.t)
-            or pose.t < self.valid_from  # from before an odometry gap: it cannot be carried to now
-        ):
-            self.counts["stale_robust"] += 1
+        if (self.robust is not None and pose.t <= self.robust.t) or pose.t < self.valid_from:
+            self.counts["stale_robust"] += 1  # older than the state's, or from before an odometry gap
+            return False
+        if not boxes.shape[0]:
+            # a round proven empty: no pose satisfies the fixes its horizon tolerates (the state's
+            # lineage among them): nothing is claimed until the next robust estimate
+            self.counts["robust_empty"] += 1
+            if self.boxes is not None and self.off_map_since is None:
+                self.boxes, self.t, self.robust = None, None, None
+                self.history.clear()
             return False
         if self.off_map_since is not None or min(pose.fix_t, default=pose.t) <= self.back_t:
             self.counts["off_map_refused"] += 1  # built with the map while the vehicle may have been off it
             return False
         boxes = iv.merge_boxes(np.array(boxes, dtype=float), self.config.max_boxes)
         if self.t is None or pose.t >= self.t:
-            self.boxes, self.t, self.robust, self.fresh = boxes, pose.t, pose, True
+            self.boxes, self.t, self.robust = boxes, pose.t, pose
             self._start_probation()
             return True
         rows = self._odometry_since(pose.t)
@@ -281,7 +286,7 @@ class Predictor:
         if not caught.shape[0]:
             self.counts["emptied"] += 1
             return False
-        self.boxes, self.t, self.robust, self.fresh = caught, float(rows[-1, 0]), pose, True
+        self.boxes, self.t, self.robust = caught, float(rows[-1, 0]), pose
         self.counts["catch_ups"] += 1
         self._start_probation()
         return True
@@ -357,7 +362,7 @@ class Predictor:
             return False
         while self.history and self.history[-1][0] > t0:  # built with the map since: suspect
             self.history.pop()
-        self.boxes, self.t, self.robust, self.fresh = free, t, pose, False
+        self.boxes, self.t, self.robust = free, t, pose
         self.off_map_since = t
         self.counts["off_map"] += 1
         return True
@@ -395,14 +400,12 @@ class Predictor:
         point, hull, pl = summary(kernel_array(boxes))
         # the age of the newest fix with a position: the robust estimate's own, plus since then
         age = max(self.t - self.robust.t, 0.0) + self.robust.age_s
-        fresh = self.fresh and self.robust.age_s <= self.config.robust_mode_s
-        mode: PoseMode = "robust" if fresh or age <= self.config.robust_mode_s else "predicting"
-        if (age > self.config.degraded_after_s and not fresh) or self.off_map_since is not None:
+        mode: PoseMode = "robust" if age <= self.config.robust_mode_s else "predicting"
+        if age > self.config.degraded_after_s or self.off_map_since is not None:
             mode = "degraded"
         probation = self._in_probation()
         if probation:  # a domain to look at, no claim: it may have been built off the map
             mode = "initializing"
-        self.fresh = False
         # built from values this code just made (finite, ordered): validated on receipt, not here, where
         # it would cost a tenth of a millisecond per sample
         return PoseDomain.model_construct(
@@ -420,4 +423,5 @@ class Predictor:
             off_map=self.off_map_since is not None or probation,
             o=self.robust.o,
             q=self.robust.q,
+            chain=self.robust.chain,
         )

@@ -143,6 +143,9 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         # process; setloc refuses payloads over MAX_PAYLOAD_BYTES anyway
         zc.insert_json5("transport/link/rx/max_message_size", str(ZENOH_MAX_MESSAGE_BYTES))
         given = set(BusConfig.model_fields)
+    # every sample carries its publisher's clock (HLC) at the put: a viewer measures the stack's
+    # latencies from these, not from when its own (maybe starved) callbacks ran
+    zc.insert_json5("timestamping/enabled", "true")
     values: list[tuple[str, str]] = []
     if "mode" in given:
         values.append(("mode", json.dumps(cfg.mode)))
@@ -171,6 +174,13 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         except zenoh.ZError as exc:
             raise BusError(f"Zenoh configuration {name}: {exc}") from None
     return zc
+
+
+def published_at(sample: zenoh.Sample) -> float | None:
+    """The wall time (s since the epoch) of the put that made ``sample``, from its HLC timestamp
+    (every setloc session stamps its puts); None for a sample without one."""
+    ts = sample.timestamp
+    return ts.get_time().timestamp() if ts is not None else None
 
 
 class BusError(RuntimeError):
@@ -383,10 +393,12 @@ class Bus:
         *,
         remote_only: bool = False,
         arrival: bool = False,
+        published: bool = False,
     ) -> zenoh.Subscriber:
         """Subscribe with decoding and validation; ``callback(msg, key)`` sees valid messages only
         (``arrival``: ``callback(msg, key, t_arrival)``, the sample's arrival in monotonic seconds,
-        taken before it was decoded).
+        taken before it was decoded; ``published``: ``callback(msg, key, t_arrival, t_published)``
+        too, the wall time of its publisher's put — :func:`published_at` — or None).
 
         ``model`` is either one message type or a function from the sample's key to its type (None
         drops the sample as unknown).
@@ -402,7 +414,9 @@ class Bus:
             if msg is None:
                 return
             self.received += 1
-            if arrival:
+            if published:
+                callback(msg, key, t_arrival, published_at(sample))  # type: ignore[call-arg]
+            elif arrival:
                 callback(msg, key, t_arrival)  # type: ignore[call-arg]
             else:
                 callback(msg, key)

@@ -11,8 +11,8 @@ it; the failed worker is not used again in this round and is counted lost. A wor
 a job unprocessed (its map still loading, or the job stale behind another) or with an error (a map
 it cannot fetch, a job it rejects) is not lost, only left out of the round. Jobs nobody took are
 solved in this process with what is left of the deadline. The union of every returned box is the
-round's subpaving: coarser where work was lost, never wrong. With no live worker the round is
-solved in this process.
+round's subpaving: coarser where work was lost, never wrong. With no live worker, or a budget too
+short for a job's round trip (twice the reply margin), the round is solved in this process.
 
 A worker that gave no reply (dead, frozen, or cut off by the network while its liveliness token
 outlives the link's lease) is *suspended*: later rounds do not wait for it. A probe thread asks each
@@ -144,9 +144,14 @@ class WorkerPool:
     def __call__(self, problem: HorizonProblem, x0: Array, budget_s: float) -> RoundResult:
         t0 = time.monotonic()
         deadline = t0 + budget_s
+        x0 = iv.as_boxes(np.asarray(x0, dtype=float))
+        x0 = x0[~iv.box_empty(x0)]
+        if not x0.shape[0]:  # nothing to solve: empty, and proven so
+            return RoundResult(x0, False, converged=True)
         workers = self.workers[: self.max_workers]
         self.counts["rounds"] += 1
-        if not workers:
+        if not workers or budget_s <= 2.0 * self.reply_margin_s:
+            # no worker, or no time for a job's round trip: the whole budget in this process
             self.counts["local_rounds"] += 1
             return self.local(problem, x0, budget_s)
         n_chunks = self.chunks_per_worker * len(workers)
@@ -161,7 +166,7 @@ class WorkerPool:
             done, frontier, n_pre = [pre.solution], pre.pending, pre.n_solution
             n_pre_processed = pre.n_processed
             if frontier.shape[0] == 0:  # solved (or empty) already
-                return RoundResult(pre.boxes, pre.timed_out, pre.n_processed)
+                return RoundResult(pre.boxes, pre.timed_out, pre.n_processed, converged=pre.converged)
             order = np.argsort(-iv.box_max_width(frontier / np.asarray(problem.eps)[:, None]))
             frontier = frontier[order]
             n = min(n_chunks, frontier.shape[0])  # interleaved: each job gets large and small boxes alike
@@ -176,7 +181,7 @@ class WorkerPool:
         results: list[Array] = []
         used: set[str] = set()
         lost: set[str] = set()
-        stats = {"processed": n_pre_processed, "timed_out": 0}
+        stats = {"processed": n_pre_processed, "timed_out": 0, "pending": 0}
         lock = threading.Lock()
 
         def run(worker: str) -> None:
@@ -217,6 +222,7 @@ class WorkerPool:
                         results.append(np.asarray(reply.boxes, dtype=float).reshape(-1, 3, 2))
                         stats["processed"] += reply.n_processed
                         stats["timed_out"] += int(reply.timed_out)
+                        stats["pending"] += reply.n_pending
                 if reply is None or reply.status != "solved":
                     # failed (lost), or not ready (a map loading, a backlog): another worker may take
                     # the job, or this process at the end; this worker sits the rest of the round out
@@ -241,6 +247,7 @@ class WorkerPool:
                 results.append(res.boxes)
                 stats["processed"] += res.n_processed
                 stats["timed_out"] += int(res.timed_out)
+                stats["pending"] += int(not res.converged)
             else:
                 left_whole = rest
         parts = [b for b in (*done, *results, *left_whole) if b.shape[0]]
@@ -257,4 +264,7 @@ class WorkerPool:
             n_processed=stats["processed"],
             workers_used=len(used),
             workers_lost=len(lost),
+            # every job solved to the end (none left whole, none with boxes pending): what one process
+            # with all the time would give, so that the round may decide on it
+            converged=not left_whole and stats["pending"] == 0,
         )
