@@ -14,6 +14,7 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m deploy.precompile
 	@touch $(STAMP)
 
 venv: $(STAMP)
@@ -39,7 +40,7 @@ test: $(STAMP)
 
 # make test without the tests marked slow (e2e stacks, paris-loop and Hong Kong evaluations)
 test-fast: $(STAMP)
-	@$(PY) -m pytest -m "not slow and not multihost"; code=$$?; \
+	@$(PY) -m pytest -m "not slow and not multihost and not realdata and not soak"; code=$$?; \
 	if [ $$code -eq 5 ]; then echo "make test-fast: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
 
 # the slower suite: several hosts (Linux network namespaces, root), TLS and access control, a fleet
@@ -78,7 +79,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 
 BENCHES := bench/bus_latency.py bench/sivia_gps.py bench/positioner.py bench/horizon.py bench/predictor.py bench/fleet.py \
-           bench/real_integrity.py bench/realtime.py bench/width.py bench/view.py
+           bench/real_integrity.py bench/realtime.py bench/width.py bench/view.py bench/budget.py
 
 # every bench, then docs/RESULTS.md's "Last JSON line" blocks rewritten from their last lines
 bench: $(STAMP) chromium

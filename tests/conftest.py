@@ -7,6 +7,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -24,6 +25,37 @@ def setloc_cli(*argv: str, timeout: float = 60) -> subprocess.CompletedProcess[s
     return subprocess.run(
         [sys.executable, "-m", "deploy.cli", *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout
     )
+
+
+class SetlocUp:
+    """``setloc up *argv`` running, its output read on a thread: ``lines``, and ``pids`` by process
+    name as the launcher reports them (``<name> is up (pid N)``)."""
+
+    def __init__(self, *argv: str) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", "up", *argv],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
+        self.lines: list[str] = []
+        self.pids: dict[str, int] = {}
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line)
+            if " is up (pid " in line:
+                name = line.split(" is up (pid ")[0].split()[-1]
+                self.pids[name] = int(line.rsplit("(pid ", 1)[1].split(")")[0])
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
 
 
 def free_port() -> int:
