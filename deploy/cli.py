@@ -306,6 +306,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         round_every_s=args.round_every,
         budget_s=args.budget,
+        fix_budget_s=args.fix_budget,
         workers=args.workers,
         round_latency_s=args.round_latency,
         fix_latency_s=args.fix_latency,
@@ -966,6 +967,9 @@ def parser() -> argparse.ArgumentParser:
         help="stated delay (s) from an epoch to its fix at the horizon (default: measured)",
     )
     ev.add_argument("--budget", type=_positive, default=0.4, help="compute budget of a robust round (s)")
+    ev.add_argument(
+        "--fix-budget", type=_positive, help="compute budget of the positioner per epoch (s; default 0.3)"
+    )
     ev.add_argument("--risk", type=float, default=1e-3, help="target pose risk R")
     ev.add_argument("--particles", type=int, default=3000, help="CPF particles")
     ev.add_argument("--jobs", type=_count, default=0, help="estimators run at once (default 0: one per core)")

@@ -43,6 +43,7 @@ class EvalSettings:
     duration_s: float | None = None
     round_every_s: float = 0.0  # 0: a round per fix, as live
     budget_s: float = 0.4
+    fix_budget_s: float | None = None  # the positioner's budget per epoch (None: its configured one)
     fix_latency_s: float | None = None  # None: the positioner's measured compute time
     round_latency_s: float | None = None  # None: the round's measured compute time
     workers: int = 0  # SIVIA worker processes over the bus (0: rounds solved in-process)
@@ -208,6 +209,8 @@ def _positioner_config(settings: EvalSettings, model, horizon_q: int = 1, **kw):
     if model is not None:  # bounds metres to tens of metres wide: boxes of 4 m
         extra = {"measurement_risk": settings.measurement_risk}
         kw.setdefault("eps", (4.0, 4.0, 4.0, 4.0))
+    if settings.fix_budget_s is not None:
+        kw.setdefault("budget_s", settings.fix_budget_s)
     return PositionerConfig(
         risk=position_risk_for(settings.R, settings.o, horizon_q), cn0_mask=settings.cn0_mask, **extra, **kw
     )
@@ -410,6 +413,7 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
             "o": settings.o,
             "q": settings.qs,
             "round_every_s": settings.round_every_s,
+            "fix_budget_s": settings.fix_budget_s,
             "fix_latency_s": settings.fix_latency_s,
             "round_latency_s": settings.round_latency_s,
             "workers": settings.workers,

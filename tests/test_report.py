@@ -102,12 +102,23 @@ def test_paris_loop_offline_table_one(tmp_path):
     within the binomial bound), available at every epoch after initialization, its rounds on their
     schedule, its errors within its confidence radius; the CPF tighter, and inconsistent."""
     out = tmp_path / "paris-loop"
-    # rounds every 6 s at a 0.2 s budget keep the suite short; the defaults are 2 s and 0.4 s
+    # rounds every 6 s keep the suite short (the default: a round per fix). Table I is the algorithm's,
+    # not the machine's: budgets no round or fix reaches, latencies stated (an idle run's, as live), so
+    # that the figures are the same under any load (what less compute costs: bench/budget.py)
     every = 6.0
     # (its foxglove.mcap, 34 s here, is left out: tests/test_foxglove.py checks one of a shorter eval)
     evaluate(
         EvalSettings(
-            "paris-loop", out, qs=[0, 1], cpf=True, round_every_s=every, budget_s=0.2, foxglove=False
+            "paris-loop",
+            out,
+            qs=[0, 1],
+            cpf=True,
+            round_every_s=every,
+            budget_s=5.0,
+            fix_budget_s=5.0,
+            round_latency_s=0.2,
+            fix_latency_s=0.05,
+            foxglove=False,
         ),
         False,
     )
@@ -130,8 +141,8 @@ def test_paris_loop_offline_table_one(tmp_path):
         assert f["epochs_before_start"] < 20 * 40, f"{name} started after 40 s"
         assert 0 < f["hpe_median_m"] <= f["hpe_p95_m"] <= f["hpe_max_m"], name
         assert f["hpe_mean_m"] <= f["hpe_max_m"], name
-    # the SMHF (seen: HPE mean 1.06 / 1.10 m, p95 2.3 / 2.9 m, max 4.3 / 7.6 m; radius p95 16 m;
-    # 132 rounds each; no miss)
+    # the SMHF (seen, q = 0 / 1: HPE mean 1.00 / 0.99 m, p95 2.3 / 2.2 m, max 5.6 / 6.3 m; radius p95
+    # 16.2 / 16.7 m; no miss)
     for name in ("smhf_q0", "smhf_q1"):
         f = saved[name]
         assert f["stated_risk"] == pytest.approx(1e-3), name
@@ -141,11 +152,8 @@ def test_paris_loop_offline_table_one(tmp_path):
         # the truth in every domain makes every error at most its radius, so in mean and percentile too
         if f["misses"] == 0:
             assert f["hpe_p95_m"] <= f["conf_radius_p95_m"] and f["hpe_mean_m"] <= f["conf_radius_mean_m"]
-        # the largest error: q = 0 excludes no wrong fix, and its first domains (3–4 fixes) are wide;
-        # at this 0.2 s budget which rounds are cut depends on the machine's load (q = 0 max seen:
-        # 4.3 m, and 19.1 m in 1 of 3 runs, its truth inside every domain)
-        max_hpe = 15.0 if name == "smhf_q1" else 25.0
-        assert f["hpe_mean_m"] < 2.0 and f["hpe_p95_m"] < 5.0 and f["hpe_max_m"] < max_hpe, name
+        assert f["hpe_mean_m"] < 2.0 and f["hpe_p95_m"] < 5.0 and f["hpe_max_m"] < 15.0, name
+        assert f["rounds_timed_out"] == 0, f"{name}: a round cut by a budget meant to be out of reach"
         assert f["conf_radius_p95_m"] < 25.0, name
         # a round at most every `every` s of data once started, each on a fix: nearly as many as fit
         running_s = saved["duration_s"] - f["epochs_before_start"] / 20

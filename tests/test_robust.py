@@ -121,17 +121,18 @@ def test_heading_branches():
 
 
 def test_rounds_that_overrun_teach_the_next_ones_to_end_in_time(offline_run):
-    """A host that adds a fixed tail after the solvers (here 40 ms) makes the first round late; the
-    next rounds keep that time back and end within the budget. The solver stands in for one that uses
-    all the time it is given and returns the whole initial domain (a budget-stopped SIVIA's pending
-    boxes): the round's timing is then the estimator's alone, not how far a real SIVIA got. It keeps
+    """A host that adds a fixed tail after the solvers (here 20 ms a call; a cut round calls them twice,
+    its restart hedging the cut step: 40 ms a round) makes the first round late; the next rounds keep
+    that time back and end within the budget. The solver stands in for one that uses all the time it
+    is given and returns the whole initial domain (a budget-stopped SIVIA's pending boxes): the
+    round's timing is then the estimator's alone, not how far a real SIVIA got. It keeps
     the CPU busy meanwhile, as a solver does: after an idle sleep this VM runs the next milliseconds
     of Python several times slower (cold caches), which would add its own tail."""
     run, _ = offline_run("paris-short")
     est = RobustEstimator(run.scenario.odometry.bounds(), None, RobustConfig())
 
     def slow_host(p, x0, budget_s):
-        end = time.perf_counter() + budget_s + 0.04  # all its time, and a tail
+        end = time.perf_counter() + budget_s + 0.02  # all its time, and a tail
         while time.perf_counter() < end:
             pass
         return RoundResult(x0[None].copy(), timed_out=True)
@@ -153,7 +154,7 @@ def test_rounds_that_overrun_teach_the_next_ones_to_end_in_time(offline_run):
             break
     assert len(late) == 12 and est.counts["overruns"] >= 1
     assert not any(late[3:]), f"rounds still late after learning: {late}"
-    assert est.counts["overruns"] <= 3 and 0.04 < est.reserve_s <= 0.3 * 0.15
+    assert est.counts["overruns"] <= 3 and 0.02 < est.reserve_s <= 0.3 * 0.15
 
 
 def test_a_wrong_new_fix_excluded_at_q0_keeps_the_prior(offline_run):

@@ -8,8 +8,6 @@ Prints the RSS of every process and the counts."""
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -20,7 +18,7 @@ import pytest
 from shared.intervals.interval import pose_contains
 from shared.protocol import keys
 from shared.protocol.messages import PoseDomain, ServiceStatus, Truth
-from tests.conftest import ROOT
+from tests.conftest import ROOT, SetlocUp
 from tests.test_hostile import rss_mb
 from tests.test_stack_e2e import recording_counts
 
@@ -55,34 +53,16 @@ def test_the_stack_runs_for_its_soak_time(bus, endpoint, tmp_path: Path, wait_fo
 
     bus.subscribe(keys.stream(V, "truth"), Truth, on_truth)
     bus.subscribe(keys.stream(V, "pose"), PoseDomain, on_pose)
-    up = subprocess.Popen(
-        [
-            *(sys.executable, "-m", "deploy.cli", "up", "--stack", str(stack), "--scenario", "paris-loop"),
-            *("--record", "--run-dir", str(run_dir), "--duration", str(SOAK_S), "--quiet"),
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    up = SetlocUp(
+        *("--stack", str(stack), "--scenario", "paris-loop"),
+        *("--record", "--run-dir", str(run_dir), "--duration", str(SOAK_S), "--quiet"),
     )
-    lines: list[str] = []
-    pids: dict[str, int] = {}
-
-    def read() -> None:
-        for line in up.stdout:
-            lines.append(line)
-            if " is up (pid " in line:
-                name = line.split(" is up (pid ")[0].split()[-1]
-                pids[name] = int(line.rsplit("(pid ", 1)[1].split(")")[0])
-
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
+    lines, pids = up.lines, up.pids
     assert wait_for(lambda: "stack is up" in "".join(lines), timeout=180), "".join(lines)
     t0 = time.monotonic()
     rss: dict[str, list[tuple[float, float]]] = {n: [] for n in pids}
     statuses: dict[str, ServiceStatus] = {}
-    while time.monotonic() - t0 < SOAK_S - 15.0 and up.poll() is None:
+    while time.monotonic() - t0 < SOAK_S - 15.0 and up.proc.poll() is None:
         for name, pid in pids.items():
             rss[name].append((time.monotonic() - t0, rss_mb(pid)))
         time.sleep(min(30.0, max(1.0, SOAK_S - 15.0 - (time.monotonic() - t0))))
@@ -90,8 +70,8 @@ def test_the_stack_runs_for_its_soak_time(bus, endpoint, tmp_path: Path, wait_fo
         statuses[st.service] = st
     for _, st in bus.get(f"{keys.ROOT}/{keys.POOL}/status/**", ServiceStatus, timeout=5):
         statuses[f"{st.service}_{st.instance}"] = st
-    assert up.wait(timeout=120) == 0, "".join(lines[-40:])
-    reader.join(timeout=5)
+    assert up.proc.wait(timeout=120) == 0, "".join(lines[-40:])
+    up.reader.join(timeout=5)
     out = "".join(lines)
     assert "run was healthy" in out, out[-3000:]
     # memory flat after warm-up
