@@ -68,6 +68,7 @@ class ProcessSpec(BaseModel):
     ends_run: bool = False  # when this process exits with code 0, the run is complete: stop the stack
     max_restarts: int = Field(3, ge=0)
     stop_timeout_s: float = Field(5.0, gt=0)
+    ready_timeout_s: float | None = Field(None, gt=0)  # its own start-up limit (None: `--ready-timeout`)
     record: bool = False  # a recording process: started only when the run is recorded
 
     @property
@@ -157,6 +158,7 @@ class Launcher:
         self.pose_gap_s = pose_gap_s
         self._pose_lock = threading.Lock()
         self._last_pose: dict[str, float] = {}  # vehicle → monotonic time of its last pose
+        self._last_put: dict[str, float | None] = {}  # vehicle → its last pose's put time (HLC)
         self._pose_gaps: dict[str, list[float]] = {}  # vehicle → the gaps over pose_gap_s (s)
         self._stopped: set[str] = set()  # vehicles whose pose stream is stopped now
         self.vehicle = keys.check_vehicle(vehicle)
@@ -242,7 +244,8 @@ class Launcher:
 
     def _wait_ready(self, bus: Bus, child: Child, stop: threading.Event) -> None:
         assert child.proc is not None
-        deadline = time.monotonic() + self.ready_timeout_s
+        limit = child.spec.ready_timeout_s or self.ready_timeout_s
+        deadline = time.monotonic() + limit
         while child.ready_key is not None:
             if child.proc.poll() is not None:
                 child.state, child.exit_code = "failed", child.proc.returncode
@@ -258,7 +261,7 @@ class Launcher:
                 child.state = "failed"
                 raise StackError(
                     f"{child.label} did not announce liveliness on {child.ready_key} within "
-                    f"{self.ready_timeout_s:g} s; its last lines:\n{self._last_lines(child)}"
+                    f"{limit:g} s; its last lines:\n{self._last_lines(child)}"
                 )
             time.sleep(0.05)
         child.state = "running"
@@ -323,7 +326,7 @@ class Launcher:
                 self._report()
                 return 2
             self.say(f"stack is up ({len(self.children)} processes); Ctrl-C stops it")
-            bus.subscribe(f"{keys.ROOT}/*/pose", PoseDomain, self._on_pose)
+            bus.subscribe(f"{keys.ROOT}/*/pose", PoseDomain, self._on_pose, published=True)
             t_end = time.monotonic() + duration_s if duration_s else None
             while not stop.is_set():
                 if t_end is not None and time.monotonic() >= t_end:
@@ -366,16 +369,19 @@ class Launcher:
                 continue
             self.say(f"Foxglove recording: {path} ({sum(counts.values())} messages, {len(counts)} channels)")
 
-    def _on_pose(self, pose: PoseDomain, key: str) -> None:
+    def _on_pose(self, pose: PoseDomain, key: str, now: float, put: float | None) -> None:
+        """A pose arrived (``now``, monotonic) that its publisher put at ``put`` (HLC wall time). A
+        stop is seen in arrival time; its length is measured between the puts, when both have one,
+        so that a late delivery (a loaded host) does not shorten or lengthen it."""
         vehicle = keys.parse(key)[0]
-        now = time.monotonic()
         with self._pose_lock:
-            last = self._last_pose.get(vehicle)
-            self._last_pose[vehicle] = now
+            last, last_put = self._last_pose.get(vehicle), self._last_put.get(vehicle)
+            self._last_pose[vehicle], self._last_put[vehicle] = now, put
             if vehicle in self._stopped and last is not None:
                 self._stopped.discard(vehicle)
-                self._pose_gaps.setdefault(vehicle, []).append(now - last)
-                self.say(f"pose stream of {vehicle} resumed after {now - last:.1f} s (t = {pose.t:.2f} s)")
+                gap = put - last_put if put is not None and last_put is not None else now - last
+                self._pose_gaps.setdefault(vehicle, []).append(gap)
+                self.say(f"pose stream of {vehicle} resumed after {gap:.1f} s (t = {pose.t:.2f} s)")
 
     def _feeding(self, vehicle: str) -> bool:
         """Whether a process that ends the run for ``vehicle`` (its feeder) still runs."""

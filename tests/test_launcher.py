@@ -19,6 +19,7 @@ ROUTER = """
 name = "router"
 cmd = ["python", "-m", "deploy.cli", "router"]
 ready = "setloc/pool/alive/router/0"
+ready_timeout_s = 60  # its own: the tests' short --ready-timeout is for the process under test
 """
 
 
