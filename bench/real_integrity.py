@@ -26,50 +26,17 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.lib.real_data import held_out_exceedance, sources  # noqa: E402
 from deploy.calibrate import CalibrationSource, calibrate  # noqa: E402
-from shared.gnss.error_model import ErrorModel, run_residuals  # noqa: E402
+from shared.gnss.error_model import ErrorModel  # noqa: E402
 from shared.integrity.risk import misses_allowed  # noqa: E402
 
 R = 1e-3
-STATIONS = {
-    "0759": (-3976219.5082, 3382372.5671, 3652512.9849),
-    "3040": (-3978242.4348, 3382841.1715, 3649902.7667),
-}
 TARGET_BOX_M = 15.0
 TARGET_AVAILABILITY = 0.95
-
-
-def sources(data: Path) -> dict[str, CalibrationSource]:
-    g = data / "gnss"
-    hk, st, be, geo = g / "hk-tst-drive", g / "hk-tst-static", g / "berlin-potsdamer-platz", g / "rtklib-gsi"
-    out = {
-        "hong-kong": CalibrationSource(
-            "rinex", obs=hk / "COM3_190428_124409.obs", nav=[hk / "hksc1180.19n", hk / "hksc1180.19b"],
-            truth=hk / "groundTruth_TST.csv",
-        ),
-        "hong-kong-static": CalibrationSource(
-            "rinex", obs=st / "2020_06_03_TST_03.obs", nav=[st / "hksc155d.20n", st / "hksc155d.20b"],
-            truth=st / "groundTruth_TST.csv",
-        ),
-        "berlin": CalibrationSource(
-            "smartloc", smartloc=be / "Berlin_Potsdamer_Platz_Input.txt",
-            truth=be / "Berlin_Potsdamer_Platz_GT.txt",
-        ),
-    }  # fmt: skip
-    for name, ref in STATIONS.items():
-        out[f"geonet-{name}"] = CalibrationSource(
-            "rinex",
-            obs=geo / f"{name}0920.05o",
-            nav=[geo / f"{name}0920.05n"],
-            reference_ecef=ref,
-            systems=("G",),
-        )
-    return out
 
 
 #: (evaluated, model learned from, kind)
@@ -94,21 +61,6 @@ def eval_args(name: str, src: CalibrationSource, duration: float | None) -> list
         return [*base, "--systems", "G,C", "--truth", str(src.truth), "--no-map", "--q", "0"]
     return [*base, "--systems", "G,C", "--truth", str(src.truth), "--odometry-from-truth",
             "--flat-height", "3", "6", "--q", "1", "--cpf", "--wls", *dur]  # fmt: skip
-
-
-def held_out_exceedance(
-    model: ErrorModel, src: CalibrationSource, risks=(0.1, 0.05, 0.01)
-) -> dict[str, float]:
-    """Share of the evaluated data's residuals (C/N0 ≥ 35 dB-Hz) outside the model's bounds at each risk."""
-    run = src.run()
-    res = run_residuals(run.epochs, run.truth)
-    used = res.cn0 >= 35.0
-    out = {}
-    for p in risks:
-        lo, hi = model.bounds(res.system, res.cn0, res.elevation, p)
-        ok = np.isfinite(lo) & used
-        out[f"{p:g}"] = float((((res.value < lo) | (res.value > hi)) & ok).sum() / max(ok.sum(), 1))
-    return out
 
 
 def fixes(p: dict | None) -> dict | None:

@@ -1,0 +1,107 @@
+"""The real recordings of ``../shared/data`` as calibration sources, and the drives as the
+evaluation builds them (a height plane; Hong Kong's odometry from its truth), for the real-data
+benchmarks. Each drive is evaluated with the model learned from the other."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from deploy.calibrate import CalibrationSource, calibrate
+from shared.gnss.error_model import ErrorModel, run_residuals
+
+STATIONS = {
+    "0759": (-3976219.5082, 3382372.5671, 3652512.9849),
+    "3040": (-3978242.4348, 3382841.1715, 3649902.7667),
+}
+
+#: the drives: (evaluated, model learned from, the height plane (H, DH) of its evaluation)
+DRIVES = {"hong-kong": ("berlin", (3.0, 6.0)), "berlin": ("hong-kong", (0.0, 5.0))}
+
+
+def sources(data: Path) -> dict[str, CalibrationSource]:
+    """Every recording with truth under ``data`` (``../shared/data``), by name."""
+    g = data / "gnss"
+    hk, st, be, geo = g / "hk-tst-drive", g / "hk-tst-static", g / "berlin-potsdamer-platz", g / "rtklib-gsi"
+    out = {
+        "hong-kong": CalibrationSource(
+            "rinex", obs=hk / "COM3_190428_124409.obs", nav=[hk / "hksc1180.19n", hk / "hksc1180.19b"],
+            truth=hk / "groundTruth_TST.csv",
+        ),
+        "hong-kong-static": CalibrationSource(
+            "rinex", obs=st / "2020_06_03_TST_03.obs", nav=[st / "hksc155d.20n", st / "hksc155d.20b"],
+            truth=st / "groundTruth_TST.csv",
+        ),
+        "berlin": CalibrationSource(
+            "smartloc", smartloc=be / "Berlin_Potsdamer_Platz_Input.txt",
+            truth=be / "Berlin_Potsdamer_Platz_GT.txt",
+        ),
+    }  # fmt: skip
+    for name, ref in STATIONS.items():
+        out[f"geonet-{name}"] = CalibrationSource(
+            "rinex",
+            obs=geo / f"{name}0920.05o",
+            nav=[geo / f"{name}0920.05n"],
+            reference_ecef=ref,
+            systems=("G",),
+        )
+    return out
+
+
+def missing(srcs: dict[str, CalibrationSource], names=None) -> list[str]:
+    """The sources (of ``names``, default all) whose files are not there."""
+    names = list(srcs) if names is None else names
+    return [n for n in names if not all(f.is_file() for f in srcs[n].measurement_files())]
+
+
+def held_out_exceedance(
+    model: ErrorModel, src: CalibrationSource, risks=(0.1, 0.05, 0.01)
+) -> dict[str, float]:
+    """Share of the evaluated data's residuals (C/N0 ≥ 35 dB-Hz) outside the model's bounds at each risk."""
+    run = src.run()
+    res = run_residuals(run.epochs, run.truth)
+    used = res.cn0 >= 35.0
+    out = {}
+    for p in risks:
+        lo, hi = model.bounds(res.system, res.cn0, res.elevation, p)
+        ok = np.isfinite(lo) & used
+        out[f"{p:g}"] = float((((res.value < lo) | (res.value > hi)) & ok).sum() / max(ok.sum(), 1))
+    return out
+
+
+def learn(src: CalibrationSource, **kw) -> ErrorModel:
+    """The error model of one source (``setloc calibrate``'s rule), quietly."""
+    model, _ = calibrate([src], progress=lambda _msg: None, **kw)
+    return model
+
+
+def drive_run(name: str, src: CalibrationSource, model: ErrorModel, duration_s: float | None = None):
+    """A drive as ``setloc eval`` builds it: the smartLoc drive with the model's odometry bounds, the
+    Hong Kong RINEX drive (GPS + BeiDou) with odometry from its truth; both on their height plane."""
+    plane = DRIVES[name][1]
+    if src.kind == "smartloc":
+        from sim_feeder.smartloc import read_smartloc
+
+        odo = model.odometry
+        return read_smartloc(
+            src.smartloc,
+            src.truth,
+            flat_height=plane,
+            duration_s=duration_s,
+            bounds=odo.bounds() if odo is not None else None,
+        )
+    from sim_feeder.receiver import ReplaySettings, build_replay
+
+    return build_replay(
+        ReplaySettings(
+            obs=src.obs,
+            nav=list(src.nav),
+            truth=src.truth,
+            odometry_from_truth=True,
+            flat_height=plane,
+            systems=("G", "C"),
+            duration_s=duration_s,
+            reference_ecef=np.array(src.reference_ecef) if src.reference_ecef else None,
+        )
+    )
