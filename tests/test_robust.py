@@ -154,7 +154,7 @@ def test_rounds_that_overrun_teach_the_next_ones_to_end_in_time(offline_run):
             break
     assert len(late) == 12 and est.counts["overruns"] >= 1
     assert not any(late[3:]), f"rounds still late after learning: {late}"
-    assert est.counts["overruns"] <= 3 and 0.02 < est.reserve_s <= 0.5 * 0.15
+    assert est.counts["overruns"] <= 3 and 0.02 < est.reserve_s <= 0.3 * 0.15
 
 
 def test_a_wrong_new_fix_excluded_at_q0_keeps_the_prior(offline_run):

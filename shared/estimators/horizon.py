@@ -545,7 +545,7 @@ class RobustEstimator:
 
         The round ends within ``budget_s``: its solvers get the budget less :attr:`reserve_s`, which
         grows by 1.5 times the overrun (+ 2 ms) of a round that ended late and decays by 1 % a round
-        otherwise (at most half the budget), so that a loaded host still gets its poses on time.
+        otherwise (at most 30 % of the budget), so that a loaded host still gets its poses on time.
         """
         cfg = self.config
         t0 = time.perf_counter()
@@ -701,7 +701,7 @@ class RobustEstimator:
         pose.compute_ms = elapsed * 1e3
         if elapsed > full:
             self.counts["overruns"] += 1
-            self.reserve_s = min(0.5 * full, self.reserve_s + 1.5 * (elapsed - full) + 0.002)
+            self.reserve_s = min(0.3 * full, self.reserve_s + 1.5 * (elapsed - full) + 0.002)
         else:
             self.reserve_s *= 0.99
         pose.workers_used, pose.workers_lost = rnd.used, rnd.lost
