@@ -379,7 +379,8 @@ class Launcher:
             self._last_pose[vehicle], self._last_put[vehicle] = now, put
             if vehicle in self._stopped and last is not None:
                 self._stopped.discard(vehicle)
-                gap = put - last_put if put is not None and last_put is not None else now - last
+                stamped = put is not None and last_put is not None and put >= last_put  # one clock, in order
+                gap = put - last_put if stamped else now - last  # type: ignore[operator]
                 self._pose_gaps.setdefault(vehicle, []).append(gap)
                 self.say(f"pose stream of {vehicle} resumed after {gap:.1f} s (t = {pose.t:.2f} s)")
 
