@@ -87,12 +87,20 @@ def test_the_demo_stack_under_load_and_with_its_workers_stopped(tmp_path: Path, 
     # the workers' stop: the rounds during it lose them (or run without them), and the monitor says so
     assert stopped_wall is not None
     a, b = stopped_wall
-    during = [m for tw, m in rounds if a <= tw <= b + 2.0]
-    alarms = collections.Counter(x for tw, m in integrity if a <= tw <= b + 5.0 for x in m.alarms)
+    # a stopped worker cannot answer: no round that began after the stop (recorded 1 s after it: a
+    # round's budget and the recorder's lag) uses one until SIGCONT. They are lost by the first round
+    # that asks them, or were suspended already (a worker too slow to answer under the load is
+    # suspended until it answers the pool's probe again).
+    during = [m for tw, m in rounds if a <= tw <= b]
     assert during, "no round while the workers were stopped"
-    assert any(m.workers_lost for m in during) or all(m.workers_used == 0 for m in during[1:]), [
-        (m.workers_used, m.workers_lost) for m in during[:5]
-    ]
+    served = [(round(tw - a, 2), m.workers_used) for tw, m in rounds if a + 1.0 <= tw <= b and m.workers_used]
+    assert not served, served
+    # the monitor says so: the workers' heartbeats stop (gone), or the rounds lost them
+    alarms = collections.Counter(x for tw, m in integrity if a <= tw <= b + 5.0 for x in m.alarms)
+    assert any(x.startswith("gone:sivia_worker") or x == "workers_lost" for x in alarms), dict(alarms)
+    # resumed, the workers answer the pool's probe and serve rounds again
+    after = [m for tw, m in rounds if b < tw <= b + 15.0]
+    assert not after or any(m.workers_used for m in after), [(m.workers_used, m.workers_lost) for m in after]
     modes = collections.Counter(p.mode for _, p in poses)
     cut = sum(m.timed_out for _, m in rounds)
     late = sum(m.compute_ms > 400.0 for _, m in rounds)
