@@ -73,8 +73,12 @@ def test_three_vehicles_share_one_pool_fairly(tmp_path):
         rounds = [p for _, p in run.stream("pose/robust")]
         truth = {round(m.t, 3): m for _, m in run.stream("truth")}
         assert rounds, f"{v}: no robust round"
-        late = [p.compute_ms for p in rounds if p.compute_ms > BUDGET_MS * 1.25 + 30.0]  # generous
-        assert not late, f"{v}: rounds over their deadline: {late}"
+        late = [  # generous; which round, and how it ran, for the finding
+            (i, round(p.t, 2), round(p.compute_ms), p.timed_out, p.workers_used, p.workers_lost)
+            for i, p in enumerate(rounds)
+            if p.compute_ms > BUDGET_MS * 1.25 + 30.0
+        ]
+        assert not late, f"{v}: rounds over their deadline (index, t, ms, cut, workers used, lost): {late}"
         for p in rounds:
             if p.boxes.shape[0]:
                 tr = truth[round(p.t, 3)]
