@@ -29,8 +29,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.lib.real_data import held_out_exceedance, sources  # noqa: E402
-from deploy.calibrate import CalibrationSource, calibrate  # noqa: E402
+from bench.lib.real_data import held_out_exceedance, learn, sources  # noqa: E402
+from deploy.calibrate import CalibrationSource  # noqa: E402
 from shared.gnss.error_model import ErrorModel  # noqa: E402
 from shared.integrity.risk import misses_allowed  # noqa: E402
 
@@ -101,7 +101,7 @@ def main() -> int:
             path = Path(scratch) / f"{learned}.toml"
             # a station's C/N0 is not in its file (all 45 dB-Hz): one bin, not two elevation bins
             extra = {"elevation_edges": []} if learned.startswith("geonet") else {}
-            model, _ = calibrate([srcs[learned]], progress=lambda _msg: None, **extra)
+            model = learn(srcs[learned], **extra)
             model.save(path)
             models[learned] = path
             console.print(f"model {learned}: {len(model.bins)} bins, {model.describe()}")

@@ -44,7 +44,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.lib.real_data import DRIVES, drive_run, held_out_exceedance, learn, missing, sources  # noqa: E402
+from bench.lib.real_data import (  # noqa: E402
+    DRIVES,
+    drive_run,
+    held_out_exceedance,
+    learn,
+    missing,
+    replay_settings,
+    sources,
+)
 from shared.estimators.positioner import Positioner  # noqa: E402
 from shared.gnss.error_model import TruthTable  # noqa: E402
 from shared.integrity.metrics import radius_in_box  # noqa: E402
@@ -233,17 +241,7 @@ def horizon(name: str, src, model_path: Path, window_s: float | None, out: Path,
     if src.kind == "smartloc":
         settings = EvalSettings(name, out, smartloc=(src.smartloc, src.truth), flat_height=plane, **common)
     else:
-        from sim_feeder.receiver import ReplaySettings
-
-        replay = ReplaySettings(
-            obs=src.obs,
-            nav=list(src.nav),
-            truth=src.truth,
-            odometry_from_truth=True,
-            flat_height=plane,
-            systems=("G", "C"),
-            duration_s=window_s,
-        )
+        replay = replay_settings(name, src, window_s)
         settings = EvalSettings(name, out, replay=replay, **common)
     settings.measured_files = src.measurement_files()
     evaluate(settings, show_progress=False)

@@ -91,17 +91,23 @@ def drive_run(name: str, src: CalibrationSource, model: ErrorModel, duration_s: 
             duration_s=duration_s,
             bounds=odo.bounds() if odo is not None else None,
         )
-    from sim_feeder.receiver import ReplaySettings, build_replay
+    from sim_feeder.receiver import build_replay
 
-    return build_replay(
-        ReplaySettings(
-            obs=src.obs,
-            nav=list(src.nav),
-            truth=src.truth,
-            odometry_from_truth=True,
-            flat_height=plane,
-            systems=("G", "C"),
-            duration_s=duration_s,
-            reference_ecef=np.array(src.reference_ecef) if src.reference_ecef else None,
-        )
+    return build_replay(replay_settings(name, src, duration_s))
+
+
+def replay_settings(name: str, src: CalibrationSource, duration_s: float | None = None):
+    """The replay of a RINEX drive as ``setloc eval`` takes it (GPS + BeiDou, odometry from its
+    truth, on its height plane)."""
+    from sim_feeder.receiver import ReplaySettings
+
+    return ReplaySettings(
+        obs=src.obs,
+        nav=list(src.nav),
+        truth=src.truth,
+        odometry_from_truth=True,
+        flat_height=DRIVES[name][1],
+        systems=("G", "C"),
+        duration_s=duration_s,
+        reference_ecef=np.array(src.reference_ecef) if src.reference_ecef else None,
     )
