@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pytest
 
+from deploy.evaluate import MODEL_EPS_SHARE
 from shared.estimators.horizon import RobustConfig, RobustEstimator, RoundResult, _heading_shift
 from shared.estimators.pipeline import robust_rounds
 from shared.integrity.risk import misses_allowed
@@ -174,3 +175,31 @@ def test_a_wrong_new_fix_excluded_at_q0_keeps_the_prior(offline_run):
     area = [float(np.prod(r.widths[:2])) for r in (before, after)]
     # from the prior: about the last domain (+3 % here); from the wide domain it would be +23 %
     assert area[1] <= 1.1 * area[0], f"the round after the exclusion started wide: {area}"
+
+
+def test_rounds_over_fixes_hundreds_of_metres_wide_finish_at_an_eps_matched_to_them(offline_run):
+    """On a real street the fixes are 100–300 m boxes. At ε = 0.5 m / 2° a round over them cannot
+    finish in any budget (its boundary alone is thousands of boxes per heading slice) and a cut
+    round cannot decide; ε scaled with the fixes (``eps_share``, as ``setloc eval`` sets it with a
+    learned model) finishes them, still holding the
+    truth, and its answer is no wider than the cut one."""
+    run, _ = offline_run("paris-short")
+    rounds: dict[float, list] = {}
+    for share in (0.0, MODEL_EPS_SHARE):
+        cfg = RobustConfig(q=1, eps_share=share, density=0.1)  # as bench/real_width.py: 300 m boxes
+        fixes = clean_fixes(run, cfg.r, half=150.0)
+        recs = robust_rounds(run, fixes, cfg, every=2, budget_s=0.5)
+        rounds[share] = [r for _, r in zip(range(8), recs, strict=False)]
+    fine, scaled = rounds[0.0], rounds[MODEL_EPS_SHARE]
+    assert len(fine) == len(scaled) == 8
+    assert all(r.inside for r in fine + scaled), "a round lost the truth"
+    finished = [not r.pose.timed_out for r in scaled]
+    print(
+        f"fixes 300 m wide: rounds finished at ε 0.5 m {sum(not r.pose.timed_out for r in fine)}/8, "
+        f"scaled {sum(finished)}/8; area median "
+        f"{np.median([np.prod(r.widths[:2]) for r in fine]):.0f} → "
+        f"{np.median([np.prod(r.widths[:2]) for r in scaled]):.0f} m²"
+    )
+    assert sum(finished) >= 6, finished
+    area = [float(np.median([np.prod(r.widths[:2]) for r in recs])) for recs in (fine, scaled)]
+    assert area[1] <= 1.05 * area[0], area

@@ -91,6 +91,14 @@ class RobustConfig(BaseModel):
     #: of reflections are alike where the antenna is alike (the simulator draws them per 15 m cell)
     spacing_m: float = Field(15.0, ge=0.0)
     eps: tuple[float, float, float] = (0.5, 0.5, math.radians(2.0))
+    #: ε grows with the fixes: at least this share of the buffered fixes' median width (e, n), the
+    #: heading's by the same factor up to ``eps_heading_max`` (0: ε fixed, the default; ``setloc eval``
+    #: with a learned error model uses 1/32). A finer ε than the fixes warrant only spends the budget
+    #: on boxes the answer cannot use: over fixes hundreds of metres wide (a real street) no round
+    #: finished at 0.5 m, and only a finished round decides; ε changes the answer's precision, never
+    #: its soundness (Alg. 2 keeps every box it cannot reject)
+    eps_share: float = Field(0.0, ge=0.0, le=1.0)
+    eps_heading_max: float = Field(math.radians(10.0), gt=0.0)
     heading_first_below: float = Field(math.radians(5.0), gt=0.0)  # bisect ψ first while wider
     budget_s: float = Field(0.4, gt=0.0)
     max_boxes: int = Field(20000, ge=16, le=20000)
@@ -464,20 +472,35 @@ class RobustEstimator:
         recs = [r for r in self.positions.records if lo <= r.t <= t_now and r.counts_for(chain)]
         if len(recs) < need:
             return None
+        fixes = np.array([r.box for r in recs])
         return HorizonProblem(
             t=t_now,
             odom=odo,
             bounds=self.bounds,
             fix_t=np.array([r.t for r in recs]),
-            fixes=np.array([r.box for r in recs]),
+            fixes=fixes,
             q=q,
-            eps=np.array(cfg.eps),
+            eps=self._eps(fixes),
             heading_first_below=cfg.heading_first_below,
             macro=cfg.macro,
             raster_cell=cfg.raster_cell,
             map_id=self.map_id,
             method=cfg.method,
         )
+
+    def _eps(self, fixes: Array) -> Array:
+        """The round's ε (e, n, ψ): the configured one, scaled up so that the position's is at least
+        ``eps_share`` of the fixes' median width (o, 2, 2), the heading's by the same factor (at most
+        ``eps_heading_max``, never below the configured one)."""
+        cfg = self.config
+        eps = np.array(cfg.eps, dtype=float)
+        if cfg.eps_share <= 0.0 or not fixes.shape[0]:
+            return eps
+        width = float(np.median(fixes[:, :, 1] - fixes[:, :, 0]))
+        scale = max(1.0, cfg.eps_share * width / float(eps[:2].max())) if np.isfinite(width) else 1.0
+        eps[:2] *= scale
+        eps[2] = max(eps[2], min(eps[2] * scale, cfg.eps_heading_max))
+        return eps
 
     def _reach(self, p: HorizonProblem) -> Array:
         """The farthest (m) the odometry allows the vehicle to go from each fix's time to now (o,)."""
