@@ -25,7 +25,6 @@ def osm_path(monkeypatch):
     monkeypatch.setenv("SETLOC_OSM_PATH", str(OSM))
 
 
-@pytest.mark.timeout(900)  # the evaluation's own limit below (it takes ~5 min on 2 cores)
 def test_west_oakland_holds_the_truth_and_its_road_with_the_stated_risk(tmp_path):
     out = tmp_path / "run"
     proc = setloc_cli("eval", "--scenario", "west-oakland", "--q", "0,1", "--out", str(out), timeout=900)
