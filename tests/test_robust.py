@@ -181,8 +181,7 @@ def test_rounds_over_fixes_hundreds_of_metres_wide_finish_at_an_eps_matched_to_t
     """On a real street the fixes are 100–300 m boxes. At ε = 0.5 m / 2° a round over them cannot
     finish in any budget (its boundary alone is thousands of boxes per heading slice) and a cut
     round cannot decide; ε scaled with the fixes (``eps_share``, as ``setloc eval`` sets it with a
-    learned model) finishes them, still holding the
-    truth, and its answer is no wider than the cut one."""
+    learned model) finishes them, still holding the truth, and its answer is no wider than the cut one."""
     run, _ = offline_run("paris-short")
     rounds: dict[float, list] = {}
     for share in (0.0, MODEL_EPS_SHARE):
@@ -194,12 +193,10 @@ def test_rounds_over_fixes_hundreds_of_metres_wide_finish_at_an_eps_matched_to_t
     assert len(fine) == len(scaled) == 8
     assert all(r.inside for r in fine + scaled), "a round lost the truth"
     finished = [not r.pose.timed_out for r in scaled]
+    area = [float(np.median([np.prod(r.widths[:2]) for r in recs])) for recs in (fine, scaled)]
     print(
         f"fixes 300 m wide: rounds finished at ε 0.5 m {sum(not r.pose.timed_out for r in fine)}/8, "
-        f"scaled {sum(finished)}/8; area median "
-        f"{np.median([np.prod(r.widths[:2]) for r in fine]):.0f} → "
-        f"{np.median([np.prod(r.widths[:2]) for r in scaled]):.0f} m²"
+        f"scaled {sum(finished)}/8; area median {area[0]:.0f} → {area[1]:.0f} m²"
     )
     assert sum(finished) >= 6, finished
-    area = [float(np.median([np.prod(r.widths[:2]) for r in recs])) for recs in (fine, scaled)]
     assert area[1] <= 1.05 * area[0], area
