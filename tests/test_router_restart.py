@@ -58,6 +58,7 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
         odo_at = dict(lis.odom_at)
         truth = dict(lis.truth)
         integ = list(lis.integrity)
+        integ_at = list(lis.integrity_at)
     # a pose for every odometry sample of the scenario but those of the outage (data time follows
     # wall time at speed 1: the outage's data times from the samples seen around it)
     got = {p.t for _, p in poses}
@@ -77,7 +78,12 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
     # meanwhile reach nobody through a router that is down), none once they are back
     t_back = min(p.t for at, p in poses if at > up_at)
     t_end = max(p.t for _, p in poses) - 1.0  # after the feeder's end it is raised again
-    stale_before = max((m.counters.get("stale_pose", 0) for m in integ if m.t < t_back - 5.0), default=0)
+    # counted before the outage: what arrived before the router went down (by arrival, not data time:
+    # the stale messages published between the monitor's reconnection and the first new pose carry
+    # the last pose's data time and already count the outage)
+    stale_before = max(
+        (m.counters.get("stale_pose", 0) for m, at in zip(integ, integ_at) if at < down_at), default=0
+    )
     back = [m for m in integ if t_back + 2.0 <= m.t <= t_end]
     # cleared: what stays is the timer's own hiccups (no pose for two odometry periods, 0.1 s, on a
     # busy machine), never a run of them as long as an outage's

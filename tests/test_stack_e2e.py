@@ -91,6 +91,7 @@ class Listener:
         self.truth: dict[float, Truth] = {}
         self.poses: list[tuple[float, PoseDomain]] = []
         self.integrity: list[Integrity] = []
+        self.integrity_at: list[float] = []  # arrival of each, for what came before an outage
         self.roads: dict[float, RoadMatch] = {}
         bus.subscribe(keys.stream(V, "odom"), Odometry, self._odom)
         bus.subscribe(keys.stream(V, "road"), RoadMatch, self._road)
@@ -113,6 +114,7 @@ class Listener:
     def _integrity(self, m, _k):
         with self.lock:
             self.integrity.append(m)
+            self.integrity_at.append(time.monotonic())
 
     def _road(self, m, _k):
         with self.lock:
