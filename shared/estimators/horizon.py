@@ -53,6 +53,7 @@ from a :class:`~shared.protocol.messages.SiviaJob` and solve a chunk of the init
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 from collections import deque
@@ -292,14 +293,27 @@ class _Step:
     excluded: list[float] = dataclasses.field(default_factory=list)
 
 
+log = logging.getLogger("setloc.horizon")
+
+
 class _Round:
     """A round's solver calls under one deadline, and what they used and lost."""
 
-    def __init__(self, solver: Solver, deadline: float) -> None:
-        self.solver, self.deadline = solver, deadline
+    def __init__(self, solver: Solver, t0: float, deadline: float) -> None:
+        self.solver, self.t0, self.deadline = solver, t0, deadline
         self.used = self.lost = 0
         self.dropped: list[float] = []
         self.x0: Array | None = None
+        self.calls: list[tuple[float, float, float]] = []  # (start, given, took) of each solve, s
+
+    def timeline(self, end: float) -> str:
+        """Where the round's time went (ms): before each solve, each solve's given/took, after."""
+        at, parts = self.t0, []
+        for start, given, took in self.calls:
+            parts.append(f"{(start - at) * 1e3:.0f} · solve {took * 1e3:.0f}/{given * 1e3:.0f}")
+            at = start + took
+        parts.append(f"{(end - at) * 1e3:.0f}")
+        return " · ".join(parts)
 
     def left(self) -> float:
         return self.deadline - time.perf_counter()
@@ -311,7 +325,10 @@ class _Round:
         boxes = iv.as_boxes(x0)
         if not (~iv.box_empty(boxes)).any():
             return RoundResult(np.empty((0, 3, 2)), False, converged=True)
-        res = self.solver(p, x0, max(share * self.left(), 1e-3))
+        start = time.perf_counter()
+        given = max(share * (self.deadline - start), 1e-3)
+        res = self.solver(p, x0, given)
+        self.calls.append((start, given, time.perf_counter() - start))
         self.used, self.lost = max(self.used, res.workers_used), self.lost + res.workers_lost
         return res
 
@@ -573,7 +590,7 @@ class RobustEstimator:
         cfg = self.config
         t0 = time.perf_counter()
         full = cfg.budget_s if budget_s is None else budget_s
-        rnd = _Round(solver or self.local_solver(), t0 + full - self.reserve_s)
+        rnd = _Round(solver or self.local_solver(), t0, t0 + full - self.reserve_s)
         self._prune()
         last = self.last if cfg.prior else None
         pa = self.problem(last.chain) if last is not None else None
@@ -724,6 +741,16 @@ class RobustEstimator:
         pose.compute_ms = elapsed * 1e3
         if elapsed > full:
             self.counts["overruns"] += 1
+            log.warning(
+                "round at t = %.2f s: %.0f ms of its %.0f (reserve %.0f ms; workers used %d, lost %d): %s",
+                t,
+                elapsed * 1e3,
+                full * 1e3,
+                self.reserve_s * 1e3,
+                rnd.used,
+                rnd.lost,
+                rnd.timeline(t0 + elapsed),
+            )
             self.reserve_s = min(0.3 * full, self.reserve_s + 1.5 * (elapsed - full) + 0.002)
         else:
             self.reserve_s *= 0.99
