@@ -254,10 +254,13 @@ def _one_slice(
     cell: float,
     out: Array,
     root_only: bool,
+    max_judged: int,
 ) -> tuple[int, int, int]:  # pragma: no cover
     """The quadtree of one slice into ``out`` (cap, 2, 2): returns (cells kept, of which pending,
     cells judged). ``root_only``: only the root, cut to the regions' q-relaxed intersection and the
-    road along its chain, and judged once: kept whole (pending) or dropped."""
+    road along its chain, and judged once: kept whole (pending) or dropped. ``max_judged`` > 0 stops
+    the quadtree after that many cells judged (a budget in work: the cells not judged yet stay
+    pending, whole), as a full ``out`` does."""
     o = fix_node.shape[0]
     need = o - q
     j_min = fix_node.min()
@@ -312,7 +315,8 @@ def _one_slice(
     stack[0] = r
     n_stack, n_out, judged = 1, 0, 0
     while n_stack:
-        if n_out + n_stack + 2 > cap:  # full: keep every pending cell whole
+        if n_out + n_stack + 2 > cap or 0 < max_judged <= judged:  # full, or out of work: keep
+            # every pending cell whole
             for i in range(n_stack):
                 out[n_out] = stack[i]
                 n_out += 1
@@ -362,10 +366,11 @@ def slices_kernel(
     cell: float,
     cap: int,
     root_only: bool = False,
+    max_judged: int = 0,
 ) -> tuple[Array, Array, Array, Array]:  # pragma: no cover
     """Every slice ``psi`` (m, 2) of its root (m, 2, 2) in parallel: cells (m, cap, 2, 2), their
     counts, the pending among them and the cells judged, per slice (``root_only``: each root cut and
-    judged once, see :func:`_one_slice`)."""
+    judged once; ``max_judged``: at most that many cells judged a slice; see :func:`_one_slice`)."""
     m = psi.shape[0]
     out = np.empty((m, cap, 2, 2))
     count = np.zeros(m, dtype=np.int64)
@@ -390,6 +395,7 @@ def slices_kernel(
             cell,
             out[i],
             root_only,
+            max_judged,
         )
         count[i], pending[i], judged[i] = n, p, j
     return out, count, pending, judged
@@ -441,6 +447,44 @@ def merge_slices(boxes: Array) -> Array:
     return out
 
 
+class JudgeRate:
+    """Cells a kernel thread judges per second in this process, as last measured: what a quadtree
+    may be given to judge in the time left. It follows a slower host at once, a faster one slowly
+    (a loaded host is what the deadline must survive)."""
+
+    def __init__(self) -> None:
+        self.per_s = 0.0  # 0: not measured yet
+
+    def observe(self, judged: int, took_s: float) -> None:
+        if judged < 256 or took_s <= 0.0:
+            return  # too little work to time
+        seen = judged / took_s
+        self.per_s = seen if not self.per_s or seen < self.per_s else 0.8 * self.per_s + 0.2 * seen
+
+
+_JUDGE_RATE = JudgeRate()
+#: before the first measurement, a quadtree call judges at most this many cells (a few ms)
+PROBE_JUDGED = 1024
+#: a quadtree call is sized to this share of the time left divided among the calls left (at most
+#: ALLOT_SPREAD of them): the rest is margin for a host slower than last measured and for the
+#: result's road contraction and merging
+ALLOT_SHARE = 0.7
+ALLOT_SPREAD = 4
+
+
+def _allotment(budget_s: float | None, elapsed_s: float, calls_left: int) -> int:
+    """The cells each slice of the next call may judge (0: no limit): a share of the time left, at
+    the measured rate (Anytime soundness: a quadtree stopped by it keeps its unjudged cells whole, so
+    the round's deadline holds on a slower host, at the cost of width; the calls after it get what
+    it did not use)."""
+    if budget_s is None:
+        return 0
+    if not _JUDGE_RATE.per_s:
+        return PROBE_JUDGED
+    share = ALLOT_SHARE * max(budget_s - elapsed_s, 0.0) / min(max(calls_left, 1), ALLOT_SPREAD)
+    return max(64, int(_JUDGE_RATE.per_s * share))
+
+
 def solve_slices(
     problem: HorizonProblem,
     x0: Array,
@@ -481,7 +525,9 @@ def solve_slices(
     judged = 0
     stopped = "done"
 
-    def run(part: list[tuple[Array, Array]], cap: int, root_only: bool) -> tuple[Array, ...]:
+    def run(
+        part: list[tuple[Array, Array]], cap: int, root_only: bool, max_judged: int = 0
+    ) -> tuple[Array, ...]:
         out, count, pend, jd = slices_kernel(
             kernel_array(np.stack([r for r, _ in part])),
             kernel_array(np.array([sl for _, sl in part])),
@@ -499,6 +545,7 @@ def solve_slices(
             rcell,
             cap,
             root_only,
+            max_judged,
         )
         return out, count, pend, jd
 
@@ -529,15 +576,17 @@ def solve_slices(
         slowest = max(slowest, time.perf_counter() - tc)
     unsolved = cut + work[i:]  # cut, or not even cut (their roots): whole
     if stopped == "done":
-        i, slowest = 0, 0.0
+        i = 0
         while i < len(cut):
-            if over(slowest):
+            if over(0.0):
                 stopped = "time"
                 break
             tc = time.perf_counter()
             part = cut[i : i + chunk]
+            allot = _allotment(budget_s, tc - t0, math.ceil((len(cut) - i) / chunk))
             i += len(part)
-            out, count, pend, jd = run(part, SLICE_CAP, False)
+            out, count, pend, jd = run(part, SLICE_CAP, False, allot)
+            _JUDGE_RATE.observe(int(jd.max()), time.perf_counter() - tc)
             judged += int(jd.sum())
             for k in range(len(part)):
                 n, p = int(count[k]), int(pend[k])
@@ -549,7 +598,8 @@ def solve_slices(
                 kept.append(b[: n - p])
                 if p:
                     pending.append(b[n - p :])
-            slowest = max(slowest, time.perf_counter() - tc)
+            if allot and ((pend > 0) & (jd >= allot)).any() and stopped == "done":
+                stopped = "time"  # a quadtree stopped by its share of the time
         unsolved = cut[i:]
     for r, sl in unsolved:
         b = np.empty((1, 3, 2))
