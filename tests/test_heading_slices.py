@@ -4,6 +4,7 @@ sample, fine ε) finds a solution; budgets and caps keep the pending slices whol
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -161,3 +162,45 @@ def test_a_converged_round_is_narrower_than_eps_or_settled(run, road):
     # cells wider than ε are settled: they hold ≥ o − q whole regions, so they are few and large
     wide = (w[:, :2] >= EPS[:2]).any(axis=1)
     assert wide.any() and (~wide).any()
+
+
+def test_a_quadtree_cut_by_its_share_of_the_time_keeps_every_consistent_pose(run, road, monkeypatch):
+    """A host measured slow (few cells judged a second): each quadtree call gets little work, stops
+    with its unjudged cells whole, and the round still holds every pose the sampler finds."""
+    p, truth = problem(run, 800, 3)
+    p = dataclasses.replace(p, eps=np.array([0.1, 0.1, p.eps[2]]))  # fine cells: thousands to judge
+    contractor, raster = road
+    full = hs.solve_slices(p, x0_around(truth), contractor, raster)
+    rate = hs.JudgeRate()
+    rate.per_s = 4000.0
+    monkeypatch.setattr(hs, "_JUDGE_RATE", rate)
+    sp = hs.solve_slices(p, x0_around(truth), contractor, raster, budget_s=0.05)
+    assert sp.stopped_by == "time" and sp.n_pending > 0, sp.stopped_by
+    assert sp.n_processed < full.n_processed
+    poses = sample_consistent(p, truth, 6000, np.random.default_rng(7), None)
+    assert poses.shape[0] >= 20
+    missed = [x for x in poses if not pose_contains(sp.boxes, x)]
+    assert not missed, f"{len(missed)} of {poses.shape[0]} consistent poses lost, e.g. {missed[0]}"
+    assert pose_contains(sp.boxes, truth)
+
+
+def test_the_judging_rate_follows_a_slower_host_at_once_and_a_faster_one_slowly():
+    rate = hs.JudgeRate()
+    rate.observe(100, 0.001)  # too little work to time
+    assert rate.per_s == 0.0
+    rate.observe(100_000, 1.0)
+    assert rate.per_s == 100_000.0
+    rate.observe(30_000, 1.0)  # three times slower: believed at once
+    assert rate.per_s == 30_000.0
+    rate.observe(100_000, 1.0)  # faster again: a fifth of the way
+    assert rate.per_s == pytest.approx(44_000.0)
+    rate.per_s = 44_000.0
+    # sized from it: a share of the time left, spread over at most ALLOT_SPREAD calls, 64 at least
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(hs, "_JUDGE_RATE", rate)
+        assert hs._allotment(None, 0.0, 5) == 0
+        share = hs.ALLOT_SHARE * 0.4 / hs.ALLOT_SPREAD
+        assert hs._allotment(0.4, 0.0, 100) == int(44_000.0 * share)
+        assert hs._allotment(0.4, 0.5, 1) == 64
+        mp.setattr(hs, "_JUDGE_RATE", hs.JudgeRate())  # not measured yet: a probe's worth
+        assert hs._allotment(0.4, 0.0, 1) == hs.PROBE_JUDGED
