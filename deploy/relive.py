@@ -6,12 +6,15 @@ fix arriving at the data time of the last odometry sample recorded before it, as
 live horizon. The replay's rounds are written to ``<out>/smhf_q<q>.msgpack`` beside the live run's
 truth, so that ``setloc report`` judges them; ``agreement.json`` compares each live robust round's
 inputs (the fixes its horizon held, ``fix_t``) with the replay round started by the same newest fix.
+The fixes the live positioner solved inside a pose carry that pose's lineage: the replay translates
+it to its own lineage of the same rounds (:class:`Lineages`).
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -46,13 +49,44 @@ def live_events(run: RunLog, vehicle: str) -> tuple[list[Event], int]:
     return events, early
 
 
+def newest(p: PoseDomain) -> float:
+    """The newest fix a round saw (held, or dropped by it): what matches a live round to a replayed one."""
+    return max(p.fix_t + p.dropped_t)
+
+
+class Lineages:
+    """The live lineages as the replay's: a fix the live positioner solved inside a pose of live
+    lineage L counts, in the replay, for the replay's lineage of the round started by the same newest
+    fix as L's rounds. (Lineages are named by the time their first round ran: a live round cut by its
+    budget may start a new one where the replay's finished round goes on; without the translation
+    every later fix of that lineage would be foreign to the replay, and its rounds would wait.)"""
+
+    def __init__(self, live: list[PoseDomain]) -> None:
+        self.live: dict[float, set[float]] = {}
+        for p in live:
+            if p.fix_t and p.chain is not None:
+                self.live.setdefault(newest(p), set()).add(p.chain)
+        self.to_replay: dict[float, float] = {}
+
+    def on_replay_round(self, pose: PoseDomain) -> None:
+        if pose.fix_t and pose.chain is not None:
+            for chain in self.live.get(newest(pose), ()):
+                self.to_replay[chain] = pose.chain
+
+    def fix(self, fix: Fix) -> Fix:
+        chain = self.to_replay.get(fix.chain) if fix.prior and fix.chain is not None else None
+        return fix if chain is None else fix.model_copy(update={"chain": chain})
+
+    def events(self, events: list[Event]) -> Iterator[Event]:
+        """The events, each fix's lineage translated when it is taken (by then the replay rounds that
+        name it have run)."""
+        for t, name, msg in events:
+            yield (t, name, self.fix(msg)) if isinstance(msg, Fix) else (t, name, msg)
+
+
 def compare(live: list[PoseDomain], replay: list[PoseDomain]) -> dict[str, Any]:
     """Each live round against the replay round started by the same newest fix: matched, identical
     buffers (the same fix times), start-time differences."""
-
-    def newest(p: PoseDomain) -> float:  # the newest fix the round saw (held, or dropped by it)
-        return max(p.fix_t + p.dropped_t)
-
     by_newest = {newest(p): p for p in replay if p.fix_t}
     rounds = [p for p in live if p.fix_t]
     matched = [(p, by_newest[newest(p)]) for p in rounds if newest(p) in by_newest]
@@ -100,13 +134,15 @@ def replay_live(live_dir: Path, out: Path, round_latency_s: float | None = None)
         old.unlink()
     events, early = live_events(run, vehicle)
     replay: list[PoseDomain] = []
+    lineages = Lineages(live)
     with RunWriter(out / f"smhf_q{q}.msgpack") as w:
-        for name, msg in pipe.stream(events):
+        for name, msg in pipe.stream(lineages.events(events)):
             if name == "fix":
                 continue
             if name == "pose/robust":
                 assert isinstance(msg, PoseDomain)
                 replay.append(msg)
+                lineages.on_replay_round(msg)
             w.write(keys.stream(vehicle, name), msg)
         for _, fix in run.stream("fix"):
             w.write(keys.stream(vehicle, "fix"), fix)

@@ -202,5 +202,5 @@ def test_the_judging_rate_follows_a_slower_host_at_once_and_a_faster_one_slowly(
         share = hs.ALLOT_SHARE * 0.4 / hs.ALLOT_SPREAD
         assert hs._allotment(0.4, 0.0, 100) == int(44_000.0 * share)
         assert hs._allotment(0.4, 0.5, 1) == 64
-        mp.setattr(hs, "_JUDGE_RATE", hs.JudgeRate())  # not measured yet: a probe's worth
-        assert hs._allotment(0.4, 0.0, 1) == hs.PROBE_JUDGED
+        mp.setattr(hs, "_JUDGE_RATE", hs.JudgeRate())  # not measured yet: the rate assumed
+        assert hs._allotment(0.4, 0.0, 1) == int(hs.UNMEASURED_PER_S * (hs.ALLOT_SHARE * 0.4))

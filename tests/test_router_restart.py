@@ -82,7 +82,8 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
     # the stale messages published between the monitor's reconnection and the first new pose carry
     # the last pose's data time and already count the outage)
     stale_before = max(
-        (m.counters.get("stale_pose", 0) for m, at in zip(integ, integ_at) if at < down_at), default=0
+        (m.counters.get("stale_pose", 0) for m, at in zip(integ, integ_at, strict=True) if at < down_at),
+        default=0,
     )
     back = [m for m in integ if t_back + 2.0 <= m.t <= t_end]
     # cleared: what stays is the timer's own hiccups (no pose for two odometry periods, 0.1 s, on a

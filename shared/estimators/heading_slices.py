@@ -463,8 +463,9 @@ class JudgeRate:
 
 
 _JUDGE_RATE = JudgeRate()
-#: before the first measurement, a quadtree call judges at most this many cells (a few ms)
-PROBE_JUDGED = 1024
+#: before the first measurement, the rate assumed (cells a second: a third of what an unloaded
+#: core of a 2-core VM judges on paris-short)
+UNMEASURED_PER_S = 50_000.0
 #: a quadtree call is sized to this share of the time left divided among the calls left (at most
 #: ALLOT_SPREAD of them): the rest is margin for a host slower than last measured and for the
 #: result's road contraction and merging
@@ -479,10 +480,8 @@ def _allotment(budget_s: float | None, elapsed_s: float, calls_left: int) -> int
     it did not use)."""
     if budget_s is None:
         return 0
-    if not _JUDGE_RATE.per_s:
-        return PROBE_JUDGED
     share = ALLOT_SHARE * max(budget_s - elapsed_s, 0.0) / min(max(calls_left, 1), ALLOT_SPREAD)
-    return max(64, int(_JUDGE_RATE.per_s * share))
+    return max(64, int((_JUDGE_RATE.per_s or UNMEASURED_PER_S) * share))
 
 
 def solve_slices(
