@@ -468,11 +468,10 @@ def _run_all(
         while pending or running:
             while pending and len(running) < jobs:
                 v = pending.pop(0)
-                # a replay is handed over as it is (reading RINEX takes a while); a scenario is simulated
-                # again in the child (deterministic, and cheaper than pickling its city)
-                shared_run = run if settings.replay is not None or settings.smartloc is not None else None
+                # the run is handed over as it is: pickling paris-loop's (7 MB) takes 0.3 s and loading
+                # it 0.5 s, simulating it again 11 s of a core per child
                 p = ctx.Process(
-                    target=_run_variant, args=(settings, v, reached[v], threads, errors, shared_run), name=v
+                    target=_run_variant, args=(settings, v, reached[v], threads, errors, run), name=v
                 )
                 p.start()
                 running[v] = p

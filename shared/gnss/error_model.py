@@ -80,19 +80,26 @@ class ErrorModelError(ValueError):
 
 
 # -- the conservative rule ------------------------------------------------------------------------------
-def _log_binom_cdf(k: int, n: int, p: float) -> float:
-    """log Pr(Binomial(n, p) ≤ k)."""
+def _log_binom_coefficients(k: int, n: int) -> Array:
+    """log C(n, j) for j = 0 … k."""
+    lg = math.lgamma(n + 1)
+    return np.array([lg - math.lgamma(j + 1) - math.lgamma(n - j + 1) for j in range(k + 1)])
+
+
+def _log_binom_cdf(k: int, n: int, p: float, log_c: Array | None = None) -> float:
+    """log Pr(Binomial(n, p) ≤ k) (``log_c``: :func:`_log_binom_coefficients` of (k, n), when known)."""
     if p <= 0.0:
         return 0.0
     if p >= 1.0:
         return 0.0 if k >= n else -math.inf
-    lp, lq = math.log(p), math.log1p(-p)
-    terms = [
-        math.lgamma(n + 1) - math.lgamma(j + 1) - math.lgamma(n - j + 1) + j * lp + (n - j) * lq
-        for j in range(k + 1)
-    ]
-    top = max(terms)
-    return top + math.log(math.fsum(math.exp(t - top) for t in terms))
+    j = np.arange(k + 1)
+    terms = (
+        (_log_binom_coefficients(k, n) if log_c is None else log_c)
+        + j * math.log(p)
+        + (n - j) * math.log1p(-p)
+    )
+    top = float(terms.max())
+    return top + math.log(float(np.exp(terms - top).sum()))
 
 
 def upper_confidence_limit(k: int, n: int, confidence: float = 0.95) -> float:
@@ -103,10 +110,11 @@ def upper_confidence_limit(k: int, n: int, confidence: float = 0.95) -> float:
     if n <= 0 or k >= n:
         return 1.0
     target = math.log1p(-confidence)
+    log_c = _log_binom_coefficients(k, n)
     lo, hi = k / n, 1.0
     for _ in range(100):  # Pr(X ≤ k) decreases with p
         mid = 0.5 * (lo + hi)
-        if _log_binom_cdf(k, n, mid) > target:
+        if _log_binom_cdf(k, n, mid, log_c) > target:
             lo = mid
         else:
             hi = mid
