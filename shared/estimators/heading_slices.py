@@ -420,6 +420,7 @@ def warm_up(hc: HorizonContractor) -> None:
         1.0,
         16,
         False,
+        0,  # every argument given, as solve_slices gives them: numba compiles per signature
     )
 
 
@@ -463,6 +464,8 @@ class JudgeRate:
 
 
 _JUDGE_RATE = JudgeRate()
+#: boxes the exact road contractor takes a second, as last measured (the same rule)
+_ROAD_RATE = JudgeRate()
 #: before the first measurement, the rate assumed (cells a second: a third of what an unloaded
 #: core of a 2-core VM judges on paris-short)
 UNMEASURED_PER_S = 50_000.0
@@ -484,6 +487,13 @@ def _allotment(budget_s: float | None, elapsed_s: float, calls_left: int) -> int
     return max(64, int((_JUDGE_RATE.per_s or UNMEASURED_PER_S) * share))
 
 
+def _road_fits(n_boxes: int, budget_s: float | None, elapsed_s: float) -> bool:
+    """Whether the exact road contraction of ``n_boxes`` fits in the time left, at its measured rate."""
+    if budget_s is None:
+        return True
+    return n_boxes / (_ROAD_RATE.per_s or UNMEASURED_PER_S) <= budget_s - elapsed_s
+
+
 def solve_slices(
     problem: HorizonProblem,
     x0: Array,
@@ -502,10 +512,11 @@ def solve_slices(
     chain, and judged once (``root_chunk`` slices at a time): the slices no pose can hold go, and a
     round cut short keeps these cut roots rather than the initial domain. Then the surviving slices'
     quadtrees, ``chunk`` at a time (in parallel; one per kernel thread by default, so that the budget
-    is checked often), the next only if the slowest so far still fits; a budget that runs out leaves
-    the unsolved slices pending (their cut roots, or their roots when not even cut). The road raster
-    serves the tests along the path; the exact road contractor then contracts the result. Cells of
-    one (e, n) cell in several slices are merged (their headings hulled). With ``max_boxes``, a
+    is checked often), each call judging at most what the time left allows (:func:`_allotment`); a
+    budget that runs out leaves the unsolved slices pending (their cut roots, or their roots when not
+    even cut). The road raster serves the tests along the path; the exact road contractor then
+    contracts the result (when it fits in the time left, at its measured rate; it only narrows).
+    Cells of one (e, n) cell in several slices are merged (their headings hulled). With ``max_boxes``, a
     result holding more is merged further (coarser). ``max_calls`` stops it after that many kernel
     calls (a budget in work, not time: the same cut on every machine, for tests).
     """
@@ -608,9 +619,13 @@ def solve_slices(
     pen = np.concatenate(pending) if pending else np.empty((0, 3, 2))
     if stopped == "done" and pen.shape[0]:
         stopped = "boxes"
-    if road is not None and sol.shape[0]:
+    if road is not None and sol.shape[0] and _road_fits(sol.shape[0], budget_s, time.perf_counter() - t0):
+        tr, n = time.perf_counter(), sol.shape[0]
         sol = road(sol)
+        _ROAD_RATE.observe(n, time.perf_counter() - tr)
         sol = sol[~iv.box_empty(sol)]
+    # (else the time is out: the raster's tests along the paths stand; the exact contraction only
+    # narrows, so the answer without it holds every pose the one with it holds)
     sol = merge_slices(sol)
     boxes = np.concatenate([sol, pen]) if pen.shape[0] else sol
     n_sol = sol.shape[0]
