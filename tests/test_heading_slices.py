@@ -204,3 +204,28 @@ def test_the_judging_rate_follows_a_slower_host_at_once_and_a_faster_one_slowly(
         assert hs._allotment(0.4, 0.5, 1) == 64
         mp.setattr(hs, "_JUDGE_RATE", hs.JudgeRate())  # not measured yet: the rate assumed
         assert hs._allotment(0.4, 0.0, 1) == int(hs.UNMEASURED_PER_S * (hs.ALLOT_SHARE * 0.4))
+
+
+def test_a_road_contraction_that_does_not_fit_in_the_time_left_is_left_out(run, road, monkeypatch):
+    """Measured slow, the exact road contraction is skipped within a budget: the answer is wider
+    (the raster's tests only), holding every pose the contracted one holds."""
+    p, truth = problem(run, 800, 3)
+    contractor, raster = road
+    full = hs.solve_slices(p, x0_around(truth), contractor, raster)
+    slow = hs.JudgeRate()
+    slow.per_s = 1.0  # a box a second: no contraction fits
+    monkeypatch.setattr(hs, "_ROAD_RATE", slow)
+    calls = []
+
+    def counted(boxes):
+        calls.append(boxes.shape[0])
+        return contractor(boxes)
+
+    sp = hs.solve_slices(p, x0_around(truth), counted, raster, budget_s=5.0)
+    assert sp.stopped_by == "done" and not calls
+    h, hf = iv.box_hull(sp.boxes), iv.box_hull(full.boxes)
+    assert (h[:, 0] <= hf[:, 0]).all() and (hf[:, 1] <= h[:, 1]).all()
+    assert iv.box_volume(sp.boxes).sum() >= iv.box_volume(full.boxes).sum()
+    assert hs.solve_slices(p, x0_around(truth), counted, raster).stopped_by == "done" and calls  # no budget
+    poses = sample_consistent(p, truth, 6000, np.random.default_rng(8), None)
+    assert poses.shape[0] >= 20 and all(pose_contains(sp.boxes, x) for x in poses)
