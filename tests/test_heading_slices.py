@@ -171,7 +171,7 @@ def test_a_quadtree_cut_by_its_share_of_the_time_keeps_every_consistent_pose(run
     p = dataclasses.replace(p, eps=np.array([0.1, 0.1, p.eps[2]]))  # fine cells: thousands to judge
     contractor, raster = road
     full = hs.solve_slices(p, x0_around(truth), contractor, raster)
-    rate = hs.JudgeRate()
+    rate = hs.WorkRate()
     rate.per_s = 4000.0
     monkeypatch.setattr(hs, "_JUDGE_RATE", rate)
     sp = hs.solve_slices(p, x0_around(truth), contractor, raster, budget_s=0.05)
@@ -185,7 +185,7 @@ def test_a_quadtree_cut_by_its_share_of_the_time_keeps_every_consistent_pose(run
 
 
 def test_the_judging_rate_follows_a_slower_host_at_once_and_a_faster_one_slowly():
-    rate = hs.JudgeRate()
+    rate = hs.WorkRate()
     rate.observe(100, 0.001)  # too little work to time
     assert rate.per_s == 0.0
     rate.observe(100_000, 1.0)
@@ -202,7 +202,7 @@ def test_the_judging_rate_follows_a_slower_host_at_once_and_a_faster_one_slowly(
         share = hs.ALLOT_SHARE * 0.4 / hs.ALLOT_SPREAD
         assert hs._allotment(0.4, 0.0, 100) == int(44_000.0 * share)
         assert hs._allotment(0.4, 0.5, 1) == 64
-        mp.setattr(hs, "_JUDGE_RATE", hs.JudgeRate())  # not measured yet: the rate assumed
+        mp.setattr(hs, "_JUDGE_RATE", hs.WorkRate())  # not measured yet: the rate assumed
         assert hs._allotment(0.4, 0.0, 1) == int(hs.UNMEASURED_PER_S * (hs.ALLOT_SHARE * 0.4))
 
 
@@ -212,7 +212,7 @@ def test_a_road_contraction_that_does_not_fit_in_the_time_left_is_left_out(run, 
     p, truth = problem(run, 800, 3)
     contractor, raster = road
     full = hs.solve_slices(p, x0_around(truth), contractor, raster)
-    slow = hs.JudgeRate()
+    slow = hs.WorkRate()
     slow.per_s = 1.0  # a box a second: no contraction fits
     monkeypatch.setattr(hs, "_ROAD_RATE", slow)
     calls = []

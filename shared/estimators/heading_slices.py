@@ -448,10 +448,10 @@ def merge_slices(boxes: Array) -> Array:
     return out
 
 
-class JudgeRate:
-    """Cells a kernel thread judges per second in this process, as last measured: what a quadtree
-    may be given to judge in the time left. It follows a slower host at once, a faster one slowly
-    (a loaded host is what the deadline must survive)."""
+class WorkRate:
+    """Work done per second in this process, as last measured (cells a kernel thread judges, boxes
+    the road contractor takes): what may be given to do in the time left. It follows a slower host
+    at once, a faster one slowly (a loaded host is what the deadline must survive)."""
 
     def __init__(self) -> None:
         self.per_s = 0.0  # 0: not measured yet
@@ -463,11 +463,12 @@ class JudgeRate:
         self.per_s = seen if not self.per_s or seen < self.per_s else 0.8 * self.per_s + 0.2 * seen
 
 
-_JUDGE_RATE = JudgeRate()
-#: boxes the exact road contractor takes a second, as last measured (the same rule)
-_ROAD_RATE = JudgeRate()
-#: before the first measurement, the rate assumed (cells a second: a third of what an unloaded
-#: core of a 2-core VM judges on paris-short)
+_JUDGE_RATE = WorkRate()
+#: boxes the exact road contractor takes a second, as last measured
+_ROAD_RATE = WorkRate()
+#: before the first measurement, the rate assumed for either (a third of the cells an unloaded core
+#: of a 2-core VM judges a second on paris-short; the road contractor took 68,000 boxes a second on
+#: the loaded fleet stack)
 UNMEASURED_PER_S = 50_000.0
 #: a quadtree call is sized to this share of the time left divided among the calls left (at most
 #: ALLOT_SPREAD of them): the rest is margin for a host slower than last measured and for the

@@ -325,8 +325,7 @@ class _Round:
         boxes = iv.as_boxes(x0)
         if not (~iv.box_empty(boxes)).any():
             return RoundResult(np.empty((0, 3, 2)), False, converged=True)
-        start = time.perf_counter()
-        given = max(share * (self.deadline - start), 1e-3)
+        start, given = time.perf_counter(), max(share * self.left(), 1e-3)
         res = self.solver(p, x0, given)
         self.calls.append((start, given, time.perf_counter() - start))
         self.used, self.lost = max(self.used, res.workers_used), self.lost + res.workers_lost
