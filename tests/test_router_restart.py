@@ -57,8 +57,8 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
         poses = list(lis.poses)
         odo_at = dict(lis.odom_at)
         truth = dict(lis.truth)
-        integ = list(lis.integrity)
-        integ_at = list(lis.integrity_at)
+        integ_at = list(lis.integrity)
+        integ = [m for _, m in integ_at]
     # a pose for every odometry sample of the scenario but those of the outage (data time follows
     # wall time at speed 1: the outage's data times from the samples seen around it)
     got = {p.t for _, p in poses}
@@ -82,7 +82,7 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
     # the stale messages published between the monitor's reconnection and the first new pose carry
     # the last pose's data time and already count the outage)
     stale_before = max(
-        (m.counters.get("stale_pose", 0) for m, at in zip(integ, integ_at, strict=True) if at < down_at),
+        (m.counters.get("stale_pose", 0) for at, m in integ_at if at < down_at),
         default=0,
     )
     back = [m for m in integ if t_back + 2.0 <= m.t <= t_end]

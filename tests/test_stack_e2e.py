@@ -90,8 +90,7 @@ class Listener:
         self.odom_at: dict[float, float] = {}
         self.truth: dict[float, Truth] = {}
         self.poses: list[tuple[float, PoseDomain]] = []
-        self.integrity: list[Integrity] = []
-        self.integrity_at: list[float] = []  # arrival of each, for what came before an outage
+        self.integrity: list[tuple[float, Integrity]] = []  # (arrival, message), as the poses
         self.roads: dict[float, RoadMatch] = {}
         bus.subscribe(keys.stream(V, "odom"), Odometry, self._odom)
         bus.subscribe(keys.stream(V, "road"), RoadMatch, self._road)
@@ -113,8 +112,7 @@ class Listener:
 
     def _integrity(self, m, _k):
         with self.lock:
-            self.integrity.append(m)
-            self.integrity_at.append(time.monotonic())
+            self.integrity.append((time.monotonic(), m))
 
     def _road(self, m, _k):
         with self.lock:
@@ -184,7 +182,7 @@ def test_real_time_stack_on_paris_short(bus, router, procs, offline_run, wait_fo
                 after_init += 1
                 tr = lis.truth[t]
                 inside += pose_contains(p.boxes, np.array([tr.e, tr.n, tr.heading]))
-        integ = list(lis.integrity)
+        integ = [m for _, m in lis.integrity]
     lat_ms = np.array(lat) * 1e3
     print(
         f"\n{len(by_t)} poses for {n_odo} odometry samples; {after_init} after initialization,"
@@ -277,7 +275,7 @@ def test_horizon_stopped_then_restarted(bus, router, procs, wait_for):
 
     def alarmed() -> bool:
         with lis.lock:
-            return any("robust_stale" in i.alarms and "gone:horizon/0" in i.alarms for i in lis.integrity)
+            return any("robust_stale" in i.alarms and "gone:horizon/0" in i.alarms for _, i in lis.integrity)
 
     assert wait_for(alarmed, timeout=10), "the integrity monitor raised no staleness alarm"
     started["horizon"] = procs.start(
