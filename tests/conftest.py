@@ -165,3 +165,17 @@ def offline_run() -> Callable[[str], tuple]:
         return cache[name]
 
     return get
+
+
+#: the modules that take longest (pytest --durations on a clean clone): collected first, so that with
+#: the suite spread over workers (make test: pytest-xdist, a module per worker at a time) the long
+#: ones start at once rather than last
+LONGEST_FIRST = ("test_report", "test_stack_e2e", "test_positioner", "test_replay", "test_anytime")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    def rank(item: pytest.Item) -> int:
+        name = Path(str(item.fspath)).stem
+        return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: the order inside each rank is kept

@@ -60,8 +60,12 @@ def test_late_rounds_reach_the_predictor_late_and_pending_fixes_wait(offline_run
     offered = sum(v for k, v in counts.items() if k.startswith("fix_"))
     assert offered == len(fixes), "a fix was never offered to the horizon"
     starts = np.array([p.t for p in robust])
-    # (a round starts at the last odometry sample before its predecessor ended: up to 50 ms earlier)
-    assert np.all(np.diff(starts) >= 1.2 - 0.05 - 1e-9), "a round started while another ran"
+    # (a round starts at the last odometry sample before its predecessor ended: up to 50 ms earlier;
+    # one whose predecessor ends after the run's last sample starts after the run, at that sample's
+    # time: with rounds cut under load its fixes make a round due there, seen 0.3 s after the one before)
+    during = starts[:-1] + 1.2 <= run.odometry[-1].t
+    gaps = np.diff(starts)[during]
+    assert np.all(gaps >= 1.2 - 0.05 - 1e-9), ("a round started while another ran", starts)
     # every non-empty result reached the predictor for a past time (1.2 s late) and was caught up,
     # but the first (it starts the state) and the last (it comes after the run's last sample)
     pc = pipe.predictor.counts
