@@ -34,13 +34,16 @@ demo: $(STAMP)
 	$(VENV)/bin/setloc report $(DEMO_DIR)
 	@echo "the recording in Foxglove: foxglove-studio $(DEMO_DIR)/foxglove.mcap  (or https://app.foxglove.dev: Open local file), then Layouts > Import deploy/foxglove/setloc-layout.json"
 
+# make test spreads its modules over one pytest worker per core (pytest-xdist; a module stays on one
+# worker, so its fixtures are built once); TEST_WORKERS=0 runs it in one process
+TEST_WORKERS ?= auto
 test: $(STAMP)
-	@$(PY) -m pytest; code=$$?; \
+	@$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile; code=$$?; \
 	if [ $$code -eq 5 ]; then echo "make test: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
 
 # make test without the tests marked slow (e2e stacks, paris-loop and Hong Kong evaluations)
 test-fast: $(STAMP)
-	@$(PY) -m pytest -m "not slow and not multihost and not realdata and not soak"; code=$$?; \
+	@$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not slow and not multihost and not realdata and not soak"; code=$$?; \
 	if [ $$code -eq 5 ]; then echo "make test-fast: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
 
 # the slower suite: several hosts (Linux network namespaces, root), TLS and access control, a fleet

@@ -188,3 +188,15 @@ def test_service_over_zenoh(bus: Bus, router, procs, short, wait_for):
     st = status()
     assert st.counters["dropped"] == 2 and st.counters["out"] >= len(epochs) and st.counters["errors"] == 0
     assert proc.poll() is None
+
+
+def test_the_en_projections_merge_as_numpy_unique_does():
+    """_merge_en keeps each distinct (e, n) box once, in np.unique's order (it replaces np.unique)."""
+    from shared.estimators.positioner import _merge_en
+
+    rng = np.random.default_rng(3)
+    boxes = np.round(rng.uniform(-5, 5, size=(400, 2, 2)) * 2) / 2
+    boxes = np.concatenate([boxes, boxes[::3], -0.0 * boxes[:5] + boxes[:5]])
+    expected = np.unique(boxes.reshape(len(boxes), -1), axis=0).reshape(-1, 2, 2)
+    assert np.array_equal(_merge_en(boxes), expected)
+    assert _merge_en(boxes[:1]).shape == (1, 2, 2) and _merge_en(boxes[:0]).shape == (0, 2, 2)

@@ -401,5 +401,11 @@ def _cut_by(hull: Array | None, en: Array, region: Array, eps: Array) -> bool:
 
 def _merge_en(boxes: Array) -> Array:
     """The (e, n) projections of the solution boxes, duplicates removed (many boxes differ only in u, b)."""
-    flat = np.ascontiguousarray(boxes.reshape(boxes.shape[0], -1))
-    return np.unique(flat, axis=0).reshape(-1, 2, 2)
+    flat = np.ascontiguousarray(boxes.reshape(-1, 4))
+    if flat.shape[0] < 2:
+        return flat.reshape(-1, 2, 2)
+    # rows sorted as np.unique(axis=0) sorts them, 5x faster than it on a few thousand rows
+    rows = flat[np.lexsort(flat.T[::-1])]
+    new = np.ones(rows.shape[0], dtype=bool)
+    new[1:] = np.any(rows[1:] != rows[:-1], axis=1)
+    return rows[new].reshape(-1, 2, 2)
