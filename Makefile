@@ -35,16 +35,22 @@ demo: $(STAMP)
 	@echo "the recording in Foxglove: foxglove-studio $(DEMO_DIR)/foxglove.mcap  (or https://app.foxglove.dev: Open local file), then Layouts > Import deploy/foxglove/setloc-layout.json"
 
 # make test spreads its modules over one pytest worker per core (pytest-xdist; a module stays on one
-# worker, so its fixtures are built once); TEST_WORKERS=0 runs it in one process
+# worker, so its fixtures are built once), then runs the tests marked timing alone (their assertions
+# need the CPU to themselves); TEST_WORKERS=0: the first part in one process too
 TEST_WORKERS ?= auto
+SUITE := not multihost and not realdata and not soak
 test: $(STAMP)
-	@$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile; code=$$?; \
-	if [ $$code -eq 5 ]; then echo "make test: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
+	@$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "$(SUITE) and not timing"; a=$$?; \
+	$(PY) -m pytest -m "$(SUITE) and timing"; b=$$?; \
+	if [ $$a -eq 5 ] || [ $$b -eq 5 ]; then echo "make test: pytest collected no test: failing" >&2; exit 1; fi; \
+	[ $$a -eq 0 ] && [ $$b -eq 0 ]
 
 # make test without the tests marked slow (e2e stacks, paris-loop and Hong Kong evaluations)
 test-fast: $(STAMP)
-	@$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not slow and not multihost and not realdata and not soak"; code=$$?; \
-	if [ $$code -eq 5 ]; then echo "make test-fast: pytest collected no test: failing" >&2; exit 1; fi; exit $$code
+	@$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "$(SUITE) and not slow and not timing"; a=$$?; \
+	$(PY) -m pytest -m "$(SUITE) and not slow and timing"; b=$$?; \
+	if [ $$a -eq 5 ] || [ $$b -eq 5 ]; then echo "make test-fast: pytest collected no test: failing" >&2; exit 1; fi; \
+	[ $$a -eq 0 ] && [ $$b -eq 0 ]
 
 # the slower suite: several hosts (Linux network namespaces, root), TLS and access control, a fleet
 test-multihost: $(STAMP)

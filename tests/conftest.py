@@ -170,7 +170,7 @@ def offline_run() -> Callable[[str], tuple]:
 #: the modules that take longest (pytest --durations on a clean clone): collected first, so that with
 #: the suite spread over workers (make test: pytest-xdist, a module per worker at a time) the long
 #: ones start at once rather than last
-LONGEST_FIRST = ("test_report", "test_stack_e2e", "test_positioner", "test_replay", "test_anytime")
+LONGEST_FIRST = ("test_stack_e2e", "test_positioner", "test_replay", "test_anytime", "test_report")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -97,6 +97,7 @@ def test_eval_never_overwrites_a_recording(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timing  # (its two estimators at once take both cores)
 def test_paris_loop_offline_table_one(tmp_path):
     """The paper's comparison on paris-loop: every SMHF variant consistent at its risk R (misses
     within the binomial bound), available at every epoch after initialization, its rounds on their

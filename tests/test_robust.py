@@ -121,6 +121,7 @@ def test_heading_branches():
     assert not pose_contains(np.zeros((0, 3, 2)), np.zeros(3))
 
 
+@pytest.mark.timing
 def test_rounds_that_overrun_teach_the_next_ones_to_end_in_time(offline_run):
     """A host that adds a fixed tail after the solvers (here 20 ms a call; a cut round calls them twice,
     its restart hedging the cut step: 40 ms a round) makes the first round late; the next rounds keep
@@ -177,6 +178,7 @@ def test_a_wrong_new_fix_excluded_at_q0_keeps_the_prior(offline_run):
     assert area[1] <= 1.1 * area[0], f"the round after the exclusion started wide: {area}"
 
 
+@pytest.mark.timing
 def test_rounds_over_fixes_hundreds_of_metres_wide_finish_at_an_eps_matched_to_them(offline_run):
     """On a real street the fixes are 100–300 m boxes. At ε = 0.5 m / 2° a round over them cannot
     finish in any budget (its boundary alone is thousands of boxes per heading slice) and a cut
