@@ -32,6 +32,7 @@ within the 50 m alert limit in ≥ 60 % of the epochs, ≥ 95 % of all epochs wi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -67,6 +68,10 @@ TARGET_AVAIL_ALL = 0.95
 TARGET_HPE_VS_WLS = 1.2
 GRID_P = (0.1, 0.05, 0.01, 0.001)
 GRID_Q = (0, 1, 2, 3)
+#: the fix's risk r spent over k per-measurement risks (each test at r / k, the fix their
+#: intersection: PositionerConfig.measurement_risks), none above 0.01, the largest at which a model
+#: learned on one drive held on the other
+SPEND = ((0.01,), (0.01, 0.005), (0.01, 0.002), (0.01, 0.005, 0.002, 0.001))
 BUDGET_S = 5.0  # per solve, and room for 60,000 boxes: the stages are what the constraints allow,
 ROOM_BOXES = 60_000  # not what the product's cap (20,000 boxes, 0.3 s) leaves (its own row)
 
@@ -86,13 +91,13 @@ class Probe(Positioner):
         out = super()._intervals(used, sats, centre, need)
         if out is None or self.force_q is None:
             return out
-        kept, pos, lo, hi, _ = out
+        kept, pos, tests = out
         clocks = len({s.prn[0] for s in kept})
         q = self.force_q
         if len(kept) - q < max(need, 1) + clocks - 1 + (q > 0):
             return None
         self.last_q = q
-        return kept, pos, lo, hi, q
+        return kept, pos, [dataclasses.replace(t, q=q) for t in tests]
 
 
 def widths(fix, truth: np.ndarray) -> dict | None:
@@ -133,7 +138,9 @@ class Probes:
         probe = self.made.get(key)
         if probe is None:
             update: dict = {} if product else {"max_boxes": ROOM_BOXES}
-            if p is not None:
+            if isinstance(p, tuple):
+                update["measurement_risks"] = p
+            elif p is not None:
                 update["measurement_risk"] = p
             if q is not None:
                 update["risk"] = 0.999  # q imposed: the binomial rule's choice is not used
@@ -182,6 +189,7 @@ def take_apart(name: str, run, model, n_epochs: int, progress, exceedance: dict[
     grid: dict[tuple[float, int], list] = {(p, q): [] for p in GRID_P for q in GRID_Q}
     risk_of: dict[tuple[float, int], list] = {k: [] for k in grid}
     honest_of: dict[tuple[float, int], list] = {k: [] for k in grid}
+    spend: dict[tuple[float, ...], list] = {ps: [] for ps in SPEND if set(ps) <= set(model.risks)}
     qs = []
     for i, k in enumerate(pick):
         ep, x = epochs[k], table.at(epochs[k].t)
@@ -191,6 +199,8 @@ def take_apart(name: str, run, model, n_epochs: int, progress, exceedance: dict[
         stages["truth_clocks"].append(widths(probes.solve(ep, truth=x, q=0)[0], x))
         stages["clocks_q0"].append(widths(probes.solve(ep, q=0)[0], x))
         stages["product"].append(widths(probes.solve(ep, product=True)[0], x))
+        for ps in spend:
+            spend[ps].append(widths(probes.solve(ep, p=ps)[0], x))
         for p, qq in grid:
             if p not in model.risks:
                 continue
@@ -206,6 +216,7 @@ def take_apart(name: str, run, model, n_epochs: int, progress, exceedance: dict[
         "fix_risk": r_fix,
         "q_median": float(np.median(qs)) if qs else None,
         "stages": {s: summarise(v) for s, v in stages.items()},
+        "spend": [{"p": list(ps), **summarise(v)} for ps, v in spend.items()],
         "grid": [
             {
                 "p": p,
@@ -338,6 +349,9 @@ def main() -> int:
         "--budget", type=float, default=0.4, help="the horizon rounds' budget, s (default 0.4, the live one)"
     )
     ap.add_argument("--drives", default="hong-kong,berlin", help="comma-separated: hong-kong, berlin")
+    ap.add_argument(
+        "--fixes-only", action="store_true", help="the fix's stages and grids only (minutes), not the horizon"
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "real-width")
     args = ap.parse_args()
     if args.epochs < 1 or (args.window is not None and args.window <= 0):
@@ -367,10 +381,20 @@ def main() -> int:
             row = take_apart(
                 name, run, model, args.epochs, lambda msg: console.print(msg, end="\r"), exceedance
             )
+            row["model"] = learned
+            if args.fixes_only:
+                row["horizon"], row["unmet"], row["met"], row["verdict"] = (
+                    None,
+                    ["horizon not run"],
+                    False,
+                    "",
+                )
+                row["seconds"] = round(time.monotonic() - t0, 1)
+                results[name] = row
+                continue
             span = "the drive" if args.window is None else f"its first {args.window:g} s"
             console.print(f"{name}: the horizon over {span} …" + " " * 20)
             row["horizon"] = horizon(name, srcs[name], path, args.window, args.out / name, args.budget)
-            row["model"] = learned
             row["seconds"] = round(time.monotonic() - t0, 1)
             row["unmet"] = unmet(row["horizon"])
             row["met"] = not row["unmet"]
@@ -416,25 +440,42 @@ def main() -> int:
                 f"{100 * s['cut']:.0f} %",
             )
         hz = row["horizon"]
-        span = "the drive" if hz["window_s"] is None else f"first {hz['window_s']:g} s"
-        t.add_row(
-            f"4 horizon (SMHF q = 1), {span}",
-            f"{hz['epochs']} (misses {hz['misses']} / {hz['allowed']})",
-            f"mean {m(hz['radius_mean_m'])}, p95 {m(hz['radius_p95_m'])}",
-            "–",
-            "–",
-            f"{100 * (1 - hz['misses'] / hz['epochs']):.2f} %" if hz["epochs"] else "–",
-            "",
-        )
+        if hz is not None:
+            span = "the drive" if hz["window_s"] is None else f"first {hz['window_s']:g} s"
+            t.add_row(
+                f"4 horizon (SMHF q = 1), {span}",
+                f"{hz['epochs']} (misses {hz['misses']} / {hz['allowed']})",
+                f"mean {m(hz['radius_mean_m'])}, p95 {m(hz['radius_p95_m'])}",
+                "–",
+                "–",
+                f"{100 * (1 - hz['misses'] / hz['epochs']):.2f} %" if hz["epochs"] else "–",
+                "",
+            )
         console.print(t)
-        console.print(
-            f"{name} horizon: availability {100 * hz['availability']:.1f} % after its start, "
-            f"{100 * hz['availability_all']:.1f} % of all epochs, "
-            f"{100 * hz['availability_at_alert_limit']:.1f} % at the {ALERT_LIMIT_M:g} m alert limit; "
-            f"HPE median {m(hz['hpe_median_m'])} (WLS {m(hz['wls_hpe_median_m'])}); "
-            f"{hz['rounds_cut']} of {hz['rounds']} rounds cut by their {hz['budget_s']:g} s budget; "
-            + ("targets met" if row["met"] else "not met: " + "; ".join(row["unmet"]))
+        if hz is not None:
+            console.print(
+                f"{name} horizon: availability {100 * hz['availability']:.1f} % after its start, "
+                f"{100 * hz['availability_all']:.1f} % of all epochs, "
+                f"{100 * hz['availability_at_alert_limit']:.1f} % at the {ALERT_LIMIT_M:g} m alert limit; "
+                f"HPE median {m(hz['hpe_median_m'])} (WLS {m(hz['wls_hpe_median_m'])}); "
+                f"{hz['rounds_cut']} of {hz['rounds']} rounds cut by their {hz['budget_s']:g} s budget; "
+                + ("targets met" if row["met"] else "not met: " + "; ".join(row["unmet"]))
+            )
+        sp = Table(
+            title=f"{name}: the fix's risk r spent over k per-measurement risks (each r / k, intersected)"
         )
+        for c in ("p (k of them)", "domains", "radius (median)", "√(area/π)", "holds the truth", "cut"):
+            sp.add_column(c, justify="right")
+        for cell in row["spend"]:
+            sp.add_row(
+                ", ".join(f"{p:g}" for p in cell["p"]),
+                f"{cell['n']} / {cell['of']}",
+                m(cell.get("radius_median_m")),
+                m(cell.get("disc_median_m")),
+                f"{100 * cell['containment']:.0f} %" if cell["n"] else "–",
+                f"{100 * cell['cut']:.0f} %" if cell["n"] else "–",
+            )
+        console.print(sp)
         g = Table(
             title=f"{name}: the fix (clocks unknown) against p and q — risk ≤ r = {row['fix_risk']:.2g}?"
         )
@@ -474,6 +515,9 @@ def main() -> int:
                 "model": v["model"],
                 "stages_radius_median_m": {s: v["stages"][s].get("radius_median_m") for s in v["stages"]},
                 "stages_disc_median_m": {s: v["stages"][s].get("disc_median_m") for s in v["stages"]},
+                "spend_disc_median_m": {
+                    ",".join(f"{p:g}" for p in c["p"]): c.get("disc_median_m") for c in v["spend"]
+                },
                 "horizon": v["horizon"],
                 "verdict": v["verdict"],
                 "unmet": v["unmet"],

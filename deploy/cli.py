@@ -369,16 +369,17 @@ def _calibration_sources(ordered: list[tuple[str, Any]]):  # -> list[Calibration
     return out
 
 
-def _risk_or_auto(text: str) -> float | None:
+def _risk_or_auto(text: str) -> float | tuple[float, ...] | None:
+    """A probability, 'auto' (None), or several (``0.01,0.002``: the fix intersects their fixes)."""
     if text == "auto":
         return None
     try:
-        p = float(text)
+        ps = tuple(float(x) for x in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"a probability or 'auto', not {text!r}") from None
-    if not 0 < p < 1:
-        raise argparse.ArgumentTypeError(f"a probability in (0, 1), not {text!r}")
-    return p
+        raise argparse.ArgumentTypeError(f"a probability, several (p1,p2,…) or 'auto', not {text!r}") from None
+    if not all(0 < p < 1 for p in ps):
+        raise argparse.ArgumentTypeError(f"probabilities in (0, 1), not {text!r}")
+    return ps[0] if len(ps) == 1 else ps
 
 
 def _float_list(text: str) -> list[float]:
@@ -1015,7 +1016,8 @@ def parser() -> argparse.ArgumentParser:
         type=_risk_or_auto,
         default=0.01,
         help="with an error model: the per-pseudorange risk of its bounds (default 0.01; 'auto': the "
-        "largest of the model's that leaves enough satellites)",
+        "largest of the model's that leaves enough satellites; several, p1,p2,…: the intersection of "
+        "the fixes at each, each at the fix's risk over their count)",
     )
     _replay_options(ev)
     ev.set_defaults(fn=cmd_eval)

@@ -66,7 +66,8 @@ class EvalSettings:
     foxglove: bool = True  # also foxglove.mcap (the run in Foxglove's schemas)
     pose_prior: bool = True  # the SMHF's positioner takes the predicted pose as its prior
     density: float = 2.0  # the position buffer's spacing ratio (§V-A; the paper's 2)
-    measurement_risk: float | None = 0.01  # with a model: its per-pseudorange risk (None: the rule's)
+    # with a model: its per-pseudorange risk (None: the rule's; several: the intersection of their fixes)
+    measurement_risk: float | tuple[float, ...] | None = 0.01
 
     def model(self):  # -> ErrorModel | None
         from shared.gnss.error_model import ErrorModel
@@ -212,7 +213,8 @@ def _positioner_config(settings: EvalSettings, model, horizon_q: int = 1, **kw):
 
     extra = {}
     if model is not None:  # bounds metres to tens of metres wide: boxes of 4 m
-        extra = {"measurement_risk": settings.measurement_risk}
+        p = settings.measurement_risk
+        extra = {"measurement_risks": p} if isinstance(p, tuple) else {"measurement_risk": p}
         kw.setdefault("eps", (4.0, 4.0, 4.0, 4.0))
     if settings.fix_budget_s is not None:
         kw.setdefault("budget_s", settings.fix_budget_s)

@@ -190,6 +190,51 @@ def test_positioner_tolerates_reflections_up_to_its_q():
     assert pos.last_q == 3 and ((h[:, 0] <= x) & (x <= h[:, 1])).all()
 
 
+def test_a_fix_at_several_risks_is_the_intersection_of_the_fixes_at_r_over_k():
+    """``measurement_risks`` (k = 2 here): each risk's test at the fix's risk r / k, the fix the
+    intersection — inside the fix each of them gives alone at r / k, the truth in all (errors drawn
+    inside the narrower bounds), and each test's q the binomial rule's at r / k."""
+    m = _model()
+    r = 4.8e-3
+    region = np.array([[-150.0, 150.0], [-150.0, 150.0], [-20.0, 20.0]])
+    kw = dict(eps=(6.0, 6.0, 6.0, 6.0), clock_eps=1e9, budget_s=5.0, max_boxes=20000)
+    both = Positioner(
+        None, PositionerConfig(risk=r, measurement_risks=(0.05, 0.01), **kw), region=region, error_model=m
+    )
+    alone = {
+        p: Positioner(
+            None, PositionerConfig(risk=r / 2, measurement_risk=p, **kw), region=region, error_model=m
+        )
+        for p in (0.05, 0.01)
+    }
+    rng = np.random.default_rng(11)
+    area = {"both": [], 0.05: [], 0.01: []}
+    for _ in range(4):
+        x = np.array([rng.uniform(-80, 80), rng.uniform(-80, 80), rng.uniform(-10, 10)])
+        gps = np.arange(N_SATS) % 2 == 0
+        errors = rng.uniform(np.where(gps, -3.0, -4.0), np.where(gps, 4.0, 5.0))
+        errors[rng.integers(N_SATS)] = 25.0  # one reflection, inside the 0.01 bounds only
+        ep = _epoch(x, {"G": 900.0, "R": 950.0}, errors)
+        fix = both.on_epoch(ep, budget_s=5.0)
+        assert fix.status == "ok" and fix.risk == r
+        h = np.asarray(fix.hull).reshape(3, 2)
+        assert ((h[:, 0] <= x) & (x <= h[:, 1])).all(), f"{x} outside {h}"
+        area["both"].append(float(np.prod(h[:2, 1] - h[:2, 0])))
+        for p, pos in alone.items():
+            one = pos.on_epoch(ep, budget_s=5.0)
+            assert one.status == "ok" and pos.last_measurement_risk == p
+            assert (
+                pose_risk(N_SATS, pos.last_q, p) <= r / 2 < pose_risk(N_SATS, pos.last_q - 1, p)
+                or pos.last_q == 0
+            )
+            g = np.asarray(one.hull).reshape(3, 2)
+            assert (g[:, 0] <= h[:, 0] + 1e-9).all() and (h[:, 1] <= g[:, 1] + 1e-9).all(), (p, g, h)
+            area[p].append(float(np.prod(g[:2, 1] - g[:2, 0])))
+    assert np.median(area["both"]) <= min(np.median(area[0.05]), np.median(area[0.01]))
+    with pytest.raises(ValueError):
+        PositionerConfig(measurement_risks=(0.0, 0.01))
+
+
 def test_processes_take_the_model_for_their_odometry_bounds(tmp_path):
     """Every process's map source: stated bounds win, else the model's odometry, else the scenario's;
     the services say ``--error-model`` on their command line."""

@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -84,6 +85,9 @@ class PositionerConfig(BaseModel):
     # with an error model: the per-measurement risk of its bounds (None: the largest of the model's that
     # fits); 0.01 by default, the largest at which bounds learned on one drive held on another
     measurement_risk: float | None = Field(0.01, gt=0.0, lt=1.0)
+    # with an error model: intersect the fixes at each of these per-measurement risks, each at the
+    # fix's risk r / k (k of them: Bonferroni, see Positioner._candidates); None: one risk as above
+    measurement_risks: tuple[Annotated[float, Field(gt=0.0, lt=1.0)], ...] | None = Field(None, min_length=1)
     q_max: int = Field(8, ge=0)  # with an error model: the most pseudoranges tolerated wrong
     # bisection width of the clocks (None: eps[3], or not bisected with an error model: its test
     # eliminates them)
@@ -109,6 +113,18 @@ def choose_risk(m_at: dict[float, int], r: float, need: int, q_max: int) -> tupl
             if pose_risk(m, q, p) <= r:
                 return p, q
     return None
+
+
+@dataclass
+class _Test:
+    """One q-relaxed pseudorange test of an epoch: the satellites ``sel`` (indices into the epoch's
+    kept satellites), their intervals ``[lo, hi]`` and the number ``q`` that may be wrong."""
+
+    sel: Array
+    lo: Array
+    hi: Array
+    q: int
+    p: float | None = None  # the per-measurement risk of the bounds (None: the σ-bounds of Eq. 6)
 
 
 @dataclass
@@ -204,11 +220,12 @@ class Positioner:
 
     def _intervals(
         self, used: list, sats: Array, centre: Array, need: int
-    ) -> tuple[list, Array, Array, Array, int] | None:
-        """The satellites kept, their positions and pseudorange intervals [ρ] and q: ``ρ ± α·σ``
-        (Eq. 6) with the configured q, or the error model's bounds at the risk :func:`choose_risk`
-        picks. ``need``: the satellites one clock needs; each further system kept needs one more.
-        None: too few satellites for the risk."""
+    ) -> tuple[list, Array, list[_Test]] | None:
+        """The satellites kept, their positions and the epoch's pseudorange tests: one test of
+        ``ρ ± α·σ`` (Eq. 6) with the configured q, or the error model's bounds at the risk
+        :func:`choose_risk` picks, or (``measurement_risks``) one test per risk
+        (:meth:`_candidates`). ``need``: the satellites one clock needs; each further system kept
+        needs one more. None: too few satellites for the risk."""
         cfg = self.config
         rho = np.array([s.rho for s in used])
         model = self.error_model
@@ -218,11 +235,14 @@ class Positioner:
                 return None
             half = pseudorange_alpha(cfg.risk, len(used)) * np.array([s.sigma for s in used])
             self.last_q, self.last_measurement_risk = cfg.q, None
-            return used, sats, iv.down(rho - half), iv.up(rho + half), cfg.q
+            every = np.arange(len(used))
+            return used, sats, [_Test(every, iv.down(rho - half), iv.up(rho + half), cfg.q)]
         d = sats - centre
         el = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
         cn0 = np.array([s.cn0 for s in used])
         systems = [s.prn[0] for s in used]
+        if cfg.measurement_risks:
+            return self._candidates(used, sats, rho, systems, cn0, el, need)
         risks = [cfg.measurement_risk] if cfg.measurement_risk is not None else model.risks
         for p in sorted(risks, reverse=True):  # the narrowest bounds that leave enough satellites
             lo, hi = model.bounds(systems, cn0, el, p)
@@ -236,13 +256,38 @@ class Positioner:
         p, q = choice
         self.last_q, self.last_measurement_risk = q, p
         # residual e = ρ − |x − s| − b ∈ [lo, hi]  ⇔  |x − s| + b ∈ [ρ − hi, ρ − lo]
-        return (
-            [used[k] for k in keep],
-            sats[keep],
-            iv.down(rho[keep] - hi[keep]),
-            iv.up(rho[keep] - lo[keep]),
-            q,
-        )
+        test = _Test(np.arange(keep.size), iv.down(rho[keep] - hi[keep]), iv.up(rho[keep] - lo[keep]), q, p)
+        return [used[k] for k in keep], sats[keep], [test]
+
+    def _candidates(
+        self, used: list, sats: Array, rho: Array, systems: list, cn0: Array, el: Array, need: int
+    ) -> tuple[list, Array, list[_Test]] | None:
+        """One q-relaxed test per per-measurement risk p of ``measurement_risks`` (k of them, fixed
+        before any data is seen), each with the q of the binomial rule at the fix's risk r / k
+        (:func:`choose_risk`). A position is kept only where every test admits it: the fix is the
+        intersection of the k fixes, and it misses the truth only if one of them does, with
+        probability at most k · r / k = r (the union bound; no independence between them needed).
+        A p for which the epoch has too few satellites is left out (that depends on the satellites'
+        bins, not on their errors: the bound still holds); None when no p is left."""
+        cfg, model = self.config, self.error_model
+        assert model is not None and cfg.measurement_risks
+        risks = sorted(set(cfg.measurement_risks), reverse=True)
+        share = cfg.risk / len(risks)
+        found: list[tuple[Array, Array, Array, int, float]] = []
+        for p in risks:
+            lo, hi = model.bounds(systems, cn0, el, p)
+            keep = np.flatnonzero(np.isfinite(lo))
+            clocks = len({systems[k] for k in keep}) if cfg.clock_per_system else 1
+            choice = choose_risk({p: keep.size}, share, max(need, 1) + max(clocks - 1, 0), cfg.q_max)
+            if choice is not None:
+                found.append((keep, iv.down(rho[keep] - hi[keep]), iv.up(rho[keep] - lo[keep]), choice[1], p))
+        if not found:
+            return None
+        kept = np.unique(np.concatenate([f[0] for f in found]))
+        where = {int(k): i for i, k in enumerate(kept)}
+        tests = [_Test(np.array([where[int(k)] for k in keep]), lo, hi, q, p) for keep, lo, hi, q, p in found]
+        self.last_q, self.last_measurement_risk = tests[0].q, tests[0].p
+        return [used[k] for k in kept], sats[kept], tests
 
     def on_epoch(self, epoch: GnssEpoch, budget_s: float | None = None) -> Fix:
         """The position domain of one epoch (never raises on a valid epoch).
@@ -297,7 +342,8 @@ class Positioner:
         picked = self._intervals(used, np.array([s.pos for s in used]), box.mean(axis=1), need)
         if picked is None:
             return fix("insufficient")
-        used, sats, rho_lo, rho_hi, q = picked
+        used, sats, tests = picked
+        rho_lo, rho_hi, q = tests[0].lo, tests[0].hi, tests[0].q  # (the only test without a model)
         prns = [s.prn for s in used]
         systems = sorted({p[0] for p in prns}) if cfg.clock_per_system else ["*"]
         clock_of = np.array([systems.index(p[0]) if cfg.clock_per_system else 0 for p in prns])
@@ -307,10 +353,17 @@ class Positioner:
         # independent one: the clock carries its fix's errors forward)
         wide, narrow = [], []
         for c, name in enumerate(systems):
-            idx = np.flatnonzero(clock_of == c)
-            # all of them may be wrong (q ≥ their count): then any clock in the hull of their intervals
-            # does as well as one outside it
-            b = self._clock_from_ranges(box, sats[idx], rho_lo[idx], rho_hi[idx], min(q, idx.size - 1))
+            b = (-math.inf, math.inf)
+            for test in tests:  # the clock each test allows over the box; all of them hold it
+                own = np.flatnonzero(clock_of[test.sel] == c)
+                if not own.size:
+                    continue
+                # all of them may be wrong (q ≥ their count): then any clock in the hull of their
+                # intervals does as well as one outside it
+                lo, hi = self._clock_from_ranges(
+                    box, sats[test.sel[own]], test.lo[own], test.hi[own], min(test.q, own.size - 1)
+                )
+                b = (max(b[0], lo), min(b[1], hi))
             if not b[0] <= b[1]:
                 self.clock = {}
                 return fix("inconsistent")
@@ -325,7 +378,8 @@ class Positioner:
         priors = [narrow] + ([wide] if narrow != wide else [])
         d = 3 + k
         if self.error_model is not None:  # wide, asymmetric bounds: test boxes with the clocks eliminated
-            ranges: Contractor = QRelaxedClockTest(sats, rho_lo, rho_hi, clock_of, q)
+            checks = [QRelaxedClockTest(sats[t.sel], t.lo, t.hi, clock_of[t.sel], t.q) for t in tests]
+            ranges: Contractor = checks[0] if len(checks) == 1 else Chain(checks)
         elif q:
             ranges = QRelax(
                 [
