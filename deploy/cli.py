@@ -376,7 +376,8 @@ def _risk_or_auto(text: str) -> float | tuple[float, ...] | None:
     try:
         ps = tuple(float(x) for x in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"a probability, several (p1,p2,…) or 'auto', not {text!r}") from None
+        msg = f"a probability, several (p1,p2,…) or 'auto', not {text!r}"
+        raise argparse.ArgumentTypeError(msg) from None
     if not all(0 < p < 1 for p in ps):
         raise argparse.ArgumentTypeError(f"probabilities in (0, 1), not {text!r}")
     return ps[0] if len(ps) == 1 else ps

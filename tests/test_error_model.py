@@ -301,3 +301,10 @@ def test_the_clock_eliminating_test_never_empties_a_box_holding_a_solution():
                     v = b[clock_of == c]
                     left += v.size - max(((v >= u - 10.0) & (v <= u)).sum() for u in v)
                 assert left > q, "an emptied box held a solution"
+
+
+def test_the_command_line_takes_one_risk_auto_or_several():
+    from deploy.cli import _risk_or_auto
+
+    assert _risk_or_auto("0.01") == 0.01 and _risk_or_auto("auto") is None
+    assert _risk_or_auto("0.01,0.002") == (0.01, 0.002)

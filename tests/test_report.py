@@ -67,6 +67,8 @@ def _empty(tmp_path: Path) -> Path:
         (["--particles", "3"], "particles"),
         (["--q", "0,x"], "integers separated by commas"),
         (["--budget", "0"], "positive"),
+        (["--measurement-risk", "0.01,x"], "several (p1,p2,…)"),
+        (["--measurement-risk", "0.01,1.5"], "probabilities in (0, 1)"),
     ],
 )
 def test_eval_rejects_bad_input(tmp_path, args, message):
