@@ -178,18 +178,20 @@ def test_a_wrong_new_fix_excluded_at_q0_keeps_the_prior(offline_run):
     assert area[1] <= 1.1 * area[0], f"the round after the exclusion started wide: {area}"
 
 
-@pytest.mark.timing
 def test_rounds_over_fixes_hundreds_of_metres_wide_finish_at_an_eps_matched_to_them(offline_run):
     """On a real street the fixes are 100–300 m boxes. At ε = 0.5 m / 2° a round over them cannot
     finish in any budget (its boundary alone is thousands of boxes per heading slice) and a cut
     round cannot decide; ε scaled with the fixes (``eps_share``, as ``setloc eval`` sets it with a
-    learned model) finishes them, still holding the truth, and its answer is no wider than the cut one."""
+    learned model) finishes them in a budget in work (64 kernel calls a solve: the same on any
+    host), still holding the truth, and its answer is no wider than the cut one (the fine rounds
+    get 0.5 s each: a loaded host only cuts them sooner, wider)."""
     run, _ = offline_run("paris-short")
     rounds: dict[float, list] = {}
     for share in (0.0, MODEL_EPS_SHARE):
         cfg = RobustConfig(q=1, eps_share=share, density=0.1)  # as bench/real_width.py: 300 m boxes
         fixes = clean_fixes(run, cfg.r, half=150.0)
-        recs = robust_rounds(run, fixes, cfg, every=2, budget_s=0.5)
+        work = {"budget_s": 0.5} if share == 0.0 else {"budget_s": 30.0, "max_calls": 64}
+        recs = robust_rounds(run, fixes, cfg, every=2, **work)
         rounds[share] = [r for _, r in zip(range(8), recs, strict=False)]
     fine, scaled = rounds[0.0], rounds[MODEL_EPS_SHARE]
     assert len(fine) == len(scaled) == 8

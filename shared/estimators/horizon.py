@@ -432,8 +432,8 @@ class RobustEstimator:
         self.counts["priors_adopted"] += 1
         return True
 
-    def local_solver(self) -> LocalSolver:
-        return LocalSolver(self.road, self.raster, self.config.max_boxes)
+    def local_solver(self, max_calls: int | None = None) -> LocalSolver:
+        return LocalSolver(self.road, self.raster, self.config.max_boxes, max_calls=max_calls)
 
     def on_fix(self, fix: Fix) -> str:
         """Offer a fix to the position buffer: ``ok`` fixes, and those the positioner's budget

@@ -474,10 +474,12 @@ def robust_rounds(
     solver: Solver | None = None,
     fix_filter: Callable[[int, Fix], Fix] | None = None,
     start_t: float = -math.inf,
+    max_calls: int | None = None,
 ) -> Iterator[RoundRecord]:
     """The robust rounds of the pipeline on ``fixes`` (one per epoch) with no latency: a round every
     ``every`` epochs from ``start_t`` on, each with the truth at its time and its data.
-    ``fix_filter(i, fix)`` may alter fixes (fault injection)."""
+    ``fix_filter(i, fix)`` may alter fixes (fault injection). ``max_calls`` (without ``solver``):
+    each solve also stops after that many kernel calls, a budget in work that no load changes."""
     cfg = config or RobustConfig()
     period = float(np.median(np.diff([f.t for f in fixes]))) if len(fixes) > 1 else 0.0
     updates: dict[str, float] = {"round_every_s": (every - 0.5) * period if every > 1 else 0.0}
@@ -494,6 +496,8 @@ def robust_rounds(
         solver=solver,
         first_round_t=start_t,
     )
+    if max_calls is not None and solver is None:
+        pipe.solver = pipe.horizon.core.local_solver(max_calls)
     pipe.horizon.warm_up()
     truth = {round(m.t, 6): m for m in run.truth}
     for name, msg in pipe.stream(run.events(), fixes):
