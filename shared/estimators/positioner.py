@@ -86,7 +86,7 @@ class PositionerConfig(BaseModel):
     # fits); 0.01 by default, the largest at which bounds learned on one drive held on another
     measurement_risk: float | None = Field(0.01, gt=0.0, lt=1.0)
     # with an error model: intersect the fixes at each of these per-measurement risks, each at the
-    # fix's risk r / k (k of them: Bonferroni, see Positioner._candidates); None: one risk as above
+    # fix's risk r / k (k of them: Bonferroni, see Positioner._test_at); None: one risk as above
     measurement_risks: tuple[Annotated[float, Field(gt=0.0, lt=1.0)], ...] | None = Field(None, min_length=1)
     q_max: int = Field(8, ge=0)  # with an error model: the most pseudoranges tolerated wrong
     # bisection width of the clocks (None: eps[3], or not bisected with an error model: its test
@@ -224,7 +224,7 @@ class Positioner:
         """The satellites kept, their positions and the epoch's pseudorange tests: one test of
         ``ρ ± α·σ`` (Eq. 6) with the configured q, or the error model's bounds at the risk
         :func:`choose_risk` picks, or (``measurement_risks``) one test per risk
-        (:meth:`_candidates`). ``need``: the satellites one clock needs; each further system kept
+        (:meth:`_test_at`). ``need``: the satellites one clock needs; each further system kept
         needs one more. None: too few satellites for the risk."""
         cfg = self.config
         rho = np.array([s.rho for s in used])
@@ -241,53 +241,45 @@ class Positioner:
         el = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
         cn0 = np.array([s.cn0 for s in used])
         systems = [s.prn[0] for s in used]
-        if cfg.measurement_risks:
-            return self._candidates(used, sats, rho, systems, cn0, el, need)
-        risks = [cfg.measurement_risk] if cfg.measurement_risk is not None else model.risks
-        for p in sorted(risks, reverse=True):  # the narrowest bounds that leave enough satellites
-            lo, hi = model.bounds(systems, cn0, el, p)
-            keep = np.flatnonzero(np.isfinite(lo))
-            clocks = len({systems[k] for k in keep}) if cfg.clock_per_system else 1
-            choice = choose_risk({p: keep.size}, cfg.risk, max(need, 1) + max(clocks - 1, 0), cfg.q_max)
-            if choice is not None:
-                break
-        else:
-            return None
-        p, q = choice
-        self.last_q, self.last_measurement_risk = q, p
-        # residual e = ρ − |x − s| − b ∈ [lo, hi]  ⇔  |x − s| + b ∈ [ρ − hi, ρ − lo]
-        test = _Test(np.arange(keep.size), iv.down(rho[keep] - hi[keep]), iv.up(rho[keep] - lo[keep]), q, p)
-        return [used[k] for k in keep], sats[keep], [test]
 
-    def _candidates(
-        self, used: list, sats: Array, rho: Array, systems: list, cn0: Array, el: Array, need: int
-    ) -> tuple[list, Array, list[_Test]] | None:
-        """One q-relaxed test per per-measurement risk p of ``measurement_risks`` (k of them, fixed
-        before any data is seen), each with the q of the binomial rule at the fix's risk r / k
-        (:func:`choose_risk`). A position is kept only where every test admits it: the fix is the
-        intersection of the k fixes, and it misses the truth only if one of them does, with
-        probability at most k · r / k = r (the union bound; no independence between them needed).
-        A p for which the epoch has too few satellites is left out (that depends on the satellites'
-        bins, not on their errors: the bound still holds); None when no p is left."""
-        cfg, model = self.config, self.error_model
-        assert model is not None and cfg.measurement_risks
-        risks = sorted(set(cfg.measurement_risks), reverse=True)
-        share = cfg.risk / len(risks)
-        found: list[tuple[Array, Array, Array, int, float]] = []
-        for p in risks:
-            lo, hi = model.bounds(systems, cn0, el, p)
-            keep = np.flatnonzero(np.isfinite(lo))
-            clocks = len({systems[k] for k in keep}) if cfg.clock_per_system else 1
-            choice = choose_risk({p: keep.size}, share, max(need, 1) + max(clocks - 1, 0), cfg.q_max)
-            if choice is not None:
-                found.append((keep, iv.down(rho[keep] - hi[keep]), iv.up(rho[keep] - lo[keep]), choice[1], p))
-        if not found:
+        def at(p: float, r: float) -> _Test | None:
+            return self._test_at(p, r, systems, cn0, el, rho, need)
+
+        if cfg.measurement_risks:  # one test per risk, each at r / k: their intersection
+            risks = sorted(set(cfg.measurement_risks), reverse=True)
+            tests = [t for p in risks if (t := at(p, cfg.risk / len(risks))) is not None]
+        else:  # the narrowest bounds that leave enough satellites
+            risks = [cfg.measurement_risk] if cfg.measurement_risk is not None else model.risks
+            first = next((t for p in sorted(risks, reverse=True) if (t := at(p, cfg.risk)) is not None), None)
+            tests = [first] if first is not None else []
+        if not tests:
             return None
-        kept = np.unique(np.concatenate([f[0] for f in found]))
-        where = {int(k): i for i, k in enumerate(kept)}
-        tests = [_Test(np.array([where[int(k)] for k in keep]), lo, hi, q, p) for keep, lo, hi, q, p in found]
         self.last_q, self.last_measurement_risk = tests[0].q, tests[0].p
+        kept = np.unique(np.concatenate([t.sel for t in tests]))
+        for t in tests:  # indices into the satellites kept by any test
+            t.sel = np.searchsorted(kept, t.sel)
         return [used[k] for k in kept], sats[kept], tests
+
+    def _test_at(
+        self, p: float, r: float, systems: list, cn0: Array, el: Array, rho: Array, need: int
+    ) -> _Test | None:
+        """The error model's test at per-measurement risk ``p`` for a fix of risk ``r``: the
+        satellites with a bound at p, their intervals, and the q of :func:`choose_risk` (``sel``
+        indexes the epoch's satellites). With ``measurement_risks`` (k of them, fixed before any
+        data) each test has r / k: the fix, their intersection, misses the truth only if one of
+        them does, with probability at most k · r / k = r (the union bound; no independence
+        needed); a p for which the epoch has too few satellites is left out (that depends on the
+        satellites' bins, not on their errors). None: too few satellites for the risk."""
+        cfg, model = self.config, self.error_model
+        assert model is not None
+        lo, hi = model.bounds(systems, cn0, el, p)
+        keep = np.flatnonzero(np.isfinite(lo))
+        clocks = len({systems[k] for k in keep}) if cfg.clock_per_system else 1
+        choice = choose_risk({p: keep.size}, r, max(need, 1) + max(clocks - 1, 0), cfg.q_max)
+        if choice is None:
+            return None
+        # residual e = ρ − |x − s| − b ∈ [lo, hi]  ⇔  |x − s| + b ∈ [ρ − hi, ρ − lo]
+        return _Test(keep, iv.down(rho[keep] - hi[keep]), iv.up(rho[keep] - lo[keep]), choice[1], p)
 
     def on_epoch(self, epoch: GnssEpoch, budget_s: float | None = None) -> Fix:
         """The position domain of one epoch (never raises on a valid epoch).
