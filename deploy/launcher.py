@@ -135,6 +135,8 @@ class Child:
     state: str = "pending"
     exit_code: int | None = None
     reader: threading.Thread | None = None
+    announced: threading.Event = field(default_factory=threading.Event)  # its ready token was seen
+    watcher: object | None = None  # the liveliness subscriber that sets ``announced``
 
 
 class Launcher:
@@ -227,7 +229,21 @@ class Launcher:
         return "\n".join(f"    {line}" for line in lines) if lines else "    (no output)"
 
     # -- processes --------------------------------------------------------------------------------------
+    def _watch_ready(self, bus: Bus, child: Child) -> None:
+        """Follow ``child``'s ready token from before it starts: a process that announces itself and
+        exits at once has started (its exit is a crash, said as one), even when a query would come
+        too late to see its token."""
+        if child.ready_key is None or child.watcher is not None:
+            return
+
+        def on_change(_key: str, alive: bool) -> None:
+            if alive:
+                child.announced.set()
+
+        child.watcher = bus.watch(child.ready_key, on_change)
+
     def _spawn(self, child: Child) -> None:
+        child.announced.clear()
         child.proc = subprocess.Popen(
             child.argv,
             stdin=subprocess.DEVNULL,
@@ -246,14 +262,19 @@ class Launcher:
         assert child.proc is not None
         limit = child.spec.ready_timeout_s or self.ready_timeout_s
         deadline = time.monotonic() + limit
+        self._watch_ready(bus, child)
         while child.ready_key is not None:
+            if child.announced.is_set():
+                break
             if child.proc.poll() is not None:
+                if child.announced.wait(1.0):  # it announced itself before exiting: its token may lag
+                    break
                 child.state, child.exit_code = "failed", child.proc.returncode
                 raise StackError(
                     f"{child.label} exited with code {child.proc.returncode} during start-up; "
                     f"its last lines:\n{self._last_lines(child)}"
                 )
-            if bus.alive(child.ready_key, timeout=0.5):
+            if child.announced.wait(0.25) or bus.alive(child.ready_key, timeout=0.5):
                 break
             if stop.is_set():
                 raise StackError("interrupted during start-up")
@@ -318,6 +339,7 @@ class Launcher:
             try:
                 for child in self.children:
                     self.say(f"starting {child.label}: {' '.join(child.argv)}")
+                    self._watch_ready(bus, child)
                     self._spawn(child)
                     self._wait_ready(bus, child, stop)
             except StackError as err:
