@@ -299,8 +299,8 @@ log = logging.getLogger("setloc.horizon")
 class _Round:
     """A round's solver calls under one deadline, and what they used and lost."""
 
-    def __init__(self, solver: Solver, t0: float, deadline: float) -> None:
-        self.solver, self.t0, self.deadline = solver, t0, deadline
+    def __init__(self, solver: Solver, t0: float, deadline: float, cpu0: float = 0.0) -> None:
+        self.solver, self.t0, self.deadline, self.cpu0 = solver, t0, deadline, cpu0
         self.used = self.lost = 0
         self.dropped: list[float] = []
         self.x0: Array | None = None
@@ -587,9 +587,9 @@ class RobustEstimator:
         otherwise (at most 30 % of the budget), so that a loaded host still gets its poses on time.
         """
         cfg = self.config
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         full = cfg.budget_s if budget_s is None else budget_s
-        rnd = _Round(solver or self.local_solver(), t0, t0 + full - self.reserve_s)
+        rnd = _Round(solver or self.local_solver(), t0, t0 + full - self.reserve_s, cpu0)
         self._prune()
         last = self.last if cfg.prior else None
         pa = self.problem(last.chain) if last is not None else None
@@ -740,11 +740,15 @@ class RobustEstimator:
         pose.compute_ms = elapsed * 1e3
         if elapsed > full:
             self.counts["overruns"] += 1
+            # the process's CPU time over the round tells a starved process (CPU ≪ wall: the host gave
+            # it no core) from one that computed all along (CPU ≈ wall, or above on both cores)
             log.warning(
-                "round at t = %.2f s: %.0f ms of its %.0f (reserve %.0f ms; workers used %d, lost %d): %s",
+                "round at t = %.2f s: %.0f ms of its %.0f, %.0f ms of CPU (reserve %.0f ms; workers "
+                "used %d, lost %d): %s",
                 t,
                 elapsed * 1e3,
                 full * 1e3,
+                (time.process_time() - rnd.cpu0) * 1e3,
                 self.reserve_s * 1e3,
                 rnd.used,
                 rnd.lost,

@@ -33,8 +33,7 @@ def test_three_vehicles_share_one_pool_fairly(tmp_path):
             "fleet",
             "--vehicles",
             ",".join(FLEET),
-            "--record",
-            "--quiet",
+            "--record",  # not --quiet: a late round's own account (the horizon's warning) is in the output
             "--run-dir",
             str(run_dir),
         ],
@@ -60,7 +59,8 @@ def test_three_vehicles_share_one_pool_fairly(tmp_path):
         timeout=90,
     )
     rest, _ = up.communicate(timeout=240)
-    assert up.returncode == 0, "".join(lines) + rest
+    out = "".join(lines) + rest
+    assert up.returncode == 0, out[-20000:]
     assert view.returncode == 0, view.stderr
     for v in FLEET:
         assert v in view.stdout, f"setloc watch --fleet does not list {v}:\n{view.stdout}"
@@ -78,7 +78,15 @@ def test_three_vehicles_share_one_pool_fairly(tmp_path):
             for i, p in enumerate(rounds)
             if p.compute_ms > BUDGET_MS * 1.25 + 30.0
         ]
-        assert not late, f"{v}: rounds over their deadline (index, t, ms, cut, workers used, lost): {late}"
+        told = [  # where each late round's time went, CPU time beside wall time (starved or computing)
+            line
+            for line in out.splitlines()
+            if f"horizon@{v} " in line and any(f"round at t = {t:.2f} s" in line for _, t, *_ in late)
+        ]
+        assert not late, (
+            f"{v}: rounds over their deadline (index, t, ms, cut, workers used, lost): {late}\n"
+            + "\n".join(told)
+        )
         for p in rounds:
             if p.boxes.shape[0]:
                 tr = truth[round(p.t, 3)]
