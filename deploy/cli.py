@@ -243,7 +243,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from deploy.evaluate import EvalError, EvalSettings, SelfEvaluation, check_out, evaluate
     from deploy.report import ReportError, table_markdown, write_report
     from shared.estimators.cpf import CpfConfig
-    from shared.estimators.horizon import RobustConfig
+    from shared.estimators.horizon import LEARNED_MODEL, RobustConfig
     from shared.protocol.config import explain
     from shared.protocol.runlog import RunLogError
     from sim_feeder.scenario import ScenarioError, load_scenario
@@ -296,7 +296,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         foxglove=not args.no_foxglove,
         measurement_risk=args.measurement_risk,
         pose_prior=not args.no_pose_prior,
-        density=args.density if args.density is not None else (0.1 if model_path is not None else 2.0),
+        density=args.density if args.density is not None else LEARNED_MODEL["density"] if model_path else 2.0,
         no_map=bool(measured) and args.no_map,
         reference_tolerance_m=args.reference_tolerance if args.reference_ecef else 0.0,
         cn0_mask=args.cn0_mask,

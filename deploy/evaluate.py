@@ -200,11 +200,6 @@ class _Pool:
             self.bus.close()
 
 
-#: the horizon's ε as a share of its fixes' width with a learned error model (RobustConfig.eps_share):
-#: over 300 m fixes 8 of 8 rounds finish where none did at 0.5 m (tests/test_robust.py)
-MODEL_EPS_SHARE = 1.0 / 32.0
-
-
 def _positioner_config(settings: EvalSettings, model, horizon_q: int = 1, **kw):
     """The positioner's settings: its risk for the horizon's (R, o, q); with a learned model, its
     per-measurement risk and coarser boxes."""
@@ -235,9 +230,9 @@ def _smhf(run, settings: EvalSettings, q: int, progress, pool: _Pool, model=None
         budget_s=settings.budget_s,
         round_every_s=settings.round_every_s,
         density=settings.density,
-        # with a learned model the fixes are tens to hundreds of metres wide: ε follows them
-        eps_share=MODEL_EPS_SHARE if model is not None else 0.0,
     )
+    if model is not None:  # fixes tens to hundreds of metres wide: ε follows them (density is given)
+        cfg = cfg.for_learned_model()
     if run.drivable_map() is None:
         raise EvalError(f"{settings.scenario}: the SMHF needs a map or a height plane (--flat-height H DH)")
     pipe = SmhfPipeline(

@@ -10,8 +10,13 @@ import time
 import numpy as np
 import pytest
 
-from deploy.evaluate import MODEL_EPS_SHARE
-from shared.estimators.horizon import RobustConfig, RobustEstimator, RoundResult, _heading_shift
+from shared.estimators.horizon import (
+    LEARNED_MODEL,
+    RobustConfig,
+    RobustEstimator,
+    RoundResult,
+    _heading_shift,
+)
 from shared.estimators.pipeline import robust_rounds
 from shared.integrity.risk import misses_allowed
 from shared.intervals.interval import pose_contains
@@ -187,13 +192,13 @@ def test_rounds_over_fixes_hundreds_of_metres_wide_finish_at_an_eps_matched_to_t
     get 0.5 s each: a loaded host only cuts them sooner, wider)."""
     run, _ = offline_run("paris-short")
     rounds: dict[float, list] = {}
-    for share in (0.0, MODEL_EPS_SHARE):
+    for share in (0.0, LEARNED_MODEL["eps_share"]):
         cfg = RobustConfig(q=1, eps_share=share, density=0.1)  # as bench/real_width.py: 300 m boxes
         fixes = clean_fixes(run, cfg.r, half=150.0)
         work = {"budget_s": 0.5} if share == 0.0 else {"budget_s": 30.0, "max_calls": 64}
         recs = robust_rounds(run, fixes, cfg, every=2, **work)
         rounds[share] = [r for _, r in zip(range(8), recs, strict=False)]
-    fine, scaled = rounds[0.0], rounds[MODEL_EPS_SHARE]
+    fine, scaled = rounds[0.0], rounds[LEARNED_MODEL["eps_share"]]
     assert len(fine) == len(scaled) == 8
     assert all(r.inside for r in fine + scaled), "a round lost the truth"
     finished = [not r.pose.timed_out for r in scaled]
@@ -204,3 +209,19 @@ def test_rounds_over_fixes_hundreds_of_metres_wide_finish_at_an_eps_matched_to_t
     )
     assert sum(finished) >= 6, finished
     assert area[1] <= 1.05 * area[0], area
+
+
+def test_a_learned_error_model_sets_what_the_configuration_leaves_at_its_defaults():
+    """``setloc eval`` and the live horizon (an ``error_model`` in its map source) take the same
+    settings for fixes hundreds of metres wide: the buffer's spacing ratio and ε's share of the
+    fixes, unless the configuration sets them itself (from a file or the environment)."""
+    from services.horizon.service import HorizonServiceConfig
+
+    learned = RobustConfig().for_learned_model()
+    assert (learned.density, learned.eps_share) == (LEARNED_MODEL["density"], LEARNED_MODEL["eps_share"])
+    assert (learned.q, learned.budget_s) == (RobustConfig().q, RobustConfig().budget_s)  # nothing else
+    given = HorizonServiceConfig.model_validate({"robust": {"density": 0.5, "eps_share": 0.0}})
+    kept = given.robust.for_learned_model()
+    assert (kept.density, kept.eps_share) == (0.5, 0.0)
+    partly = HorizonServiceConfig.model_validate({"robust": {"eps_share": 0.01}}).robust.for_learned_model()
+    assert (partly.density, partly.eps_share) == (LEARNED_MODEL["density"], 0.01)

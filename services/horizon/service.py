@@ -42,7 +42,10 @@ class HorizonService(Service):
         cfg: HorizonServiceConfig = self.config  # type: ignore[assignment]
         bounds = cfg.odometry_bounds()
         self.drivable = load_map(self.bus, cfg)
-        self.stage = HorizonStage(bounds, self.drivable, cfg.robust, self.counters, self.log)
+        # fixes bounded by a learned error model are tens to hundreds of metres wide: the buffer's
+        # spacing and ε follow them (the settings left at their defaults, as setloc eval's)
+        robust = cfg.robust.for_learned_model() if cfg.error_model else cfg.robust
+        self.stage = HorizonStage(bounds, self.drivable, robust, self.counters, self.log)
         self.worker_pool = (
             WorkerPool(
                 self.bus, cfg.vehicle, self.stage.core.local_solver(), chunks_per_worker=cfg.chunks_per_worker
@@ -51,13 +54,16 @@ class HorizonService(Service):
             else None
         )
         self.log.info(
-            "map %s; R = %.3g, o = %d, q = %d → position risk r = %.3g; round budget %.0f ms",
+            "map %s; R = %.3g, o = %d, q = %d → position risk r = %.3g; round budget %.0f ms; "
+            "buffer density %g, ε share %g",
             self.drivable.map_id,
             cfg.robust.R,
             cfg.robust.o,
             cfg.robust.q,
             self.stage.core.r,
             cfg.robust.budget_s * 1e3,
+            robust.density,
+            robust.eps_share,
         )
         self.pub = self.bus.publisher(keys.stream(cfg.vehicle, "pose/robust"), PoseDomain, block=True)
         self.odo_in: collections.deque[Odometry] = collections.deque()

@@ -125,6 +125,21 @@ class RobustConfig(BaseModel):
     def r(self) -> float:
         return position_risk_for(self.R, self.o, self.q)
 
+    def for_learned_model(self) -> RobustConfig:
+        """These settings for fixes bounded by a learned error model (tens to hundreds of metres
+        wide): each of :data:`LEARNED_MODEL` this configuration leaves at its default takes the
+        model's value; one set explicitly stays."""
+        unset = {k: v for k, v in LEARNED_MODEL.items() if k not in self.model_fields_set}
+        return self.model_copy(update=unset)
+
+
+#: the horizon's settings with a learned error model, for ``setloc eval`` and the live horizon alike:
+#: the position buffer's spacing ratio (fixes hundreds of metres wide all meet at the paper's 2, and
+#: the horizon would never hold three: on Berlin at 0.25 the first round came after 60 s, at 0.1 after
+#: 8 s) and ε as a share of the fixes' width (over 300 m fixes 8 of 8 rounds finish at 1/32 where none
+#: did at 0.5 m: tests/test_robust.py)
+LEARNED_MODEL: dict[str, float] = {"density": 0.1, "eps_share": 1.0 / 32.0}
+
 
 @dataclass
 class HorizonProblem:
