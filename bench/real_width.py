@@ -26,7 +26,11 @@ within the 50 m alert limit in ≥ 60 % of the epochs, ≥ 95 % of all epochs wi
 ≤ 1.2 × the WLS's.
 
     python bench/real_width.py [--data ../shared/data] [--epochs 20] [--window S] [--drives hong-kong,berlin]
+                               [--budget S] [--cn0-mask DBHZ] [--fixes-only | --horizon-only]
                                [--out runs/real-width]
+
+Before its tables, each drive's held-out exceedance by C/N0 band (25–30, 30–35, ≥ 35 dB-Hz) at
+p = 0.05 and 0.01: a band that ``--cn0-mask`` lets in should be bounded within its rate.
 """
 
 from __future__ import annotations
@@ -98,6 +102,12 @@ class Probe(Positioner):
             return None
         self.last_q = q
         return kept, pos, [dataclasses.replace(t, q=q) for t in tests]
+
+
+#: C/N0 bands (dB-Hz) whose held-out exceedance the bench shows, and at which risks: a band the mask
+#: lets in should be bounded within its rate (weak signals are the reflected ones)
+CN0_BANDS = ((25.0, 30.0), (30.0, 35.0), (35.0, math.inf))
+BAND_P = (0.05, 0.01)
 
 
 def widths(fix, truth: np.ndarray) -> dict | None:
@@ -174,12 +184,14 @@ def summarise(rows: list[dict | None]) -> dict:
     }
 
 
-def take_apart(name: str, run, model, n_epochs: int, progress, exceedance: dict[str, float]) -> dict:
+def take_apart(
+    name: str, run, model, n_epochs: int, progress, exceedance: dict[str, float], cn0_mask: float = 35.0
+) -> dict:
     """Stages 1–3 and the (p, q) grid on ``n_epochs`` epochs spread over the drive; ``exceedance``:
     the model's held-out exceedance rate at each p on this drive."""
     from deploy.evaluate import EvalSettings, _positioner_config
 
-    cfg = _positioner_config(EvalSettings(name, Path(".")), model)  # as setloc eval's
+    cfg = _positioner_config(EvalSettings(name, Path("."), cn0_mask=cn0_mask), model)  # as setloc eval's
     r_fix = cfg.risk
     table = TruthTable(run.truth)
     probes = Probes(model, run.drivable_map(), cfg)
@@ -232,8 +244,17 @@ def take_apart(name: str, run, model, n_epochs: int, progress, exceedance: dict[
     }
 
 
-def horizon(name: str, src, model_path: Path, window_s: float | None, out: Path, budget_s: float) -> dict:
-    """The SMHF (q = 1) of ``setloc eval`` over the first ``window_s`` seconds of the drive."""
+def horizon(
+    name: str,
+    src,
+    model_path: Path,
+    window_s: float | None,
+    out: Path,
+    budget_s: float,
+    cn0_mask: float = 35.0,
+) -> dict:
+    """The SMHF (q = 1) of ``setloc eval`` over the first ``window_s`` seconds of the drive, the
+    satellites under ``cn0_mask`` (dB-Hz) left out."""
     from deploy.evaluate import EvalSettings, evaluate
     from deploy.report import build_summary
     from shared.protocol.runlog import read_run
@@ -248,6 +269,7 @@ def horizon(name: str, src, model_path: Path, window_s: float | None, out: Path,
         density=0.1,
         duration_s=window_s,
         budget_s=budget_s,
+        cn0_mask=cn0_mask,
     )
     if src.kind == "smartloc":
         settings = EvalSettings(name, out, smartloc=(src.smartloc, src.truth), flat_height=plane, **common)
@@ -267,6 +289,7 @@ def horizon(name: str, src, model_path: Path, window_s: float | None, out: Path,
         "availability": s["availability"],
         "availability_all": s["epochs"] * s["availability"] / total if total else 0.0,
         "budget_s": budget_s,
+        "cn0_mask": cn0_mask,
         "rounds": s.get("robust_rounds"),
         "rounds_cut": s.get("rounds_timed_out"),
         "availability_at_alert_limit": s["availability_alert_limit"],
@@ -335,6 +358,25 @@ def verdict(row: dict) -> str:
     return "; ".join(parts)
 
 
+def _span(window_s: float | None) -> str:
+    return "the drive" if window_s is None else f"its first {window_s:g} s"
+
+
+def _print_horizon(console, name: str, row: dict, m) -> None:
+    """The horizon run's line: width, misses, availability, HPE, cut rounds, the targets."""
+    hz = row["horizon"]
+    console.print(
+        f"{name} horizon (SMHF q = 1, {_span(hz['window_s'])}, C/N0 ≥ {hz['cn0_mask']:g} dB-Hz): radius mean "
+        f"{m(hz['radius_mean_m'])}, p95 {m(hz['radius_p95_m'])}; {hz['misses']} misses "
+        f"({hz['allowed']} allowed) in {hz['epochs']} epochs; availability {100 * hz['availability']:.1f} % "
+        f"after its start, {100 * hz['availability_all']:.1f} % of all epochs, "
+        f"{100 * hz['availability_at_alert_limit']:.1f} % at the {ALERT_LIMIT_M:g} m alert limit; "
+        f"HPE median {m(hz['hpe_median_m'])} (WLS {m(hz['wls_hpe_median_m'])}); "
+        f"{hz['rounds_cut']} of {hz['rounds']} rounds cut by their {hz['budget_s']:g} s budget; "
+        + ("targets met" if row["met"] else "not met: " + "; ".join(row["unmet"]))
+    )
+
+
 def _ratio(a: dict, b: dict) -> float | None:
     x, y = a.get("disc_median_m"), b.get("disc_median_m")
     return x / y if x and y else None
@@ -352,10 +394,21 @@ def main() -> int:
     ap.add_argument(
         "--fixes-only", action="store_true", help="the fix's stages and grids only (minutes), not the horizon"
     )
+    ap.add_argument(
+        "--horizon-only", action="store_true", help="the horizon only (its rows and the exceedance by C/N0)"
+    )
+    ap.add_argument(
+        "--cn0-mask",
+        type=float,
+        default=35.0,
+        help="satellites under it (dB-Hz) are not used (default 35, the product's)",
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "real-width")
     args = ap.parse_args()
     if args.epochs < 1 or (args.window is not None and args.window <= 0):
         ap.error("--epochs ≥ 1 and --window > 0")
+    if args.fixes_only and args.horizon_only:
+        ap.error("--fixes-only or --horizon-only, not both")
     from rich.console import Console
     from rich.table import Table
 
@@ -377,11 +430,27 @@ def main() -> int:
             path = Path(scratch) / f"{learned}.toml"
             model.save(path)
             run = drive_run(name, srcs[name], model)
-            exceedance = held_out_exceedance(model, srcs[name], risks=[p for p in GRID_P if p in model.risks])
-            row = take_apart(
-                name, run, model, args.epochs, lambda msg: console.print(msg, end="\r"), exceedance
+            used = (args.cn0_mask, math.inf)
+            exceedance = held_out_exceedance(
+                model, srcs[name], risks=[p for p in GRID_P if p in model.risks], cn0_band=used
             )
+            by_cn0 = {  # is each band the mask lets in bounded as honestly as the model says?
+                (f"{lo:g}–{hi:g}" if math.isfinite(hi) else f"≥ {lo:g}"): held_out_exceedance(
+                    model, srcs[name], risks=BAND_P, cn0_band=(lo, hi)
+                )
+                for lo, hi in CN0_BANDS
+            }
+            if args.horizon_only:
+                console.print(f"{name}: the horizon over {_span(args.window)} …" + " " * 20)
+                hz = horizon(name, srcs[name], path, args.window, args.out / name, args.budget, args.cn0_mask)
+                results[name] = {"model": learned, "horizon": hz, "exceedance_by_cn0": by_cn0}
+                results[name].update(unmet=unmet(hz), met=not unmet(hz), verdict="", stages={}, spend=[])
+                results[name]["seconds"] = round(time.monotonic() - t0, 1)
+                continue
+            say = lambda msg: console.print(msg, end="\r")  # noqa: E731
+            row = take_apart(name, run, model, args.epochs, say, exceedance, args.cn0_mask)
             row["model"] = learned
+            row["exceedance_by_cn0"] = by_cn0
             if args.fixes_only:
                 row["horizon"], row["unmet"], row["met"], row["verdict"] = (
                     None,
@@ -392,9 +461,10 @@ def main() -> int:
                 row["seconds"] = round(time.monotonic() - t0, 1)
                 results[name] = row
                 continue
-            span = "the drive" if args.window is None else f"its first {args.window:g} s"
-            console.print(f"{name}: the horizon over {span} …" + " " * 20)
-            row["horizon"] = horizon(name, srcs[name], path, args.window, args.out / name, args.budget)
+            console.print(f"{name}: the horizon over {_span(args.window)} …" + " " * 20)
+            row["horizon"] = horizon(
+                name, srcs[name], path, args.window, args.out / name, args.budget, args.cn0_mask
+            )
             row["seconds"] = round(time.monotonic() - t0, 1)
             row["unmet"] = unmet(row["horizon"])
             row["met"] = not row["unmet"]
@@ -405,6 +475,16 @@ def main() -> int:
         return "–" if x is None else f"{x:.0f} m"
 
     for name, row in results.items():
+        b = Table(title=f"{name} ← model of {row['model']}: held-out exceedance by C/N0 band")
+        for c in ("C/N0 (dB-Hz)", *(f"p = {p:g}" for p in BAND_P), "used (mask)"):
+            b.add_column(c, justify="right")
+        for (lo, _hi), (band, ex) in zip(CN0_BANDS, row["exceedance_by_cn0"].items(), strict=True):
+            cells = [f"{100 * ex[f'{p:g}']:.2f} %" + (" > p" if ex[f"{p:g}"] > p else "") for p in BAND_P]
+            b.add_row(band, *cells, "yes" if lo >= args.cn0_mask else "no")
+        console.print(b)
+        if args.horizon_only:
+            _print_horizon(console, name, row, m)
+            continue
         t = Table(
             title=f"{name} ← model of {row['model']}: the width, constraint by constraint "
             f"({row['epochs']} epochs; fix risk r = {row['fix_risk']:.2g}, median q {row['q_median']})"
@@ -453,14 +533,7 @@ def main() -> int:
             )
         console.print(t)
         if hz is not None:
-            console.print(
-                f"{name} horizon: availability {100 * hz['availability']:.1f} % after its start, "
-                f"{100 * hz['availability_all']:.1f} % of all epochs, "
-                f"{100 * hz['availability_at_alert_limit']:.1f} % at the {ALERT_LIMIT_M:g} m alert limit; "
-                f"HPE median {m(hz['hpe_median_m'])} (WLS {m(hz['wls_hpe_median_m'])}); "
-                f"{hz['rounds_cut']} of {hz['rounds']} rounds cut by their {hz['budget_s']:g} s budget; "
-                + ("targets met" if row["met"] else "not met: " + "; ".join(row["unmet"]))
-            )
+            _print_horizon(console, name, row, m)
         sp = Table(
             title=f"{name}: the fix's risk r spent over k per-measurement risks (each r / k, intersected)"
         )
@@ -519,6 +592,7 @@ def main() -> int:
                     ",".join(f"{p:g}" for p in c["p"]): c.get("disc_median_m") for c in v["spend"]
                 },
                 "horizon": v["horizon"],
+                "exceedance_by_cn0": v["exceedance_by_cn0"],
                 "verdict": v["verdict"],
                 "unmet": v["unmet"],
                 "met": v["met"],

@@ -4,6 +4,7 @@ benchmarks. Each drive is evaluated with the model learned from the other."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -56,12 +57,13 @@ def missing(srcs: dict[str, CalibrationSource], names=None) -> list[str]:
 
 
 def held_out_exceedance(
-    model: ErrorModel, src: CalibrationSource, risks=(0.1, 0.05, 0.01)
+    model: ErrorModel, src: CalibrationSource, risks=(0.1, 0.05, 0.01), cn0_band=(35.0, math.inf)
 ) -> dict[str, float]:
-    """Share of the evaluated data's residuals (C/N0 ≥ 35 dB-Hz) outside the model's bounds at each risk."""
+    """Share of the evaluated data's residuals (C/N0 in ``cn0_band``, dB-Hz, from the mask of 35
+    by default) outside the model's bounds at each risk."""
     run = src.run()
     res = run_residuals(run.epochs, run.truth)
-    used = res.cn0 >= 35.0
+    used = (res.cn0 >= cn0_band[0]) & (res.cn0 < cn0_band[1])
     out = {}
     for p in risks:
         lo, hi = model.bounds(res.system, res.cn0, res.elevation, p)
