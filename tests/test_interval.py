@@ -271,3 +271,24 @@ def test_rounding_is_outward_by_at_least_one_ulp():
     assert (iv.up(x) >= np.nextafter(x, np.inf)).all()
     # and by little more than that
     assert (iv.up(x[:4]) <= np.nextafter(np.nextafter(x[:4], np.inf), np.inf)).all()
+
+
+@pytest.mark.parametrize("k,n", [(25_000, 20_000), (101, 7), (50, 49)])
+def test_merged_boxes_are_the_hulls_of_the_sorted_runs(k, n):
+    """merge_boxes hulls consecutive runs at once (a round's union of 25,000 boxes merged to a
+    message's 20,000 took 0.9 s, hull by hull): the same boxes as hull by hull, each input box inside
+    its run's hull; empty boxes count for nothing."""
+    rng = np.random.default_rng(k)
+    lo = rng.uniform(0.0, 300.0, (k, 3))
+    boxes = np.stack([lo, lo + rng.uniform(0.0, 5.0, (k, 3))], axis=-1)
+    boxes[::97, 1] = (1.0, -1.0)  # a few empty boxes
+    merged = iv.merge_boxes(boxes, n)
+    c = 0.5 * (boxes[:, :2, 0] + boxes[:, :2, 1])
+    order = np.argsort(c[:, int(np.argmax(np.ptp(c, axis=0)))], kind="stable")
+    runs = np.array_split(order, n)
+    one_by_one = np.stack([h for h in (iv.box_hull(boxes[g]) for g in runs) if h is not None])
+    assert np.array_equal(merged, one_by_one)
+    assert merged.shape[0] <= n
+    kept = [g[~iv.box_empty(boxes[g])] for g in runs]  # a run of empty boxes leaves no hull
+    for ok, hull in zip([g for g in kept if g.size], merged, strict=True):
+        assert (hull[:, 0] <= boxes[ok][..., 0]).all() and (boxes[ok][..., 1] <= hull[:, 1]).all()

@@ -433,6 +433,15 @@ def merge_boxes(boxes: Array, n: int) -> Array:
         return boxes
     c = 0.5 * (boxes[:, :2, 0] + boxes[:, :2, 1])
     axis = int(np.argmax(c.max(axis=0) - c.min(axis=0)))
-    order = np.argsort(c[:, axis], kind="stable")
-    groups = np.array_split(order, n)
-    return np.stack([box_hull(boxes[g]) for g in groups if g.size])
+    s = boxes[np.argsort(c[:, axis], kind="stable")]
+    # the runs of np.array_split(order, n), hulled at once (a hull per run in Python took ~0.9 s for
+    # 20,000 runs: a round's whole budget); an empty box counts for nothing, a run of them is dropped
+    empty = box_empty(s)
+    lo, hi = s[..., 0].copy(), s[..., 1].copy()
+    lo[empty], hi[empty] = np.inf, -np.inf
+    sizes = np.full(n, k // n)
+    sizes[: k % n] += 1
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    glo, ghi = np.minimum.reduceat(lo, starts, axis=0), np.maximum.reduceat(hi, starts, axis=0)
+    out = np.stack([glo, ghi], axis=-1)
+    return out[~box_empty(out)]
