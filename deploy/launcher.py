@@ -262,7 +262,6 @@ class Launcher:
         assert child.proc is not None
         limit = child.spec.ready_timeout_s or self.ready_timeout_s
         deadline = time.monotonic() + limit
-        self._watch_ready(bus, child)
         while child.ready_key is not None:
             if child.announced.is_set():
                 break

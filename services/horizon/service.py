@@ -57,11 +57,11 @@ class HorizonService(Service):
             "map %s; R = %.3g, o = %d, q = %d → position risk r = %.3g; round budget %.0f ms; "
             "buffer density %g, ε share %g",
             self.drivable.map_id,
-            cfg.robust.R,
-            cfg.robust.o,
-            cfg.robust.q,
+            robust.R,
+            robust.o,
+            robust.q,
             self.stage.core.r,
-            cfg.robust.budget_s * 1e3,
+            robust.budget_s * 1e3,
             robust.density,
             robust.eps_share,
         )
