@@ -4,7 +4,10 @@ from the *other* data (``setloc calibrate``, here into a scratch folder), then `
 - Hong Kong drive (GPS + BeiDou, odometry from the truth, a height plane) ← model of the Berlin drive;
 - Berlin drive (GPS + GLONASS, its own odometry, a height plane) ← model of the Hong Kong drive;
 - Hong Kong static point (map-less positioner) ← model of the Berlin drive;
-- GEONET 0759 ← model of 3040, and the reverse (open sky, map-less positioner).
+- GEONET 0759 ← model of 3040, and the reverse (open sky, map-less positioner);
+- the Berlin drive again with injected faults (:data:`FAULTS`: +250 m on the highest satellite for 10 s,
+  then 30 s without pseudoranges): its domains must hold the truth through both and be back, in
+  ≥ 95 % of the epochs after the outage.
 
 For each: the held-out exceedance rate of the model's bounds at the per-measurement risks (does the
 model overbound data it never saw?), the positioner's fix containment (with and without the pose
@@ -14,6 +17,7 @@ all epochs), HPE median / p95 of the SMHF, weighted least squares and the CPF (s
 confidence radius. Targets as stated; where one is not met the table says by how much.
 
     python bench/real_integrity.py [--data ../shared/data] [--duration S] [--out runs/real-integrity]
+                                   [--only berlin,berlin-faults,…]
 """
 
 from __future__ import annotations
@@ -39,18 +43,26 @@ TARGET_BOX_M = 15.0
 TARGET_AVAILABILITY = 0.95
 
 
-#: (evaluated, model learned from, kind)
+#: (case, evaluated, model learned from, kind)
 CASES = [
-    ("hong-kong", "berlin", "drive"),
-    ("berlin", "hong-kong", "drive"),
-    ("hong-kong-static", "berlin", "static"),
-    ("geonet-0759", "geonet-3040", "static"),
-    ("geonet-3040", "geonet-0759", "static"),
+    ("hong-kong", "hong-kong", "berlin", "drive"),
+    ("berlin", "berlin", "hong-kong", "drive"),
+    ("hong-kong-static", "hong-kong-static", "berlin", "static"),
+    ("geonet-0759", "geonet-0759", "geonet-3040", "static"),
+    ("geonet-3040", "geonet-3040", "geonet-0759", "static"),
+    ("berlin-faults", "berlin", "hong-kong", "faults"),
 ]
+#: the faults of the ``faults`` case (s from the drive's first epoch): a reflection the model never saw
+#: on the satellite every fix trusts most, then a tunnel
+FAULTS = ["--fault-bias", "30", "10", "250", "--fault-outage", "60", "30"]
+FAULTS_END_S = 90.0
 
 
-def eval_args(name: str, src: CalibrationSource, duration: float | None) -> list[str]:
+def eval_args(name: str, src: CalibrationSource, duration: float | None, kind: str = "drive") -> list[str]:
     dur = ["--duration", f"{duration:g}"] if duration else []
+    if kind == "faults":
+        return ["--smartloc", str(src.smartloc), "--truth", str(src.truth), "--flat-height", "0", "5",
+                "--q", "1", *FAULTS, *dur]  # fmt: skip
     if src.kind == "smartloc":
         return ["--smartloc", str(src.smartloc), "--truth", str(src.truth), "--flat-height", "0", "5",
                 "--q", "1", "--cpf", "--wls", "--no-prior-fixes", *dur]  # fmt: skip
@@ -79,17 +91,49 @@ def fixes(p: dict | None) -> dict | None:
     }
 
 
+def _faults_cell(f: dict | None) -> str:
+    if not f:
+        return "–"
+    b, a = f["during_bias"], f["after_outage"]
+    return (
+        f"{b['misses']}/{b['misses_allowed_at_risk']} of {b['epochs']} / "
+        f"{a['misses']}/{a['misses_allowed_at_risk']} of {a['epochs']}, {100 * a['availability']:.1f}%"
+    )
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     ap.add_argument("--duration", type=float, help="seconds of each drive (default: all of it)")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "real-integrity")
+    ap.add_argument(
+        "--only", help="these cases, comma-separated (default all: " + ", ".join(c[0] for c in CASES) + ")"
+    )
     args = ap.parse_args()
+    cases = CASES
+    if args.only:
+        names = args.only.split(",")
+        unknown = sorted(set(names) - {c[0] for c in CASES})
+        if unknown:
+            ap.error(f"--only: no case {', '.join(unknown)} (cases: {', '.join(c[0] for c in CASES)})")
+        cases = [c for c in CASES if c[0] in names]
+    if (
+        args.duration is not None
+        and args.duration < FAULTS_END_S + 30
+        and any(c[3] == "faults" for c in cases)
+    ):
+        ap.error(
+            f"--duration: the faults case needs at least {FAULTS_END_S + 30:g} s "
+            f"(its outage ends at {FAULTS_END_S:g} s)"
+        )
     from rich.console import Console
     from rich.table import Table
 
     srcs = sources(args.data)
-    missing = [n for n, s in srcs.items() if not all(f.is_file() for f in s.measurement_files())]
+    needed = {n for c in cases for n in c[1:3]}
+    missing = [
+        n for n, s in srcs.items() if n in needed and not all(f.is_file() for f in s.measurement_files())
+    ]
     if missing:
         print(f"real_integrity: recordings missing under {args.data}: {', '.join(missing)}", file=sys.stderr)
         return 2
@@ -97,7 +141,7 @@ def main() -> int:
     results: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as scratch:
         models: dict[str, Path] = {}
-        for learned in sorted({m for _, m, _ in CASES}):
+        for learned in sorted({c[2] for c in cases}):
             path = Path(scratch) / f"{learned}.toml"
             # a station's C/N0 is not in its file (all 45 dB-Hz): one bin, not two elevation bins
             extra = {"elevation_edges": []} if learned.startswith("geonet") else {}
@@ -105,18 +149,18 @@ def main() -> int:
             model.save(path)
             models[learned] = path
             console.print(f"model {learned}: {len(model.bins)} bins, {model.describe()}")
-        for evaluated, learned, kind in CASES:
-            out = args.out / evaluated
+        for case, evaluated, learned, kind in cases:
+            out = args.out / case
             t0 = time.perf_counter()
             cmd = [
                 *(sys.executable, "-m", "deploy.cli", "eval"),
-                *eval_args(evaluated, srcs[evaluated], args.duration),
+                *eval_args(evaluated, srcs[evaluated], args.duration, kind),
                 *("--error-model", str(models[learned]), "--out", str(out), "--quiet"),
             ]
             res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
             if res.returncode != 0:
-                console.print(f"[red]{evaluated}: setloc eval failed[/red]\n{res.stderr[-2000:]}")
-                results[evaluated] = {"model": learned, "failed": True, "met": False}
+                console.print(f"[red]{case}: setloc eval failed[/red]\n{res.stderr[-2000:]}")
+                results[case] = {"model": learned, "failed": True, "met": False}
                 continue
             s = json.loads((out / "summary.json").read_text())
             row: dict = {"model": learned, "kind": kind, "seconds": round(time.perf_counter() - t0, 1)}
@@ -124,7 +168,7 @@ def main() -> int:
             static_key = next((k for k in s if k.startswith("positioner_q")), None)
             row["fixes"] = fixes(s.get(static_key) if kind == "static" else s.get("positioner"))
             row["fixes_without_prior"] = fixes(s.get("positioner_noprior"))
-            if kind == "drive":
+            if kind in ("drive", "faults"):
                 f = s["smhf_q1"]
                 allowed = misses_allowed(f["epochs"], R) if f["epochs"] else 0
                 total = f["epochs"] + f["epochs_before_start"]
@@ -145,6 +189,15 @@ def main() -> int:
                     and f["misses"] <= allowed
                     and (row["smhf"]["availability_all"] >= TARGET_AVAILABILITY)
                 )
+                if kind == "faults":
+                    figs = s["faults"]["smhf_q1"]
+                    row["faults"] = {"notes": s["faults"]["notes"], **figs}
+                    row["smhf"]["met"] = (
+                        bool(f["epochs"])
+                        and f["misses"] <= allowed
+                        and all(g["misses"] <= g["misses_allowed_at_risk"] for g in figs.values())
+                        and figs["after_outage"]["availability"] >= TARGET_AVAILABILITY
+                    )
                 for b in ("wls", "cpf"):
                     if b in s:
                         row[b] = {"hpe_median_m": s[b]["hpe_median_m"], "hpe_p95_m": s[b]["hpe_p95_m"],
@@ -153,12 +206,12 @@ def main() -> int:
             if evaluated.startswith("geonet") and row["fixes"]:
                 met.append(row["fixes"]["box_median_m"] <= TARGET_BOX_M)
             row["met"] = bool(met) and all(met)
-            results[evaluated] = row
+            results[case] = row
 
     t = Table(title="Integrity on real data, each with a model learned elsewhere")
     for col in ("data ← model", "exceed @.1/.05/.01", "fixes: in / n (allowed miss)", "box med",
                 "no prior", "SMHF in (miss/allowed)", "avail after/all", "HPE med/p95 SMHF · WLS · CPF",
-                "radius med/p95", "met"):  # fmt: skip
+                "radius med/p95", "faults: bias / after outage (miss/allowed, avail)", "met"):  # fmt: skip
         t.add_column(col)
 
     def pct(x: float | None) -> str:
@@ -166,7 +219,7 @@ def main() -> int:
 
     for name, r in results.items():
         if r.get("failed"):
-            t.add_row(f"{name} ← {r['model']}", *["failed"] * 8, "no")
+            t.add_row(f"{name} ← {r['model']}", *["failed"] * 9, "no")
             continue
         ex = r["exceedance"]
         fx, nf, sm = r["fixes"], r["fixes_without_prior"], r.get("smhf")
@@ -187,6 +240,7 @@ def main() -> int:
             f"{pct(sm['availability_after_init'])} / {pct(sm['availability_all'])}" if sm else "–",
             hpe,
             f"{sm['radius_median_m']:.0f}/{sm['radius_p95_m']:.0f} m" if sm else "–",
+            _faults_cell(r.get("faults")),
             "yes" if r["met"] else "no",
         )
     console.print(t)
@@ -198,6 +252,7 @@ def main() -> int:
             "smhf_misses": f"<= the binomial bound at R = {R:g}",
             "smhf_availability_all": TARGET_AVAILABILITY,
             "geonet_box_median_m": TARGET_BOX_M,
+            "faults_availability_after_outage": TARGET_AVAILABILITY,
         },
         "met": all(r["met"] for r in results.values()),
     }

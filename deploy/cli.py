@@ -246,6 +246,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from shared.estimators.horizon import LEARNED_MODEL, RobustConfig
     from shared.protocol.config import explain
     from shared.protocol.runlog import RunLogError
+    from sim_feeder.faults import FaultError
     from sim_feeder.scenario import ScenarioError, load_scenario
 
     replay = None
@@ -278,6 +279,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         CpfConfig(particles=args.particles)
         for q in args.q:
             RobustConfig(R=args.risk, q=q, budget_s=args.budget)
+        faults = _fault_plan(args)
     except (ScenarioError, ValueError) as err:
         if isinstance(err, ValidationError):
             err = explain(err)
@@ -300,6 +302,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         no_map=bool(measured) and args.no_map,
         reference_tolerance_m=args.reference_tolerance if args.reference_ecef else 0.0,
         cn0_mask=args.cn0_mask,
+        faults=faults,
         out=Path(args.out),
         qs=args.q,
         cpf=args.cpf,
@@ -323,7 +326,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     try:
         evaluate(settings, show_progress=not args.quiet)
         summary = write_report(settings.out, alert_limit=args.alert_limit)
-    except (SelfEvaluation, ScenarioError) as err:  # refused before anything is written
+    except (SelfEvaluation, ScenarioError, FaultError) as err:  # refused before anything is written
         print(f"setloc eval: {err}", file=sys.stderr)
         return 2
     except (EvalError, ReportError, RunLogError) as err:
@@ -332,6 +335,37 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(table_markdown(summary))
     print(f"report: {settings.out / 'report.md'} (summary.json, {len(summary['figures'])} figures)")
     return 0
+
+
+def _fault_plan(args: argparse.Namespace):  # -> FaultPlan | None
+    """``--fault-bias`` and ``--fault-outage`` as a plan (the range errors at the positioner's mask);
+    ValueError saying which option is wrong."""
+    from sim_feeder.faults import FaultPlan, Outage, RangeBias
+
+    biases, outages = [], []
+    for vals in args.fault_bias:
+        if len(vals) not in (3, 4):
+            raise ValueError(f"--fault-bias START DURATION METRES [PRN], not {' '.join(vals)}")
+        try:
+            start, duration, metres = (float(v) for v in vals[:3])
+        except ValueError:
+            raise ValueError(
+                f"--fault-bias START DURATION METRES [PRN]: numbers, not {' '.join(vals[:3])}"
+            ) from None
+        biases.append(
+            RangeBias(
+                start_s=start, duration_s=duration, metres=metres, prn=vals[3] if len(vals) == 4 else None,
+                cn0_mask=args.cn0_mask,
+            )
+        )  # fmt: skip
+    for vals in args.fault_outage:
+        try:
+            start, duration = (float(v) for v in vals)
+        except ValueError:
+            raise ValueError(f"--fault-outage START DURATION: numbers, not {' '.join(vals)}") from None
+        outages.append(Outage(start_s=start, duration_s=duration))
+    plan = FaultPlan(biases=biases, outages=outages)
+    return plan or None
 
 
 class _InOrder(argparse.Action):
@@ -1019,6 +1053,24 @@ def parser() -> argparse.ArgumentParser:
         help="with an error model: the per-pseudorange risk of its bounds (default 0.01; 'auto': the "
         "largest of the model's that leaves enough satellites; several, p1,p2,…: the intersection of "
         "the fixes at each, each at the fix's risk over their count)",
+    )
+    ev.add_argument(
+        "--fault-bias",
+        nargs="+",
+        action="append",
+        default=[],
+        metavar="ARG",
+        help="inject a range error: START DURATION METRES [PRN] (s from the run's first epoch; without "
+        "PRN the highest satellite used at START); repeatable",
+    )
+    ev.add_argument(
+        "--fault-outage",
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("START", "DURATION"),
+        help="inject an outage: no pseudorange from START for DURATION s; repeatable (the report gives "
+        "the availability after the last one)",
     )
     _replay_options(ev)
     ev.set_defaults(fn=cmd_eval)

@@ -68,6 +68,7 @@ class EvalSettings:
     density: float = 2.0  # the position buffer's spacing ratio (§V-A; the paper's 2)
     # with a model: its per-pseudorange risk (None: the rule's; several: the intersection of their fixes)
     measurement_risk: float | tuple[float, ...] | None = 0.01
+    faults: Any = None  # sim_feeder.faults.FaultPlan: faults injected into the run's epochs
 
     def model(self):  # -> ErrorModel | None
         from shared.gnss.error_model import ErrorModel
@@ -92,7 +93,21 @@ class EvalSettings:
 
 
 def _simulate(settings: EvalSettings):
-    """The run to evaluate: a simulated scenario, or a replay of receiver files."""
+    """The run to evaluate (a simulated scenario, a replay of receiver files, a smartLoc drive), with
+    the settings' faults injected into its epochs (what was done in its notes)."""
+    run = _build_run(settings)
+    if settings.faults:
+        from sim_feeder.faults import inject_faults
+
+        run.epochs, notes = inject_faults(run.epochs, settings.faults)
+        if hasattr(run, "notes"):
+            run.notes.extend(notes)
+        else:
+            run.notes = notes
+    return run
+
+
+def _build_run(settings: EvalSettings):
     from sim_feeder.generate import simulate
     from sim_feeder.scenario import load_scenario
 
@@ -331,6 +346,15 @@ def _fixes_without_prior(run, settings: EvalSettings, progress, model=None):
         progress(ep.t)
 
 
+def _faults_info(settings: EvalSettings, run) -> dict[str, Any] | None:
+    """The injected faults as run.json holds them: the plan, the run's first epoch time (the plan's
+    origin) and what was done."""
+    if not settings.faults:
+        return None
+    notes = [n for n in getattr(run, "notes", []) if n.startswith("fault: ")]
+    return {"plan": settings.faults.model_dump(), "t0": float(run.epochs[0].t), "notes": notes}
+
+
 def _model_info(settings: EvalSettings) -> dict[str, Any]:
     """What run.json (and so the report) says of the error model: file, sources, self-evaluation."""
     model = settings.model()
@@ -409,6 +433,7 @@ def evaluate(settings: EvalSettings, show_progress: bool = True) -> Path:
         reference_tolerance_m=settings.reference_tolerance_m,
         created=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         estimators=variants,
+        faults=_faults_info(settings, run),
         budget_s=settings.budget_s,
         error_model=_model_info(settings),
         cpf_k_sigma=CpfConfig().k_sigma,

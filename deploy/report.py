@@ -257,8 +257,50 @@ def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict
             if name not in GAUSSIAN
         }
         summary["roads_segments"] = len(roads)
+    faults = run.info.get("faults")
+    if faults:
+        summary["faults"] = {"notes": faults.get("notes", [])}
+        summary["faults"].update({name: fault_figures(s, faults) for name, s in all_series.items()})
     summary["skipped_records"] = run.skipped
     return summary, all_series, ests
+
+
+def fault_figures(s: Series, faults: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """An estimator's figures around injected faults (``run.json``'s ``faults``): in the range errors'
+    windows (its domains must still hold the truth) and after the last outage (they must come back)."""
+    from sim_feeder.faults import FaultPlan, after, during_bias
+
+    plan, t0 = FaultPlan.model_validate(faults["plan"]), float(faults["t0"])
+    out = {}
+    for key, sel in (("during_bias", during_bias(s.t, t0, plan)), ("after_outage", after(s.t, t0, plan))):
+        if (key == "during_bias" and not plan.biases) or (key == "after_outage" and not plan.outages):
+            continue
+        ok = s.available[sel]
+        misses = int(np.sum(ok & ~s.inside[sel]))
+        risk = float(np.max(s.R[sel][ok])) if ok.any() else 1.0
+        out[key] = {
+            "epochs": int(sel.sum()),
+            "availability": float(ok.mean()) if ok.size else 0.0,
+            "misses": misses,
+            "misses_allowed_at_risk": misses_allowed(int(ok.sum()), min(risk, 1.0)) if ok.any() else 0,
+        }
+    return out
+
+
+def faults_markdown(summary: dict[str, Any]) -> list[str]:
+    """The injected faults and each estimator's figures around them."""
+    f = summary["faults"]
+    lines = ["", "## Injected faults", "", *[f"- {n.removeprefix('fault: ')}" for n in f["notes"]], ""]
+    lines += ["| estimator | window | epochs | availability | misses (allowed) |", "|---|---|---|---|---|"]
+    for name, figs in f.items():
+        if name == "notes":
+            continue
+        for key, g in figs.items():
+            lines.append(
+                f"| {label(name)} | {key.replace('_', ' ')} | {g['epochs']} "
+                f"| {_fmt(g['availability'], pct=True)} | {g['misses']} ({g['misses_allowed_at_risk']}) |"
+            )
+    return lines
 
 
 def _road_network(run: RunLog) -> RoadNetwork | None:
@@ -434,6 +476,8 @@ def report_markdown(summary: dict[str, Any], run: RunLog) -> str:
             f"- at r = {r}: ok {_fmt(f['fix_availability'], pct=True)}, containment "
             f"{_fmt(f['fix_containment'], pct=True)}, median width {_fmt(f['fix_box_width_median_m'], ' m')}"
         )
+    if summary.get("faults"):
+        lines += faults_markdown(summary)
     if summary.get("roads"):
         lines += ["", "## Road identification", "", roads_markdown(summary)]
     if run.info.get("settings"):

@@ -113,3 +113,26 @@ def test_geonet_station_with_the_other_station_model(station, model, tmp_path):
     assert p["fix_availability"] == 1.0
     _within(p["fix_misses"], p["epochs"], p["risk"])
     assert p["fix_box_width_median_m"] < 36.0
+
+
+def test_berlin_domains_hold_the_truth_through_injected_faults(tmp_path):
+    """The Berlin drive with the Hong Kong model and two faults no model was learned from (as
+    ``bench/real_integrity.py``'s faults case, on 150 s): +250 m on the highest satellite for 10 s, then
+    30 s without a pseudorange. The SMHF's domains hold the truth through both (misses within the
+    binomial bound at their risk), and come back after the outage in ≥ 95 % of its epochs."""
+    s = _eval(
+        tmp_path / "faults",
+        "--smartloc", str(BERLIN / "Berlin_Potsdamer_Platz_Input.txt"),
+        "--truth", str(BERLIN / "Berlin_Potsdamer_Platz_GT.txt"), "--flat-height", "0", "5",
+        "--duration", "150", "--q", "1", "--error-model", "hong-kong",
+        "--fault-bias", "30", "10", "250", "--fault-outage", "60", "30",
+    )  # fmt: skip
+    notes = s["faults"]["notes"]
+    assert len(notes) == 2 and "+250 m on" in notes[0] and "no pseudorange from 60 s for 30 s" in notes[1]
+    f, figs = s["smhf_q1"], s["faults"]["smhf_q1"]
+    _within(f["misses"], f["epochs"], 1e-3)
+    bias, back = figs["during_bias"], figs["after_outage"]
+    assert bias["epochs"] > 0 and bias["availability"] == 1.0
+    assert bias["misses"] <= bias["misses_allowed_at_risk"]
+    assert back["epochs"] >= 200 and back["availability"] >= 0.95, back
+    assert back["misses"] <= back["misses_allowed_at_risk"]

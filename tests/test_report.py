@@ -69,6 +69,14 @@ def _empty(tmp_path: Path) -> Path:
         (["--budget", "0"], "positive"),
         (["--measurement-risk", "0.01,x"], "several (p1,p2,…)"),
         (["--measurement-risk", "0.01,1.5"], "probabilities in (0, 1)"),
+        (["--fault-bias", "10", "5"], "--fault-bias START DURATION METRES [PRN]"),
+        (["--fault-bias", "10", "x", "250"], "numbers, not 10 x 250"),
+        (["--fault-bias", "10", "5", "250", "gps12"], "prn"),
+        (["--fault-outage", "10", "0"], "duration_s"),
+        (
+            ["--scenario", "paris-short", "--duration", "20", "--fault-outage", "30", "5"],
+            "no epoch of the run",
+        ),
     ],
 )
 def test_eval_rejects_bad_input(tmp_path, args, message):
