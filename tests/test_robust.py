@@ -211,6 +211,102 @@ def test_rounds_over_fixes_hundreds_of_metres_wide_finish_at_an_eps_matched_to_t
     assert area[1] <= 1.05 * area[0], area
 
 
+def test_rounds_cut_while_eps_follows_the_budget_hold_the_truth(offline_run):
+    """Over fixes hundreds of metres wide, every round cut by a budget in work (12 kernel calls: the
+    same cut on any host) while ε follows the prior and the budget (``eps_domain_share``,
+    ``eps_follows_budget``, as with a learned model): a coarser ε changes the answer's precision,
+    never its soundness — every round holds the truth."""
+    run, _ = offline_run("paris-short")
+    cfg = RobustConfig(q=1, density=0.1).for_learned_model()
+    assert cfg.eps_follows_budget and cfg.eps_domain_share > 0.0
+    fixes = clean_fixes(run, cfg.r, half=150.0)
+    recs = [
+        r
+        for _, r in zip(
+            range(12), robust_rounds(run, fixes, cfg, every=2, budget_s=30.0, max_calls=12), strict=False
+        )
+    ]
+    assert len(recs) == 12 and all(r.pose.timed_out for r in recs)
+    assert all(r.inside for r in recs), "a round lost the truth"
+
+
+def test_eps_grows_with_the_domain_a_step_starts_from_and_with_the_cut_rounds(offline_run):
+    """``_for_domain``: ε is at least ``eps_domain_share`` of the initial boxes' median (e, n) width
+    (never below the problem's), times the factor the cut rounds taught; the heading's up to its cap."""
+    run, _ = offline_run("paris-short")
+    cfg = RobustConfig(q=1, density=0.1, eps_domain_share=1 / 32, eps_follows_budget=True)
+    est = RobustEstimator(run.odometry_bounds(), run.drivable_map(), cfg)
+    k, p = 0, None
+    for fix in clean_fixes(run, cfg.r, half=150.0):
+        while k < len(run.odometry) and run.odometry[k].t <= fix.t:
+            est.on_odometry(run.odometry[k])
+            k += 1
+        est.on_fix(fix)
+        p = est.problem()
+        if p is not None:
+            break
+    assert p is not None
+    narrow = np.array([[0.0, 1.0], [0.0, 1.0], [-0.1, 0.1]])
+    assert np.array_equal(est._for_domain(p, narrow).eps, p.eps)
+    wide = np.array([[0.0, 3200.0], [0.0, 1600.0], [-3.0, 3.0]])
+    grown = est._for_domain(p, wide).eps
+    assert grown[0] == pytest.approx(max(p.eps[0], 2400.0 / 32), rel=1e-9)
+    assert p.eps[2] <= grown[2] <= cfg.eps_heading_max
+    est.eps_scale = 4.0
+    assert est._for_domain(p, narrow).eps[0] == pytest.approx(4.0 * p.eps[0])
+    est.eps_scale = 1.0
+    est.estimate(budget_s=30.0, solver=est.local_solver(max_calls=1))  # cut: coarser next time
+    assert est.eps_scale == 2.0
+    est.estimate(budget_s=30.0)  # finished within half its budget: finer again
+    assert est.eps_scale == pytest.approx(1.6)
+    est.reset()
+    assert est.eps_scale == 1.0
+
+
+def test_a_prior_whose_heading_spans_the_circle_still_holds_its_positions(offline_run):
+    """Fixes hundreds of metres wide leave the heading unknown (the Hong Kong drive: every domain's
+    headings spanned 360°). The last domain is then still a prior on the position: slices over
+    [−π, π], each holding every propagated box that meets it modulo 2π — so every pose of the
+    propagated domain lies in a root (sampled) — and the lineage goes on."""
+    from shared.estimators.horizon_contractor import propagate
+
+    run, _ = offline_run("paris-short")
+    cfg = RobustConfig(q=1, density=0.1)
+    est = RobustEstimator(run.odometry_bounds(), run.drivable_map(), cfg)
+    k, p = 0, None
+    for fix in clean_fixes(run, cfg.r, half=150.0):
+        while k < len(run.odometry) and run.odometry[k].t <= fix.t:
+            est.on_odometry(run.odometry[k])
+            k += 1
+        est.on_fix(fix)
+        p = est.problem()
+        if p is not None and p.t - p.odom[0, 0] > 5.0:
+            break
+    assert p is not None
+    t_last = float(p.odom[-40, 0])
+    tr = min(run.truth, key=lambda m: abs(m.t - t_last))
+    rng = np.random.default_rng(3)
+    boxes = np.empty((6, 3, 2))
+    for i in range(6):  # boxes about the truth, headings over the whole circle and beyond it
+        c = np.array([tr.e, tr.n]) + rng.uniform(-40.0, 40.0, 2)
+        boxes[i, :2] = np.column_stack([c - 30.0, c + 30.0])
+        h0 = -math.pi + i * 1.3
+        boxes[i, 2] = (h0, h0 + 1.5 if i < 5 else h0 + 7.0)
+    est.last = est._pose(t_last, boxes, p.o, False)
+    est.last.chain = t_last
+    wide = est._wide_x0(p)
+    roots = est._prior(p, wide)
+    assert roots is not None and roots.shape[0] > 0
+    assert roots[:, 2, 0].min() >= -math.pi - 1e-9 and roots[:, 2, 1].max() <= math.pi + 1e-9
+    moved = propagate(boxes, p.odom, est.bounds, t_last, p.macro)
+    for b in moved:  # sampled poses of each propagated box, the heading taken modulo 2π
+        pts = rng.uniform(b[:, 0], b[:, 1], (200, 3))
+        pts[:, 2] = (pts[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        inside_wide = np.all((pts[:, :2] >= wide[:2, 0]) & (pts[:, :2] <= wide[:2, 1]), axis=1)
+        for x in pts[inside_wide]:
+            assert any(np.all((x >= r[:, 0]) & (x <= r[:, 1])) for r in roots), f"{x} in no root"
+
+
 def test_a_learned_error_model_sets_what_the_configuration_leaves_at_its_defaults():
     """``setloc eval`` and the live horizon (an ``error_model`` in its map source) take the same
     settings for fixes hundreds of metres wide: the buffer's spacing ratio and ε's share of the

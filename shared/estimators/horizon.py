@@ -99,6 +99,18 @@ class RobustConfig(BaseModel):
     #: finished at 0.5 m, and only a finished round decides; ε changes the answer's precision, never
     #: its soundness (Alg. 2 keeps every box it cannot reject)
     eps_share: float = Field(0.0, ge=0.0, le=1.0)
+    #: ε also grows with the domain a step starts from: at least this share of its initial boxes'
+    #: median (e, n) width (0: off, the default; 1/32 with a learned model). A round cut by its budget
+    #: answers its pending boxes whole, the next round starts inside that wider prior and is cut again
+    #: (on the Hong Kong drive 369 of 448 rounds); at an ε in proportion to the prior the round
+    #: finishes, decides, and the next prior is narrower — until ε is the fixes' again
+    eps_domain_share: float = Field(0.0, ge=0.0, le=1.0)
+    #: ε follows the budget: a round cut by it coarsens the next rounds' ε (×2, at most ×64), a round
+    #: that finishes in half its budget refines it (×0.8, back to the ε above). False: fixed, the
+    #: default; True with a learned model. A finished round decides and a cut one answers its pending
+    #: boxes whole, so on a slower or loaded host a coarser ε gives the narrower answer; ε changes the
+    #: answer's precision only, never its soundness
+    eps_follows_budget: bool = False
     eps_heading_max: float = Field(math.radians(10.0), gt=0.0)
     heading_first_below: float = Field(math.radians(5.0), gt=0.0)  # bisect ψ first while wider
     budget_s: float = Field(0.4, gt=0.0)
@@ -138,7 +150,12 @@ class RobustConfig(BaseModel):
 #: the horizon would never hold three: on Berlin at 0.25 the first round came after 60 s, at 0.1 after
 #: 8 s) and ε as a share of the fixes' width (over 300 m fixes 8 of 8 rounds finish at 1/32 where none
 #: did at 0.5 m: tests/test_robust.py)
-LEARNED_MODEL: dict[str, float] = {"density": 0.1, "eps_share": 1.0 / 32.0}
+LEARNED_MODEL: dict[str, float | bool] = {
+    "density": 0.1,
+    "eps_share": 1.0 / 32.0,
+    "eps_domain_share": 1.0 / 32.0,
+    "eps_follows_budget": True,
+}
 
 
 @dataclass
@@ -295,6 +312,11 @@ def _heading_shift(box: Array) -> float:
     return -math.floor((mid + math.pi) / (2 * math.pi)) * 2 * math.pi
 
 
+def _meets(lo: Array, hi: Array, slices: Array) -> Array:
+    """Whether each interval [lo, hi] (k,) meets each slice (m, 2): (k, m)."""
+    return (lo[:, None] <= slices[None, :, 1]) & (slices[None, :, 0] <= hi[:, None])
+
+
 @dataclass
 class _Step:
     """One step's answer in a round: boxes (k, 3, 2), its problem, whether it finished (converged:
@@ -385,6 +407,8 @@ class RobustEstimator:
         #: Time kept back from each round's solvers for what follows them (the union, the outlier
         #: test, a loaded machine's scheduling): learnt from the rounds that overran (see estimate).
         self.reserve_s = 0.0
+        #: the factor on every step's ε, learnt from the rounds cut by their budget (see RobustConfig)
+        self.eps_scale = 1.0
 
     def warm_up(self) -> None:
         """Compile the kernels before the first round (so that no round pays for a compilation)."""
@@ -404,6 +428,7 @@ class RobustEstimator:
         self.last_round = None
         self.position_t = -math.inf
         self.forget_t = -math.inf
+        self.eps_scale = 1.0
 
     def forget_fixes(self, t: float) -> int:
         """Drop the buffered fixes of data time ≤ ``t`` (built with the map while the vehicle may have
@@ -533,6 +558,25 @@ class RobustEstimator:
         eps[2] = max(eps[2], min(eps[2] * scale, cfg.eps_heading_max))
         return eps
 
+    def _for_domain(self, p: HorizonProblem, x0: Array) -> HorizonProblem:
+        """``p`` with its ε grown, where ``eps_domain_share`` asks for it, to that share of the median
+        (e, n) width of the initial boxes ``x0`` ((3, 2) or (k, 3, 2)), then by :attr:`eps_scale`; the
+        heading's by the same factor up to ``eps_heading_max`` (never below ``p``'s)."""
+        share = self.config.eps_domain_share
+        boxes = iv.as_boxes(x0)
+        boxes = boxes[~iv.box_empty(boxes)]
+        eps = np.array(p.eps, dtype=float)
+        scale = 1.0
+        if share > 0.0 and boxes.shape[0]:
+            width = float(np.median(boxes[:, :2, 1] - boxes[:, :2, 0]))
+            scale = max(1.0, share * width / float(eps[:2].max())) if np.isfinite(width) else 1.0
+        scale *= self.eps_scale
+        if scale <= 1.0:
+            return p
+        eps[:2] *= scale
+        eps[2] = max(eps[2], min(eps[2] * scale, self.config.eps_heading_max))
+        return dataclasses.replace(p, eps=eps)
+
     def _reach(self, p: HorizonProblem) -> Array:
         """The farthest (m) the odometry allows the vehicle to go from each fix's time to now (o,)."""
         odo = p.odom
@@ -567,7 +611,12 @@ class RobustEstimator:
         without a usable last domain.
 
         Per slice rather than one hull: the heading and the position of a domain are coupled (a path
-        rotated one way ends on one side), and the hull would forget it."""
+        rotated one way ends on one side), and the hull would forget it. A domain whose headings span
+        the whole circle (fixes hundreds of metres wide do not make it observable yet) is still a
+        prior on the position: its slices cover [−π, π], each box meeting them modulo 2π (the heading
+        enters the horizon only through its rotation), and the lineage goes on — dropping it would
+        start every round again from the independent fixes alone, the fixes solved inside its poses
+        never counting."""
         last = self.last
         if not self.config.prior or last is None or last.hull is None:
             return None
@@ -576,14 +625,20 @@ class RobustEstimator:
         boxes = propagate(last.boxes.reshape(-1, 3, 2), p.odom, self.bounds, last.t, p.macro)
         hull = iv.box_hull(boxes)
         if hull[2, 1] - hull[2, 0] >= 2 * math.pi:
-            return None
-        shift = _heading_shift(hull)
-        if shift:
-            boxes[:, 2] += shift  # exact for these magnitudes; widened below
-            boxes[:, 2, 0], boxes[:, 2, 1] = iv.down(boxes[:, 2, 0]), iv.up(boxes[:, 2, 1])
-            hull = iv.box_hull(boxes)
-        sl = heading_slices(hull[2, 0], hull[2, 1], float(p.eps[2]))
-        meet = (boxes[:, 2, 0][:, None] <= sl[None, :, 1]) & (sl[None, :, 0] <= boxes[:, 2, 1][:, None])
+            sl = heading_slices(-math.pi, math.pi, float(p.eps[2]))
+            lo_h, hi_h = boxes[:, 2, 0], boxes[:, 2, 1]
+            k = np.floor((lo_h + math.pi) / (2 * math.pi)) * (2 * math.pi)
+            lo_h, hi_h = iv.down(lo_h - k), iv.up(hi_h - k)  # lo_h in [−π, π), widened outward
+            full = (hi_h - lo_h >= 2 * math.pi)[:, None]
+            meet = full | _meets(lo_h, hi_h, sl) | _meets(lo_h - 2 * math.pi, hi_h - 2 * math.pi, sl)
+        else:
+            shift = _heading_shift(hull)
+            if shift:
+                boxes[:, 2] += shift  # exact for these magnitudes; widened below
+                boxes[:, 2, 0], boxes[:, 2, 1] = iv.down(boxes[:, 2, 0]), iv.up(boxes[:, 2, 1])
+                hull = iv.box_hull(boxes)
+            sl = heading_slices(hull[2, 0], hull[2, 1], float(p.eps[2]))
+            meet = _meets(boxes[:, 2, 0], boxes[:, 2, 1], sl)
         lo = np.where(meet[..., None], boxes[:, None, :2, 0], np.inf).min(axis=0)  # (m, 2)
         hi = np.where(meet[..., None], boxes[:, None, :2, 1], -np.inf).max(axis=0)
         roots = np.empty((sl.shape[0], 3, 2))
@@ -653,7 +708,7 @@ class RobustEstimator:
         one of them is newer than the prior (which was then built without them)."""
         cfg = self.config
         if prior.shape[0]:  # (none left: the fixes' reach already rejects every pose of the prior)
-            res = rnd.solve(p, prior, share)
+            res = rnd.solve(self._for_domain(p, prior), prior, share)
             if res.boxes.shape[0] or not res.converged:
                 return _Step(res.boxes, p, res.converged, last.chain, list(p.fix_t))
         q1 = p.q + 1
@@ -663,7 +718,7 @@ class RobustEstimator:
         prior1 = self._prior(p1, self._wide_x0(p1))
         if prior1 is None or not prior1.shape[0]:
             return None
-        res = rnd.solve(p1, prior1, share)
+        res = rnd.solve(self._for_domain(p1, prior1), prior1, share)
         if not res.converged:
             return _Step(res.boxes, p1, False, last.chain, list(p.fix_t))
         if not res.boxes.shape[0]:
@@ -681,7 +736,8 @@ class RobustEstimator:
         cut: _Step | None = None
         if not hedge:
             alone = self.problem(None, p.q + 1, since) is None  # no q + 1 round to follow: all the time
-            res = rnd.solve(p, self._wide_x0(p), 1.0 if alone else cfg.chain_share)
+            x0 = self._wide_x0(p)
+            res = rnd.solve(self._for_domain(p, x0), x0, 1.0 if alone else cfg.chain_share)
             step = _Step(res.boxes, p, res.converged, p.t, list(p.fix_t))
             if res.boxes.shape[0] and res.converged:
                 return step
@@ -690,7 +746,8 @@ class RobustEstimator:
         if p1 is None:
             return cut  # the cut q-round, or (proven empty) nothing to claim from
         while True:
-            res = rnd.solve(p1, self._wide_x0(p1), 1.0)
+            x0 = self._wide_x0(p1)
+            res = rnd.solve(self._for_domain(p1, x0), x0, 1.0)
             if res.boxes.shape[0] or not res.converged:
                 return _Step(res.boxes, p1, res.converged, p.t, list(p.fix_t))
             # proven empty at q + 1: the oldest fix may be the culprit (the odometry's reach), once
@@ -753,6 +810,11 @@ class RobustEstimator:
         self.last_round = (q_p, rnd.x0) if q_p is not None and rnd.x0 is not None else self.last_round
         elapsed = time.perf_counter() - t0
         pose.compute_ms = elapsed * 1e3
+        if cfg.eps_follows_budget and step is not None:
+            if not step.finished:
+                self.eps_scale = min(2.0 * self.eps_scale, 64.0)
+            elif elapsed < 0.5 * full:
+                self.eps_scale = max(0.8 * self.eps_scale, 1.0)
         if elapsed > full:
             self.counts["overruns"] += 1
             # the process's CPU time over the round tells a starved process (CPU ≪ wall: the host gave
