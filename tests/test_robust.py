@@ -230,22 +230,28 @@ def test_rounds_cut_while_eps_follows_the_budget_hold_the_truth(offline_run):
     assert all(r.inside for r in recs), "a round lost the truth"
 
 
+def _first_problem(est: RobustEstimator, run, fixes: list[Fix], span_s: float = 0.0):
+    """Feed ``est`` the run's odometry and ``fixes`` in data order until it has a round's problem whose
+    odometry spans more than ``span_s``; that problem."""
+    k = 0
+    for fix in fixes:
+        while k < len(run.odometry) and run.odometry[k].t <= fix.t:
+            est.on_odometry(run.odometry[k])
+            k += 1
+        est.on_fix(fix)
+        p = est.problem()
+        if p is not None and p.t - p.odom[0, 0] > span_s:
+            return p
+    raise AssertionError("the fixes never made a round's problem")
+
+
 def test_eps_grows_with_the_domain_a_step_starts_from_and_with_the_cut_rounds(offline_run):
     """``_for_domain``: ε is at least ``eps_domain_share`` of the initial boxes' median (e, n) width
     (never below the problem's), times the factor the cut rounds taught; the heading's up to its cap."""
     run, _ = offline_run("paris-short")
     cfg = RobustConfig(q=1, density=0.1, eps_domain_share=1 / 32, eps_follows_budget=True)
     est = RobustEstimator(run.odometry_bounds(), run.drivable_map(), cfg)
-    k, p = 0, None
-    for fix in clean_fixes(run, cfg.r, half=150.0):
-        while k < len(run.odometry) and run.odometry[k].t <= fix.t:
-            est.on_odometry(run.odometry[k])
-            k += 1
-        est.on_fix(fix)
-        p = est.problem()
-        if p is not None:
-            break
-    assert p is not None
+    p = _first_problem(est, run, clean_fixes(run, cfg.r, half=150.0))
     narrow = np.array([[0.0, 1.0], [0.0, 1.0], [-0.1, 0.1]])
     assert np.array_equal(est._for_domain(p, narrow).eps, p.eps)
     wide = np.array([[0.0, 3200.0], [0.0, 1600.0], [-3.0, 3.0]])
@@ -273,16 +279,7 @@ def test_a_prior_whose_heading_spans_the_circle_still_holds_its_positions(offlin
     run, _ = offline_run("paris-short")
     cfg = RobustConfig(q=1, density=0.1)
     est = RobustEstimator(run.odometry_bounds(), run.drivable_map(), cfg)
-    k, p = 0, None
-    for fix in clean_fixes(run, cfg.r, half=150.0):
-        while k < len(run.odometry) and run.odometry[k].t <= fix.t:
-            est.on_odometry(run.odometry[k])
-            k += 1
-        est.on_fix(fix)
-        p = est.problem()
-        if p is not None and p.t - p.odom[0, 0] > 5.0:
-            break
-    assert p is not None
+    p = _first_problem(est, run, clean_fixes(run, cfg.r, half=150.0), span_s=5.0)
     t_last = float(p.odom[-40, 0])
     tr = min(run.truth, key=lambda m: abs(m.t - t_last))
     rng = np.random.default_rng(3)
