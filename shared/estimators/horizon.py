@@ -148,8 +148,9 @@ class RobustConfig(BaseModel):
 #: the horizon's settings with a learned error model, for ``setloc eval`` and the live horizon alike:
 #: the position buffer's spacing ratio (fixes hundreds of metres wide all meet at the paper's 2, and
 #: the horizon would never hold three: on Berlin at 0.25 the first round came after 60 s, at 0.1 after
-#: 8 s) and ε as a share of the fixes' width (over 300 m fixes 8 of 8 rounds finish at 1/32 where none
-#: did at 0.5 m: tests/test_robust.py)
+#: 8 s), ε as a share of the fixes' width (over 300 m fixes 8 of 8 rounds finish at 1/32 where none
+#: did at 0.5 m: tests/test_robust.py) and of the prior's, and ε following the budget (on the Hong Kong
+#: drive's first 300 s, rounds cut 209 → 14 of 264)
 LEARNED_MODEL: dict[str, float | bool] = {
     "density": 0.1,
     "eps_share": 1.0 / 32.0,
@@ -310,6 +311,11 @@ def _heading_shift(box: Array) -> float:
     """The multiple of 2π that brings the midpoint of the box's heading interval into [−π, π)."""
     mid = 0.5 * (box[2, 0] + box[2, 1])
     return -math.floor((mid + math.pi) / (2 * math.pi)) * 2 * math.pi
+
+
+#: per turn, more than what shifting a heading by float turns can miss 2π by: |2π − fl(2π)| (2.5e-16)
+#: plus the rounding of n · fl(2π) (half an ulp: ≤ |n| · 7e-16); the subtraction is rounded outward
+_TURN_ERR = 1e-15
 
 
 def _meets(lo: Array, hi: Array, slices: Array) -> Array:
@@ -625,12 +631,17 @@ class RobustEstimator:
         boxes = propagate(last.boxes.reshape(-1, 3, 2), p.odom, self.bounds, last.t, p.macro)
         hull = iv.box_hull(boxes)
         if hull[2, 1] - hull[2, 0] >= 2 * math.pi:
-            sl = heading_slices(-math.pi, math.pi, float(p.eps[2]))
-            lo_h, hi_h = boxes[:, 2, 0], boxes[:, 2, 1]
-            k = np.floor((lo_h + math.pi) / (2 * math.pi)) * (2 * math.pi)
-            lo_h, hi_h = iv.down(lo_h - k), iv.up(hi_h - k)  # lo_h in [−π, π), widened outward
+            # the circle outward (float π is below π); each box's headings brought by n whole turns
+            # to start in [−π, π), and its wrapped part one turn further: a float turn is within
+            # _TURN_ERR of 2π, so each end moves by the rounding and (|n| + 1)·_TURN_ERR outward
+            sl = heading_slices(iv.down(-math.pi), iv.up(math.pi), float(p.eps[2]))
+            n = np.floor((boxes[:, 2, 0] + math.pi) / (2 * math.pi))
+            err = (np.abs(n) + 1.0) * _TURN_ERR
+            lo_h = iv.down(boxes[:, 2, 0] - n * (2 * math.pi)) - err
+            hi_h = iv.up(boxes[:, 2, 1] - n * (2 * math.pi)) + err
+            back_lo, back_hi = iv.down(lo_h - 2 * math.pi) - err, iv.up(hi_h - 2 * math.pi) + err
             full = (hi_h - lo_h >= 2 * math.pi)[:, None]
-            meet = full | _meets(lo_h, hi_h, sl) | _meets(lo_h - 2 * math.pi, hi_h - 2 * math.pi, sl)
+            meet = full | _meets(lo_h, hi_h, sl) | _meets(back_lo, back_hi, sl)
         else:
             shift = _heading_shift(hull)
             if shift:
