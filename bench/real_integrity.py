@@ -184,20 +184,17 @@ def main() -> int:
                     "radius_median_m": f["hpl_median_m"],
                     "radius_p95_m": f["conf_radius_p95_m"],
                 }
-                row["smhf"]["met"] = (
-                    bool(f["epochs"])
-                    and f["misses"] <= allowed
-                    and (row["smhf"]["availability_all"] >= TARGET_AVAILABILITY)
-                )
-                if kind == "faults":
+                contained = bool(f["epochs"]) and f["misses"] <= allowed
+                if kind == "faults":  # the outage takes epochs away: availability counts after it
                     figs = s["faults"]["smhf_q1"]
                     row["faults"] = {"notes": s["faults"]["notes"], **figs}
                     row["smhf"]["met"] = (
-                        bool(f["epochs"])
-                        and f["misses"] <= allowed
+                        contained
                         and all(g["misses"] <= g["misses_allowed_at_risk"] for g in figs.values())
                         and figs["after_outage"]["availability"] >= TARGET_AVAILABILITY
                     )
+                else:
+                    row["smhf"]["met"] = contained and row["smhf"]["availability_all"] >= TARGET_AVAILABILITY
                 for b in ("wls", "cpf"):
                     if b in s:
                         row[b] = {"hpe_median_m": s[b]["hpe_median_m"], "hpe_p95_m": s[b]["hpe_p95_m"],
