@@ -181,7 +181,8 @@ def main() -> int:
                     "availability_all": f["epochs"] * f["availability"] / total if total else 0.0,
                     "hpe_median_m": f["hpe_median_m"],
                     "hpe_p95_m": f["hpe_p95_m"],
-                    "radius_median_m": f["hpl_median_m"],
+                    "hpl_median_m": f["hpl_median_m"],
+                    "radius_mean_m": f["conf_radius_mean_m"],
                     "radius_p95_m": f["conf_radius_p95_m"],
                 }
                 contained = bool(f["epochs"]) and f["misses"] <= allowed
@@ -208,7 +209,8 @@ def main() -> int:
     t = Table(title="Integrity on real data, each with a model learned elsewhere")
     for col in ("data ← model", "exceed @.1/.05/.01", "fixes: in / n (allowed miss)", "box med",
                 "no prior", "SMHF in (miss/allowed)", "avail after/all", "HPE med/p95 SMHF · WLS · CPF",
-                "radius med/p95", "faults: bias / after outage (miss/allowed, avail)", "met"):  # fmt: skip
+                "HPL med · radius mean/p95",
+                "faults: bias / after outage (miss/allowed, avail)", "met"):  # fmt: skip
         t.add_column(col)
 
     def pct(x: float | None) -> str:
@@ -236,7 +238,7 @@ def main() -> int:
             f"{pct(sm['containment'])} ({sm['misses']}/{sm['allowed']})" if sm else "–",
             f"{pct(sm['availability_after_init'])} / {pct(sm['availability_all'])}" if sm else "–",
             hpe,
-            f"{sm['radius_median_m']:.0f}/{sm['radius_p95_m']:.0f} m" if sm else "–",
+            f"{sm['hpl_median_m']:.0f} · {sm['radius_mean_m']:.0f}/{sm['radius_p95_m']:.0f} m" if sm else "–",
             _faults_cell(r.get("faults")),
             "yes" if r["met"] else "no",
         )
