@@ -38,7 +38,7 @@ from shared.estimators.horizon import HorizonProblem, RobustConfig, RobustEstima
 from shared.estimators.positioner import Positioner, PositionerConfig
 from shared.estimators.predictor import Predictor, PredictorConfig
 from shared.gnss.error_model import ErrorModel, debiased_epoch
-from shared.gnss.pseudorange import least_squares
+from shared.gnss.pseudorange import epoch_least_squares
 from shared.integrity.monitor import IntegrityMonitor, MonitorConfig
 from shared.intervals.interval import pose_contains
 from shared.map.drivable import DrivableMap
@@ -393,20 +393,10 @@ def wls_stream(
         if progress is not None:
             progress(ep.t)
         epoch = debiased_epoch(ep, error_model) if error_model is not None else ep
-        sats = [s for s in epoch.sats if s.cn0 >= cn0_mask]
-        systems = sorted({s.prn[0] for s in sats})
-        if len(sats) < 3 + len(systems):
-            continue
-        pos = np.array([s.pos for s in sats])
-        clock_of = np.array([systems.index(s.prn[0]) for s in sats])
-        sol = least_squares(
-            pos, np.array([s.rho for s in sats]), np.array([s.sigma for s in sats]), x, clock_of
-        )
+        sol = epoch_least_squares(epoch, cn0_mask, x)
         if sol is None:
             continue
         est, cov = sol
-        if not np.linalg.norm(est[:3] - x) < 1e5:
-            continue
         x = est[:3]
         sd = np.sqrt(np.maximum(np.diag(cov)[:2], 0.0))
         box = np.array(

@@ -43,7 +43,8 @@ from typing import Annotated
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.gnss.error_model import ErrorModel
+from shared.gnss.error_model import ErrorModel, debiased_epoch
+from shared.gnss.pseudorange import epoch_least_squares
 from shared.gnss.pseudorange_kernel import PseudorangeKernel, QRelaxedClockTest
 from shared.integrity.risk import pose_risk, position_risk_for, pseudorange_alpha
 from shared.intervals import interval as iv
@@ -166,11 +167,14 @@ class Positioner:
         self.clock: dict[str, _Clock] = {}
         self.last_q = config.q if config else 0
         self.last_measurement_risk: float | None = None
+        self.ls_x: Array | None = None  # the last least-squares position (e, n, u): the next one's start
 
     def reset(self) -> None:
-        """Forget the pose prior and the receiver clocks: the data clock changed."""
+        """Forget the pose prior, the receiver clocks and the last least-squares position: the data
+        clock changed."""
         self.pose = None
         self.clock = {}
+        self.ls_x = None
 
     def warm_up(self) -> None:
         """Compile the kernels (numba caches them on disk) before the first real epoch."""
@@ -297,11 +301,26 @@ class Positioner:
         used = [s for s in epoch.sats if s.cn0 >= cfg.cn0_mask]
         en, from_pose = self._prior_en(epoch.t)
         alone = cfg.min_sats_without_prior if self.road is not None else cfg.min_sats_without_map
+        fix = None
         if from_pose and cfg.independent_fixes and len(used) >= alone:
             fix = self._solve(epoch, used, self.region[:2].copy(), False, t0, budget)
-            if fix.status != "insufficient":
-                return fix  # solved (or proven inconsistent) without the pose: nothing to add
-        return self._solve(epoch, used, en, from_pose, t0, budget)
+            if fix.status == "insufficient":
+                fix = None  # else solved (or proven inconsistent) without the pose: nothing to add
+        if fix is None:
+            fix = self._solve(epoch, used, en, from_pose, t0, budget)
+        point = self._least_squares(epoch)
+        return fix if point is None else fix.model_copy(update={"point": point})
+
+    def _least_squares(self, epoch: GnssEpoch) -> list[float] | None:
+        """The epoch's weighted least-squares (e, n): the satellites of the mask, debiased and weighted
+        by the error model where there is one (:func:`debiased_epoch`); None where it has no solution."""
+        seen = debiased_epoch(epoch, self.error_model) if self.error_model is not None else epoch
+        x0 = self.ls_x if self.ls_x is not None else self.region.mean(axis=1)
+        sol = epoch_least_squares(seen, self.config.cn0_mask, x0)
+        if sol is None:
+            return None
+        self.ls_x = sol[0][:3]
+        return [float(sol[0][0]), float(sol[0][1])]
 
     def _solve(
         self, epoch: GnssEpoch, used: list, en: Array, from_pose: bool, t0: float, budget: float

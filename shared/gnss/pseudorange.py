@@ -234,3 +234,25 @@ def single_point(
     x = sol[0]
     res = ce.rho - (np.linalg.norm(ce.sat_ecef - x[:3], axis=1) + x[3 + col])
     return x[:3], x[3:], res
+
+
+def epoch_least_squares(epoch: GnssEpoch, cn0_mask: float, x0: Array) -> tuple[Array, Array] | None:
+    """Weighted least squares of one local-frame epoch (the point baseline of §VI): its satellites at
+    or above ``cn0_mask`` (dB-Hz), one clock per constellation, no map. (e, n, u, clocks…), covariance;
+    or None: too few satellites, a singular geometry, no convergence, or a solution 100 km or more
+    from ``x0`` (a diverged iteration)."""
+    sats = [s for s in epoch.sats if s.cn0 >= cn0_mask]
+    systems = sorted({s.prn[0] for s in sats})
+    if len(sats) < 3 + len(systems):
+        return None
+    clock_of = np.array([systems.index(s.prn[0]) for s in sats])
+    sol = least_squares(
+        np.array([s.pos for s in sats]),
+        np.array([s.rho for s in sats]),
+        np.array([s.sigma for s in sats]),
+        np.asarray(x0, dtype=float),
+        clock_of,
+    )
+    if sol is None or not np.linalg.norm(sol[0][:3] - np.asarray(x0[:3], dtype=float)) < 1e5:
+        return None
+    return sol

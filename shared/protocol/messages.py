@@ -279,6 +279,9 @@ class Fix(Message):
     # lineage of that pose (``PoseDomain.chain``): evidence only for the domains of that lineage
     prior: bool = False
     chain: float | None = None
+    # the epoch's weighted least-squares position (e, n) from the same satellites (debiased by the
+    # error model where there is one): no part of the domain, the point estimate's evidence
+    point: Point2 | None = None
 
 
 class ProtectionLevels(_Model):
@@ -322,6 +325,10 @@ class PoseDomain(Message):
     # Gaussian estimators (cpf/pose, §II-C): the covariance of (e, n, ψ), row-major 3×3; the boxes are
     # then the point ± k·σ per axis, with the k the risk R stands for
     cov: Vector | None = None
+    # ``point`` is an estimate of its own (robust rounds: the fixes' least-squares positions fitted to
+    # the odometry's path), which the predictor carries with the odometry and keeps in the domain;
+    # False: ``point`` is the domain's volume-weighted centre
+    anchored: bool = False
 
     @model_validator(mode="after")
     def _cov_is_3x3(self) -> PoseDomain:
