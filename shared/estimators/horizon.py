@@ -67,6 +67,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from shared.estimators.heading_slices import heading_slices, solve_slices
 from shared.estimators.history import OdometryBuffer, PositionBuffer
 from shared.estimators.horizon_contractor import HorizonContractor, propagate, relaxed_bounds
+from shared.estimators.point_estimate import MIN_POINTS, WINDOW_S, dead_reckon, fit_path, keep_in
 from shared.integrity.risk import pose_risk, position_risk_for
 from shared.intervals import interval as iv
 from shared.intervals.contractors import Chain, Contractor
@@ -132,6 +133,10 @@ class RobustConfig(BaseModel):
     #: a cut step inside the prior is hedged by a restart (its answer ∪ the restart's); False: the cut
     #: step is the answer (the prior, the last answer, is trusted; only a finished round rejects it)
     hedge: bool = True
+    #: the domain's point estimate: its volume-weighted centre (the default), or the fixes'
+    #: least-squares positions fitted to the odometry's path and kept in the domain
+    #: (:mod:`shared.estimators.point_estimate`; with a learned model). The domain is the same
+    point: Literal["centre", "fitted"] = "centre"
 
     @property
     def r(self) -> float:
@@ -150,12 +155,14 @@ class RobustConfig(BaseModel):
 #: the horizon would never hold three: on Berlin at 0.25 the first round came after 60 s, at 0.1 after
 #: 8 s), ε as a share of the fixes' width (over 300 m fixes 8 of 8 rounds finish at 1/32 where none
 #: did at 0.5 m: tests/test_robust.py) and of the prior's, and ε following the budget (on the Hong Kong
-#: drive's first 300 s, rounds cut 209 → 14 of 264)
-LEARNED_MODEL: dict[str, float | bool] = {
+#: drive's first 300 s, rounds cut 209 → 14 of 264); and the point estimate fitted to the fixes'
+#: least squares (the centre of a domain hundreds of metres wide is no estimate)
+LEARNED_MODEL: dict[str, float | bool | str] = {
     "density": 0.1,
     "eps_share": 1.0 / 32.0,
     "eps_domain_share": 1.0 / 32.0,
     "eps_follows_budget": True,
+    "point": "fitted",
 }
 
 
@@ -307,6 +314,17 @@ class LocalSolver:
         return RoundResult(sp.boxes, sp.timed_out, sp.n_processed, converged=sp.converged)
 
 
+def _rows_between(odo: Array, a: float, b: float) -> Array | None:
+    """The odometry rows (t, speed, yaw rate) that drive the motion from ``a`` to ``b`` (the first
+    row the last sample at or before ``a``, its time set to ``a``); None if ``a`` is older than them."""
+    i = int(np.searchsorted(odo[:, 0], a, side="right")) - 1
+    if i < 0:
+        return None
+    rows = odo[i : int(np.searchsorted(odo[:, 0], b, side="right"))].copy()
+    rows[0, 0] = a
+    return rows
+
+
 def _heading_shift(box: Array) -> float:
     """The multiple of 2π that brings the midpoint of the box's heading interval into [−π, π)."""
     mid = 0.5 * (box[2, 0] + box[2, 1])
@@ -415,6 +433,8 @@ class RobustEstimator:
         self.reserve_s = 0.0
         #: the factor on every step's ε, learnt from the rounds cut by their budget (see RobustConfig)
         self.eps_scale = 1.0
+        #: the fixes' least-squares positions (t, e, n), newest last, for the point estimate
+        self.ls_points: deque[tuple[float, float, float]] = deque(maxlen=256)
 
     def warm_up(self) -> None:
         """Compile the kernels before the first round (so that no round pays for a compilation)."""
@@ -435,6 +455,7 @@ class RobustEstimator:
         self.position_t = -math.inf
         self.forget_t = -math.inf
         self.eps_scale = 1.0
+        self.ls_points.clear()
 
     def forget_fixes(self, t: float) -> int:
         """Drop the buffered fixes of data time ≤ ``t`` (built with the map while the vehicle may have
@@ -483,7 +504,10 @@ class RobustEstimator:
 
     def on_fix(self, fix: Fix) -> str:
         """Offer a fix to the position buffer: ``ok`` fixes, and those the positioner's budget
-        stopped (a coarser domain, as guaranteed), with a hull."""
+        stopped (a coarser domain, as guaranteed), with a hull. Its least-squares position, if any,
+        is kept for the point estimate whatever its status."""
+        if fix.point is not None and (not self.ls_points or fix.t > self.ls_points[-1][0]):
+            self.ls_points.append((fix.t, *fix.point))
         if fix.status not in ("ok", "timeout") or fix.hull is None:
             return "ignored"
         if fix.t <= self.forget_t:
@@ -878,6 +902,9 @@ class RobustEstimator:
             vol = np.maximum(iv.box_volume(boxes), 1e-300)
             centre = 0.5 * (boxes[..., 0] + boxes[..., 1])
             point = [float(x) for x in (vol[:, None] * centre).sum(axis=0) / vol.sum()]
+        fitted = self._fitted_point(t, hull, point[2]) if hull is not None and cfg.point == "fitted" else None
+        if fitted is not None:
+            point = [float(x) for x in fitted]
         return PoseDomain(
             t=t,
             source="horizon",
@@ -889,4 +916,31 @@ class RobustEstimator:
             timed_out=timed_out,
             o=o,
             q=cfg.q,
+            anchored=fitted is not None,
         )
+
+    def _fitted_point(self, t: float, hull: Array, heading: float) -> Array | None:
+        """The point estimate at ``t``, kept in ``hull``: :func:`~shared.estimators.point_estimate.fit_path`
+        over the last :data:`~shared.estimators.point_estimate.WINDOW_S` of odometry, or back to the
+        last :data:`~shared.estimators.point_estimate.MIN_POINTS` least-squares positions where it
+        holds fewer (within the odometry kept); without any, the last round's estimate carried by the
+        odometry; None when there is neither."""
+        odo = self.odometry.array()
+        if odo.shape[0] < 2:
+            return None
+        pts = np.array(self.ls_points).reshape(-1, 3)
+        pts = pts[(pts[:, 0] >= odo[0, 0]) & (pts[:, 0] <= t)]
+        start = t - WINDOW_S
+        if pts.shape[0]:
+            start = max(min(start, float(pts[-MIN_POINTS:, 0].min())), float(odo[0, 0]))
+            rows = _rows_between(odo, start, t)
+            fit = fit_path(rows, pts[:, 0], pts[:, 1:], heading) if rows is not None else None
+            if fit is not None:
+                return keep_in(fit, hull)
+        last = self.last
+        if last is None or not last.anchored or last.point is None or last.t > t:
+            return None
+        rows = _rows_between(odo, last.t, t)
+        if rows is None:
+            return None
+        return keep_in(dead_reckon(np.array(last.point, dtype=float), rows), hull)

@@ -45,6 +45,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.estimators.horizon_contractor import macro_segments, propagate_boxes
+from shared.estimators.point_estimate import dead_reckon, keep_in
 from shared.intervals import interval as iv
 from shared.intervals.compiled import dn, kernel_array, up
 from shared.map.drivable import DrivableMap
@@ -184,6 +185,9 @@ class Predictor:
         self.boxes: Array | None = None  # the state, at self.t
         self.t: float | None = None
         self.robust: PoseDomain | None = None  # the robust estimate the state derives from
+        # the point estimate (e, n, ψ) at self.t, when the robust estimate brought one of its own
+        # (``anchored``): carried by the odometry, kept in the domain; None: the domain's centre
+        self.anchor: Array | None = None
         self.gaps = SampleGaps()
         self.valid_from = -math.inf  # the first sample after the last odometry gap: nothing before counts
         # the state every HISTORY_STEP_S of data time (an off-map start is among them)
@@ -211,7 +215,7 @@ class Predictor:
     def reset(self) -> None:
         """Forget the state and the odometry buffer (the data clock changed, or odometry had a gap)."""
         self.odo = _Odo()
-        self.boxes, self.t, self.robust = None, None, None
+        self.boxes, self.t, self.robust, self.anchor = None, None, None, None
         self.valid_from = -math.inf
         self.history.clear()
         self.off_map_since, self.back_t = None, -math.inf
@@ -267,15 +271,16 @@ class Predictor:
             # lineage among them): nothing is claimed until the next robust estimate
             self.counts["robust_empty"] += 1
             if self.boxes is not None and self.off_map_since is None:
-                self.boxes, self.t, self.robust = None, None, None
+                self.boxes, self.t, self.robust, self.anchor = None, None, None, None
                 self.history.clear()
             return False
         if self.off_map_since is not None or min(pose.fix_t, default=pose.t) <= self.back_t:
             self.counts["off_map_refused"] += 1  # built with the map while the vehicle may have been off it
             return False
         boxes = iv.merge_boxes(np.array(boxes, dtype=float), self.config.max_boxes)
+        anchor = np.array(pose.point, dtype=float) if pose.anchored and pose.point is not None else None
         if self.t is None or pose.t >= self.t:
-            self.boxes, self.t, self.robust = boxes, pose.t, pose
+            self.boxes, self.t, self.robust, self.anchor = boxes, pose.t, pose, anchor
             self._start_probation()
             return True
         rows = self._odometry_since(pose.t)
@@ -287,6 +292,7 @@ class Predictor:
             self.counts["emptied"] += 1
             return False
         self.boxes, self.t, self.robust = caught, float(rows[-1, 0]), pose
+        self.anchor = dead_reckon(anchor, rows) if anchor is not None and rows.shape[0] >= 2 else anchor
         self.counts["catch_ups"] += 1
         self._start_probation()
         return True
@@ -324,6 +330,8 @@ class Predictor:
             rows = self._odometry_since(self.t)
             if rows is not None and rows.shape[0] >= 2:
                 off = self.off_map_since is not None
+                if self.anchor is not None:
+                    self.anchor = dead_reckon(self.anchor, rows)
                 nxt = self._step(self.boxes, rows, road=not off)
                 if off:
                     return self._off_map_step(nxt, odo.t)
@@ -370,7 +378,7 @@ class Predictor:
     def _give_up(self, t: float) -> PoseDomain:
         """No sound domain is left (the fallback could not start, or ran ``off_map_max_s``): no claim,
         and the robust estimates to come need fixes after ``t`` and a probation."""
-        self.boxes, self.t, self.robust, self.off_map_since = None, None, None, None
+        self.boxes, self.t, self.robust, self.off_map_since, self.anchor = None, None, None, None, None
         self.history.clear()
         self.back_t, self.suspect = t, True
         return self.initializing(t, off_map=True)
@@ -398,6 +406,10 @@ class Predictor:
         assert self.boxes is not None and self.t is not None and self.robust is not None
         boxes = self.boxes
         point, hull, pl = summary(kernel_array(boxes))
+        if self.anchor is not None:  # the estimate of its own, kept in the domain, and the levels about it
+            point = self.anchor = keep_in(self.anchor, hull)
+            levels = protection_levels(boxes, point)
+            pl = np.array([levels.horizontal, levels.along, levels.cross, levels.heading])
         # the age of the newest fix with a position: the robust estimate's own, plus since then
         age = max(self.t - self.robust.t, 0.0) + self.robust.age_s
         mode: PoseMode = "robust" if age <= self.config.robust_mode_s else "predicting"
@@ -424,4 +436,5 @@ class Predictor:
             o=self.robust.o,
             q=self.robust.q,
             chain=self.robust.chain,
+            anchored=self.anchor is not None,
         )
