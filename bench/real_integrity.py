@@ -181,6 +181,10 @@ def main() -> int:
                     "availability_all": f["epochs"] * f["availability"] / total if total else 0.0,
                     "hpe_median_m": f["hpe_median_m"],
                     "hpe_p95_m": f["hpe_p95_m"],
+                    # against the WLS where it has an answer (the target's "same epochs")
+                    "same_epochs": f.get("same_epochs"),
+                    "hpe_median_same_epochs_m": f.get("hpe_median_same_epochs_m"),
+                    "wls_hpe_median_same_epochs_m": f.get("wls_hpe_median_same_epochs_m"),
                     "hpl_median_m": f["hpl_median_m"],
                     "radius_mean_m": f["conf_radius_mean_m"],
                     "radius_p95_m": f["conf_radius_p95_m"],
@@ -227,6 +231,9 @@ def main() -> int:
             parts = [f"{sm['hpe_median_m']:.0f}/{sm['hpe_p95_m']:.0f}"]
             parts += [f"{r[b]['hpe_median_m']:.0f}/{r[b]['hpe_p95_m']:.0f}" for b in ("wls", "cpf") if b in r]
             hpe = " · ".join(parts)
+            if sm.get("hpe_median_same_epochs_m") is not None:
+                same = (sm["hpe_median_same_epochs_m"], sm["wls_hpe_median_same_epochs_m"])
+                hpe += " (WLS's epochs: {:.0f} vs {:.0f})".format(*same)
         t.add_row(
             f"{name} ← {r['model']}",
             " / ".join(pct(ex[k]) for k in ("0.1", "0.05", "0.01")),

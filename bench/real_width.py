@@ -294,6 +294,9 @@ def horizon(
         "rounds_cut": s.get("rounds_timed_out"),
         "availability_at_alert_limit": s["availability_alert_limit"],
         "wls_hpe_median_m": wls.get("hpe_median_m"),
+        # the SMHF's and the WLS's HPE medians on the epochs the WLS has an answer (the target's)
+        "hpe_median_same_epochs_m": s.get("hpe_median_same_epochs_m"),
+        "wls_hpe_median_same_epochs_m": s.get("wls_hpe_median_same_epochs_m"),
         "radius_mean_m": s["conf_radius_mean_m"],
         "radius_p95_m": s["conf_radius_p95_m"],
         "hpe_median_m": s["hpe_median_m"],
@@ -310,8 +313,8 @@ def unmet(hz: dict) -> list[str]:
         ("radius mean", hz["radius_mean_m"], TARGET_RADIUS_MEAN_M, "{:.0f} m"),
         ("radius p95", hz["radius_p95_m"], TARGET_RADIUS_P95_M, "{:.0f} m"),
         (
-            "HPE median / WLS's",
-            _div(hz["hpe_median_m"], hz["wls_hpe_median_m"]),
+            "HPE median / WLS's (same epochs)",
+            _div(hz.get("hpe_median_same_epochs_m"), hz.get("wls_hpe_median_same_epochs_m")),
             TARGET_HPE_VS_WLS,
             "×{:.2f}",
         ),
@@ -371,7 +374,8 @@ def _print_horizon(console, name: str, row: dict, m) -> None:
         f"({hz['allowed']} allowed) in {hz['epochs']} epochs; availability {100 * hz['availability']:.1f} % "
         f"after its start, {100 * hz['availability_all']:.1f} % of all epochs, "
         f"{100 * hz['availability_at_alert_limit']:.1f} % at the {ALERT_LIMIT_M:g} m alert limit; "
-        f"HPE median {m(hz['hpe_median_m'])} (WLS {m(hz['wls_hpe_median_m'])}); "
+        f"HPE median {m(hz['hpe_median_m'])} (WLS {m(hz['wls_hpe_median_m'])}; on the WLS's epochs "
+        f"{m(hz.get('hpe_median_same_epochs_m'))} against {m(hz.get('wls_hpe_median_same_epochs_m'))}); "
         f"{hz['rounds_cut']} of {hz['rounds']} rounds cut by their {hz['budget_s']:g} s budget; "
         + ("targets met" if row["met"] else "not met: " + "; ".join(row["unmet"]))
     )

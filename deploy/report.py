@@ -193,6 +193,24 @@ def _deadlines(e: Estimator, budget_ms: float, realtime: bool) -> dict[str, int 
     }
 
 
+def hpe_on_epochs_of(s: Series, ref: Series) -> dict[str, Any]:
+    """The HPE medians of ``s`` and of the baseline ``ref`` on the epochs both have an estimate (data
+    times to the millisecond): ``same_epochs``, ``hpe_median_same_epochs_m``,
+    ``wls_hpe_median_same_epochs_m`` (None without a common epoch)."""
+    mine = {round(float(t), 3): h for t, h in zip(s.t, s.hpe, strict=True) if np.isfinite(h)}
+    pairs = [
+        (mine[k], h)
+        for t, h in zip(ref.t, ref.hpe, strict=True)
+        if np.isfinite(h) and (k := round(float(t), 3)) in mine
+    ]
+    both = np.array(pairs).reshape(-1, 2)
+    return {
+        "same_epochs": int(both.shape[0]),
+        "hpe_median_same_epochs_m": float(np.median(both[:, 0])) if both.size else None,
+        "wls_hpe_median_same_epochs_m": float(np.median(both[:, 1])) if both.size else None,
+    }
+
+
 def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict[str, Series], dict]:
     t_truth, truth = _truth_table(run)
     ests = estimators(run)
@@ -220,6 +238,10 @@ def build_summary(run: RunLog, alert_limit: float) -> tuple[dict[str, Any], dict
         summary[name] = fig
         epochs = max(epochs, len(e.poses))
     summary["epochs"] = epochs
+    if "wls" in all_series:  # each point estimate against the baseline where the baseline has one
+        for name, s in all_series.items():
+            if name != "wls":
+                summary[name].update(hpe_on_epochs_of(s, all_series["wls"]))
     if ests:
         fixes = next(iter(ests.values())).fixes
         summary["positioner"], summary["positioner_by_risk"] = _positioner(

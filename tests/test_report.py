@@ -189,3 +189,23 @@ def test_paris_loop_offline_table_one(tmp_path):
     for png in summary["figures"]:
         assert (out / png).read_bytes()[:8] == PNG, png
         assert f"]({png})" in report
+
+
+def test_a_point_estimate_is_judged_against_the_wls_on_the_epochs_the_wls_has_an_answer():
+    """``hpe_on_epochs_of``: the medians over the data times both estimators answered (to the ms; the
+    estimator's epochs without a WLS answer, and its unavailable ones, left out)."""
+    from deploy.report import hpe_on_epochs_of
+    from shared.integrity.metrics import Series
+
+    def make(name, t, hpe):
+        n = len(t)
+        z, b = np.zeros(n), np.zeros(n, bool)
+        return Series(name, np.array(t), z, b, b, np.array(hpe), np.zeros((n, 2)), np.zeros((n, 2)),
+                      np.zeros((n, 2)), b, z, z, z)  # fmt: skip
+
+    smhf = make("smhf_q1", [1.0000000001, 1.1, 2.0, 3.0, 4.0], [5.0, 100.0, 7.0, np.nan, 9.0])
+    wls = make("wls", [1.0, 2.0, 3.0, 5.0], [4.0, 6.0, 8.0, 1.0])
+    got = hpe_on_epochs_of(smhf, wls)
+    assert got == {"same_epochs": 2, "hpe_median_same_epochs_m": 6.0, "wls_hpe_median_same_epochs_m": 5.0}
+    none = hpe_on_epochs_of(smhf, make("wls", [7.0], [1.0]))
+    assert none["same_epochs"] == 0 and none["hpe_median_same_epochs_m"] is None
