@@ -193,16 +193,19 @@ def _deadlines(e: Estimator, budget_ms: float, realtime: bool) -> dict[str, int 
     }
 
 
-def hpe_on_epochs_of(s: Series, ref: Series) -> dict[str, Any]:
-    """The HPE medians of ``s`` and of the baseline ``ref`` on the epochs both have an estimate (data
-    times to the millisecond): ``same_epochs``, ``hpe_median_same_epochs_m``,
-    ``wls_hpe_median_same_epochs_m`` (None without a common epoch)."""
-    mine = {round(float(t), 3): h for t, h in zip(s.t, s.hpe, strict=True) if np.isfinite(h)}
-    pairs = [
-        (mine[k], h)
-        for t, h in zip(ref.t, ref.hpe, strict=True)
-        if np.isfinite(h) and (k := round(float(t), 3)) in mine
-    ]
+def hpe_on_epochs_of(s: Series, ref: Series, within_s: float = 0.1) -> dict[str, Any]:
+    """The HPE medians of ``s`` and of the baseline ``ref`` on the baseline's epochs with an answer,
+    each against the estimate of ``s`` in force then (its latest at or before that data time, at
+    most ``within_s`` older; a receiver's epochs and the odometry's need not share a clock):
+    ``same_epochs``, ``hpe_median_same_epochs_m``, ``wls_hpe_median_same_epochs_m`` (None without
+    a common epoch)."""
+    order = np.argsort(s.t, kind="stable")
+    t, hpe = s.t[order], s.hpe[order]
+    pairs = []
+    for tr, h in zip(ref.t, ref.hpe, strict=True):
+        i = int(np.searchsorted(t, tr + 1e-9, side="right")) - 1  # (a float's width of slack)
+        if np.isfinite(h) and i >= 0 and tr - t[i] <= within_s and np.isfinite(hpe[i]):
+            pairs.append((hpe[i], h))
     both = np.array(pairs).reshape(-1, 2)
     return {
         "same_epochs": int(both.shape[0]),

@@ -192,8 +192,9 @@ def test_paris_loop_offline_table_one(tmp_path):
 
 
 def test_a_point_estimate_is_judged_against_the_wls_on_the_epochs_the_wls_has_an_answer():
-    """``hpe_on_epochs_of``: the medians over the data times both estimators answered (to the ms; the
-    estimator's epochs without a WLS answer, and its unavailable ones, left out)."""
+    """``hpe_on_epochs_of``: at each WLS answer, the estimate in force (the latest at most 0.1 s
+    before; the receiver's clock 3 ms off the odometry's, as on the Hong Kong drive); WLS epochs
+    without one, or where it had no domain, left out."""
     from deploy.report import hpe_on_epochs_of
     from shared.integrity.metrics import Series
 
@@ -204,7 +205,7 @@ def test_a_point_estimate_is_judged_against_the_wls_on_the_epochs_the_wls_has_an
                       np.zeros((n, 2)), b, z, z, z)  # fmt: skip
 
     smhf = make("smhf_q1", [1.0000000001, 1.1, 2.0, 3.0, 4.0], [5.0, 100.0, 7.0, np.nan, 9.0])
-    wls = make("wls", [1.0, 2.0, 3.0, 5.0], [4.0, 6.0, 8.0, 1.0])
+    wls = make("wls", [1.003, 2.003, 3.003, 5.003], [4.0, 6.0, 8.0, 1.0])
     got = hpe_on_epochs_of(smhf, wls)
     assert got == {"same_epochs": 2, "hpe_median_same_epochs_m": 6.0, "wls_hpe_median_same_epochs_m": 5.0}
     none = hpe_on_epochs_of(smhf, make("wls", [7.0], [1.0]))
