@@ -168,3 +168,27 @@ def test_without_least_squares_the_last_estimate_is_carried_by_the_odometry():
     assert est._fitted_point(110.0, np.array([[-100.0, 100.0], [-100.0, 20.0], [0.0, 3.0]]), 0.0) == (
         pytest.approx([3.0, 20.0, math.pi / 2])
     )
+
+
+def test_least_squares_positions_are_kept_in_data_time_order():
+    """A late fix's position takes its place, a repeated epoch is kept once, a full store drops its
+    oldest; a wild future time does not lock the newer ones out (the fit only reads the odometry's
+    window)."""
+    from shared.protocol.messages import Fix
+
+    est = RobustEstimator({"dv_rel": 0.01, "dv_abs": 0.1, "dw": 0.01}, None, RobustConfig(point="fitted"))
+
+    def offer(t: float) -> None:
+        est.on_fix(
+            Fix(t=t, status="insufficient", n_sats=0, risk=est.r, boxes=np.zeros((0, 4)), point=[t, 0.0])
+        )
+
+    for t in (1.0, 3.0, 1e9, 2.0, 3.0, 4.0):
+        offer(t)
+    assert [p[0] for p in est.ls_points] == [1.0, 2.0, 3.0, 4.0, 1e9]
+    for k in range(300):
+        offer(10.0 + k)
+    times = [p[0] for p in est.ls_points]
+    assert len(times) == est.ls_points.maxlen and times == sorted(times) and times[-1] == 1e9
+    offer(0.5)  # older than all a full store keeps
+    assert [p[0] for p in est.ls_points] == times

@@ -52,6 +52,7 @@ from a :class:`~shared.protocol.messages.SiviaJob` and solve a chunk of the init
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import logging
 import math
@@ -505,9 +506,10 @@ class RobustEstimator:
     def on_fix(self, fix: Fix) -> str:
         """Offer a fix to the position buffer: ``ok`` fixes, and those the positioner's budget
         stopped (a coarser domain, as guaranteed), with a hull. Its least-squares position, if any,
-        is kept for the point estimate whatever its status."""
-        if fix.point is not None and (not self.ls_points or fix.t > self.ls_points[-1][0]):
-            self.ls_points.append((fix.t, *fix.point))
+        is kept for the point estimate whatever its status, in data-time order (a late one in its
+        place; the oldest leaves when the store is full)."""
+        if fix.point is not None:
+            self._keep_ls_point(fix.t, fix.point)
         if fix.status not in ("ok", "timeout") or fix.hull is None:
             return "ignored"
         if fix.t <= self.forget_t:
@@ -516,6 +518,17 @@ class RobustEstimator:
             self.risk_mismatches += 1  # the positioner works at another risk: an alarm, not a silent error
         self.position_t = max(self.position_t, fix.t)
         return self.positions.add(fix.t, fix.hull.reshape(3, 2)[:2], fix.prior, fix.chain)
+
+    def _keep_ls_point(self, t: float, point: list[float]) -> None:
+        i = bisect.bisect_right(self.ls_points, t, key=lambda p: p[0])
+        if i and self.ls_points[i - 1][0] == t:
+            return  # that epoch's position is there already
+        if len(self.ls_points) == self.ls_points.maxlen:
+            if i == 0:
+                return  # older than everything a full store keeps: it would leave first
+            self.ls_points.popleft()
+            i -= 1
+        self.ls_points.insert(i, (t, *point))
 
     def on_odometry(self, odo: Odometry) -> bool:
         """Buffer a sample; after an odometry gap the horizon starts again from it (the fixes before
