@@ -18,10 +18,13 @@ from shared.gnss.error_model import (
     exceedances_allowed,
     learn_bins,
     narrowest_bound,
+    outliers_at_best_clock,
+    run_residuals,
+    smooth_clocks,
     upper_confidence_limit,
 )
 from shared.integrity.risk import pose_risk
-from shared.protocol.messages import GnssEpoch, Satellite
+from shared.protocol.messages import GnssEpoch, Satellite, Truth
 
 
 def _binom_cdf(k: int, n: int, p: float) -> float:
@@ -308,3 +311,66 @@ def test_the_command_line_takes_one_risk_auto_or_several():
 
     assert _risk_or_auto("0.01") == 0.01 and _risk_or_auto("auto") is None
     assert _risk_or_auto("0.01,0.002") == (0.01, 0.002)
+
+
+def test_smooth_clocks_follow_the_drift_through_reflected_epochs_and_keep_the_jumps():
+    """A clock drifting at 50 m/s with a 1 ms jump (~300 km), its epoch estimates off by up to 60 m
+    in one epoch of five (the strong satellites reflected): the curve stays within 2 m of the
+    clock everywhere, the jump included; too few epochs keep their own estimates."""
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 60.0, 1.0)
+    clock = 1000.0 + 50.0 * t + np.where(t >= 30.0, 299_792.458, 0.0)
+    est = clock + rng.normal(0.0, 0.3, t.size)
+    bad = rng.random(t.size) < 0.2
+    est[bad] += rng.uniform(20.0, 60.0, int(bad.sum()))
+    curve = smooth_clocks(t, est)
+    assert np.max(np.abs(curve - clock)) < 2.0
+    assert np.max(np.abs(est - clock)) > 20.0
+    few = np.array([0.0, 30.0, 60.0])  # 30 s apart: no epoch has company within 10 s
+    assert np.array_equal(smooth_clocks(few, np.array([1.0, 2.0, 9.0])), [1.0, 2.0, 9.0])
+
+
+def test_run_residuals_take_the_smooth_clock_not_one_epochs_reflected_median():
+    """Four satellites of one system, a drifting clock, in one epoch every strong satellite
+    reflected by +40 m and the weak one clean: with that epoch's own median the clean satellite's
+    residual would read −40 m; with the smooth clock it reads its true error (0), the reflected ones
+    +40 m."""
+    x = np.array([10.0, -5.0, 2.0])
+    sats = np.array([[2e7, 0, 1.2e7], [-1.5e7, 1e7, 1.8e7], [0, -2e7, 1.5e7], [1e7, 1.5e7, 1.6e7]])
+    epochs, truth = [], []
+    for k in range(20):
+        t = float(k)
+        err = np.array([40.0, 40.0, 40.0, 0.0]) if k == 10 else np.zeros(4)
+        sv = [
+            Satellite(
+                prn=f"G{i + 1:02d}", pos=[float(c) for c in s], sigma=1.0, cn0=47.0 if i < 3 else 30.0,
+                rho=float(np.linalg.norm(s - x)) + 500.0 + 30.0 * t + err[i],
+            )
+            for i, s in enumerate(sats)
+        ]  # fmt: skip
+        epochs.append(GnssEpoch(t=t, sats=sv))
+        truth.append(Truth(t=t, e=x[0], n=x[1], u=x[2], heading=0.0))
+    res = run_residuals(epochs, truth)
+    assert len(res) == 80
+    at10 = res.value[40:44]
+    assert np.allclose(at10, [40.0, 40.0, 40.0, 0.0], atol=1.0)
+    assert np.allclose(np.delete(res.value, range(40, 44)), 0.0, atol=1e-3)
+
+
+def test_outliers_at_best_clock_is_the_fewest_over_every_clock_shift():
+    """Random epochs of two systems: the count equals a brute-force minimum over every interval end
+    and a fine grid of clock shifts per system."""
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        m = int(rng.integers(2, 9))
+        system = rng.choice(["G", "R"], m)
+        value = rng.normal(0.0, 20.0, m) + np.where(system == "G", 5.0, -30.0)
+        lower, upper = -rng.uniform(1.0, 15.0, m), rng.uniform(1.0, 40.0, m)
+        best = 0
+        for s in set(system):
+            i = system == s
+            a, b = value[i] - upper[i], value[i] - lower[i]  # the shifts each residual allows
+            shifts = np.concatenate([a, b, np.linspace(a.min() - 1.0, b.max() + 1.0, 2001)])
+            outside = [int(((c < a) | (c > b)).sum()) for c in shifts]
+            best += min(outside)
+        assert outliers_at_best_clock(value, lower, upper, system) == best

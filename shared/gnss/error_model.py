@@ -15,11 +15,15 @@ satellite's system, else in the pooled bins of every system (``system = "*"``), 
 pooled bin of lower C/N0 (then elevation) with a bound at the risk asked; a satellite with none is
 not used.
 
-The receiver clock ``b`` of the residuals is, per epoch and system, the median residual of the
-satellites with C/N0 ≥ 40 dB-Hz and elevation ≥ 25° (at least two; else the three strongest); only
-epochs with at least three satellites of the system count. Since the estimators search the clock,
-a bound then means: at the true position there is a clock (that one) putting each pseudorange in its
-interval with risk ``p``.
+The receiver clock ``b`` of the residuals is, per system, a smooth curve through the epochs' own
+estimates: each epoch's is the median residual of the satellites with C/N0 ≥ 40 dB-Hz and elevation
+≥ 25° (at least two; else the three strongest; only epochs with at least three satellites of the
+system count); a receiver clock drifts smoothly between its jumps, so the curve is a robust local
+line through them over ± 10 s, cut at the jumps (:func:`smooth_clocks`). One epoch's median is off
+whenever its strong satellites are reflected; the curve is not, and the bounds it gives are ~20 %
+narrower on both drives (mostly their negative side). Since the estimators search the clock, a bound
+then means: at the true position there is a clock (that one) putting each pseudorange in its interval
+with risk ``p``.
 
 A model file (TOML) also records the files it was learned from (name and SHA-256), so that an
 evaluation can refuse to judge a model on its own training data, and optionally the odometry's
@@ -70,9 +74,14 @@ DEFAULT_RISKS = (0.2, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 0.001)
 DEFAULT_CN0_EDGES = (25.0, 30.0, 35.0, 40.0, 45.0)
 DEFAULT_ELEVATION_EDGES = (30.0,)
 CLOCK_RULE = (
-    "per epoch and system: the median residual of the satellites with C/N0 >= 40 dB-Hz and elevation "
-    ">= 25 deg (at least two; else the three strongest); epochs with >= 3 satellites of the system"
+    "per system, a robust local line (+-10 s, cut where a step departs from the median drift by > "
+    "150 m) through each epoch's median residual of the satellites with C/N0 >= 40 dB-Hz and elevation "
+    ">= 25 deg (at least two; else the three strongest); epochs with >= 3 satellites of the system; "
+    "an epoch with fewer than 4 epochs in its window keeps its own median"
 )
+CLOCK_HALF_WINDOW_S = 10.0
+CLOCK_JUMP_M = 150.0
+CLOCK_MIN_EPOCHS = 4
 
 
 class ErrorModelError(ValueError):
@@ -323,22 +332,24 @@ def file_sha256(path: str | Path) -> str:
 # -- calibration ----------------------------------------------------------------------------------------
 @dataclass
 class Residuals:
-    """Calibration residuals (m) with each one's system, C/N0 (dB-Hz) and elevation (degrees)."""
+    """Calibration residuals (m) with each one's system, C/N0 (dB-Hz), elevation (degrees) and
+    epoch time (s; NaN where unknown)."""
 
     system: list[str]
     cn0: Array
     elevation: Array
     value: Array
+    t: Array | None = None
+
+    def __post_init__(self) -> None:
+        if self.t is None:
+            self.t = np.full(self.value.size, np.nan)
 
     @classmethod
     def concat(cls, parts: Iterable[Residuals]) -> Residuals:
         parts = list(parts)
-        return cls(
-            [s for p in parts for s in p.system],
-            np.concatenate([p.cn0 for p in parts]) if parts else np.zeros(0),
-            np.concatenate([p.elevation for p in parts]) if parts else np.zeros(0),
-            np.concatenate([p.value for p in parts]) if parts else np.zeros(0),
-        )
+        cat = lambda f: np.concatenate([getattr(p, f) for p in parts]) if parts else np.zeros(0)  # noqa: E731
+        return cls([s for p in parts for s in p.system], cat("cn0"), cat("elevation"), cat("value"), cat("t"))
 
     def __len__(self) -> int:
         return int(self.value.size)
@@ -370,20 +381,22 @@ class TruthTable:
         return None
 
 
-def epoch_residuals(epoch: GnssEpoch, x: Array) -> Residuals:
-    """The residuals ``ρ − |x − s| − b`` of one epoch at the true position ``x`` (local ENU), the
-    clock ``b`` per system by :data:`CLOCK_RULE`."""
-    sats = epoch.sats
-    if not sats:
-        return Residuals([], np.zeros(0), np.zeros(0), np.zeros(0))
-    pos = np.array([s.pos for s in sats])
+def _epoch_ranges(epoch: GnssEpoch, x: Array) -> tuple[Array, Array, Array, Array]:
+    """Per satellite of one epoch at the true position ``x``: ``ρ − |x − s|``, elevation (°), C/N0
+    and system."""
+    pos = np.array([s.pos for s in epoch.sats]).reshape(-1, 3)
     d = pos - x
     r = np.linalg.norm(d, axis=1)
-    raw = np.array([s.rho for s in sats]) - r
-    el = np.degrees(np.arcsin(d[:, 2] / r))
-    cn0 = np.array([s.cn0 for s in sats])
-    system = np.array([s.prn[0] for s in sats])
-    out = []
+    raw = np.array([s.rho for s in epoch.sats]) - r
+    el = np.degrees(np.arcsin(d[:, 2] / r)) if r.size else np.zeros(0)
+    return raw, el, np.array([s.cn0 for s in epoch.sats]), np.array([s.prn[0] for s in epoch.sats])
+
+
+def epoch_clocks(raw: Array, el: Array, cn0: Array, system: Array) -> dict[str, float]:
+    """One epoch's own clock estimate per system (systems with ≥ 3 satellites): the median of
+    ``raw`` over its satellites with C/N0 ≥ 40 dB-Hz and elevation ≥ 25° (at least two; else the
+    three strongest)."""
+    out = {}
     for sysname in sorted(set(system)):
         idx = np.flatnonzero(system == sysname)
         if idx.size < 3:
@@ -391,20 +404,83 @@ def epoch_residuals(epoch: GnssEpoch, x: Array) -> Residuals:
         ref = idx[(cn0[idx] >= 40.0) & (el[idx] >= 25.0)]
         if ref.size < 2:
             ref = idx[np.argsort(-cn0[idx])[:3]]
-        b = float(np.median(raw[ref]))
-        out.append(Residuals([str(sysname)] * idx.size, cn0[idx], el[idx], raw[idx] - b))
-    return Residuals.concat(out)
+        out[str(sysname)] = float(np.median(raw[ref]))
+    return out
+
+
+def smooth_clocks(
+    t: Array,
+    b: Array,
+    half_window_s: float = CLOCK_HALF_WINDOW_S,
+    jump_m: float = CLOCK_JUMP_M,
+    min_epochs: int = CLOCK_MIN_EPOCHS,
+) -> Array:
+    """A receiver clock's per-epoch estimates ``b`` (m, at increasing times ``t``) replaced by a
+    robust local line through them: within ± ``half_window_s`` and the same segment between jumps
+    (a step departing from the median drift by more than ``jump_m``), the Theil–Sen line (median of
+    the pairwise slopes, then the median intercept: robust to reflected epochs up to half the
+    window), taken at the epoch. An epoch with fewer than ``min_epochs`` estimates in its window
+    keeps its own."""
+    t = np.asarray(t, float)
+    b = np.asarray(b, float)
+    out = b.copy()
+    if t.size < min_epochs:
+        return out
+    dt = np.diff(t)
+    drift = float(np.median(np.diff(b) / np.maximum(dt, 1e-6)))
+    segment = np.concatenate([[0], np.cumsum(np.abs(np.diff(b) - drift * dt) > jump_m)])
+    for i in range(t.size):
+        w = np.flatnonzero((segment == segment[i]) & (np.abs(t - t[i]) <= half_window_s))
+        if w.size < min_epochs:
+            continue
+        x, y = t[w] - t[i], b[w]
+        j, k = np.triu_indices(w.size, 1)
+        slope = float(np.median((y[k] - y[j]) / (x[k] - x[j])))
+        out[i] = float(np.median(y - slope * x))
+    return out
 
 
 def run_residuals(epochs: Sequence[GnssEpoch], truth: Sequence[Truth]) -> Residuals:
-    """The residuals of every epoch that has a true position."""
+    """The residuals ``ρ − |x − s| − b`` of every epoch that has a true position ``x``, the clock
+    ``b`` per system by :data:`CLOCK_RULE` (:func:`epoch_clocks`, then :func:`smooth_clocks`)."""
     table = TruthTable(truth)
-    parts = []
+    rows = []  # (t, raw, el, cn0, system, clocks) of each epoch with a truth and a clock
     for ep in epochs:
         x = table.at(ep.t)
-        if x is not None:
-            parts.append(epoch_residuals(ep, x))
+        if x is None or not ep.sats:
+            continue
+        raw, el, cn0, system = _epoch_ranges(ep, x)
+        clocks = epoch_clocks(raw, el, cn0, system)
+        if clocks:
+            rows.append((ep.t, raw, el, cn0, system, clocks))
+    smoothed: dict[tuple[int, str], float] = {}
+    for sysname in sorted({s for row in rows for s in row[5]}):
+        at = sorted((i for i, row in enumerate(rows) if sysname in row[5]), key=lambda i: rows[i][0])
+        curve = smooth_clocks(np.array([rows[i][0] for i in at]), np.array([rows[i][5][sysname] for i in at]))
+        smoothed.update({(i, sysname): float(c) for i, c in zip(at, curve, strict=True)})
+    parts = []
+    for i, (t_ep, raw, el, cn0, system, clocks) in enumerate(rows):
+        for sysname in clocks:
+            idx = np.flatnonzero(system == sysname)
+            value = raw[idx] - smoothed[(i, sysname)]
+            parts.append(Residuals([sysname] * idx.size, cn0[idx], el[idx], value, np.full(idx.size, t_ep)))
     return Residuals.concat(parts)
+
+
+def outliers_at_best_clock(value: Array, lower: Array, upper: Array, system: Sequence[str]) -> int:
+    """The fewest of one epoch's residuals ``value`` left outside their bounds ``[lower, upper]`` by
+    one clock shift per system — what the positioner's q-relaxed test needs at the true position,
+    the clocks being free (Appendix A): a residual holds for shifts in ``[value − upper, value −
+    lower]``, and the best shift of a system is where most of its intervals overlap."""
+    system = np.asarray(system)
+    left = 0
+    for s in set(system.tolist()):
+        i = np.flatnonzero(system == s)
+        a, b = value[i] - upper[i], value[i] - lower[i]
+        # the deepest overlap is reached at some interval's left end
+        depth = ((a[None, :] <= a[:, None]) & (a[:, None] <= b[None, :])).sum(axis=1)
+        left += int(i.size - depth.max())
+    return left
 
 
 def _edges(edges: Sequence[float]) -> list[tuple[float, float]]:
