@@ -33,7 +33,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.lib.real_data import held_out_exceedance, learn, sources  # noqa: E402
+from bench.lib.real_data import held_out_epochs, held_out_exceedance, learn, sources  # noqa: E402
 from deploy.calibrate import CalibrationSource  # noqa: E402
 from shared.gnss.error_model import ErrorModel  # noqa: E402
 from shared.integrity.risk import misses_allowed  # noqa: E402
@@ -101,6 +101,15 @@ def _faults_cell(f: dict | None) -> str:
     )
 
 
+def _epochs_cell(ep: dict) -> str:
+    """The epochs needing more than q = 0, 1 outliers at the truth (clocks free) against the
+    binomial rule's expectation (:func:`bench.lib.real_data.held_out_epochs`)."""
+    if not ep["epochs"]:
+        return ""
+    cell = lambda q: f"{100 * ep['over_q'][q]:.1f}% ({100 * ep['binomial'][q]:.1f}%)"  # noqa: E731
+    return f" · {cell('0')} / {cell('1')}"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
@@ -165,6 +174,7 @@ def main() -> int:
             s = json.loads((out / "summary.json").read_text())
             row: dict = {"model": learned, "kind": kind, "seconds": round(time.perf_counter() - t0, 1)}
             row["exceedance"] = held_out_exceedance(ErrorModel.load(models[learned]), srcs[evaluated])
+            row["held_out_epochs"] = held_out_epochs(ErrorModel.load(models[learned]), srcs[evaluated])
             static_key = next((k for k in s if k.startswith("positioner_q")), None)
             row["fixes"] = fixes(s.get(static_key) if kind == "static" else s.get("positioner"))
             row["fixes_without_prior"] = fixes(s.get("positioner_noprior"))
@@ -211,7 +221,8 @@ def main() -> int:
             results[case] = row
 
     t = Table(title="Integrity on real data, each with a model learned elsewhere")
-    for col in ("data ← model", "exceed @.1/.05/.01", "fixes: in / n (allowed miss)", "box med",
+    for col in ("data ← model", "exceed @.1/.05/.01 · epochs > q=0/1 (binomial)",
+                "fixes: in / n (allowed miss)", "box med",
                 "no prior", "SMHF in (miss/allowed)", "avail after/all", "HPE med/p95 SMHF · WLS · CPF",
                 "HPL med · radius mean/p95",
                 "faults: bias / after outage (miss/allowed, avail)", "met"):  # fmt: skip
@@ -236,7 +247,7 @@ def main() -> int:
                 hpe += " (WLS's epochs: {:.0f} vs {:.0f})".format(*same)
         t.add_row(
             f"{name} ← {r['model']}",
-            " / ".join(pct(ex[k]) for k in ("0.1", "0.05", "0.01")),
+            " / ".join(pct(ex[k]) for k in ("0.1", "0.05", "0.01")) + _epochs_cell(r["held_out_epochs"]),
             f"{pct(fx['containment'])} / {fx['fixes']} ({fx['misses']}/{fx['allowed']})" if fx else "–",
             f"{fx['box_median_m']:.1f} m" if fx else "–",
             f"{pct(nf['containment'])} ({nf['misses']}/{nf['allowed']}), {nf['box_median_m']:.0f} m"

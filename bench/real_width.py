@@ -45,6 +45,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rich.console import Console
+from rich.table import Table
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -52,6 +54,7 @@ sys.path.insert(0, str(ROOT))
 from bench.lib.real_data import (  # noqa: E402
     DRIVES,
     drive_run,
+    held_out_epochs,
     held_out_exceedance,
     learn,
     missing,
@@ -244,6 +247,22 @@ def take_apart(
     }
 
 
+def _print_epochs(console: Console, name: str, ep: dict) -> None:
+    """The held-out check a fix relies on (:func:`bench.lib.real_data.held_out_epochs`)."""
+    t = Table(
+        title=f"{name}: epochs needing more than q outliers at the truth, clocks free (p = {ep['risk']:g}, "
+        f"{ep['epochs']} epochs) against Pr(Bin(m, p) > q)"
+    )
+    for c in ("q", "epochs needing > q", "binomial (mean)", "within"):
+        t.add_column(c, justify="right")
+    for q, share in ep["over_q"].items():
+        expect = ep["binomial"][q]
+        ok = share is not None and expect is not None and share <= expect
+        t.add_row(q, "–" if share is None else f"{100 * share:.2f} %",
+                  "–" if expect is None else f"{100 * expect:.2f} %", "yes" if ok else "no")  # fmt: skip
+    console.print(t)
+
+
 def horizon(
     name: str,
     src,
@@ -413,8 +432,6 @@ def main() -> int:
         ap.error("--epochs ≥ 1 and --window > 0")
     if args.fixes_only and args.horizon_only:
         ap.error("--fixes-only or --horizon-only, not both")
-    from rich.console import Console
-    from rich.table import Table
 
     console = Console(width=max(Console().width, 160))
     srcs = sources(args.data)
@@ -444,10 +461,12 @@ def main() -> int:
                 )
                 for lo, hi in CN0_BANDS
             }
+            epochs_ok = held_out_epochs(model, srcs[name], 0.01, used)
             if args.horizon_only:
                 console.print(f"{name}: the horizon over {_span(args.window)} …" + " " * 20)
                 hz = horizon(name, srcs[name], path, args.window, args.out / name, args.budget, args.cn0_mask)
                 results[name] = {"model": learned, "horizon": hz, "exceedance_by_cn0": by_cn0}
+                results[name]["held_out_epochs"] = epochs_ok
                 results[name].update(unmet=unmet(hz), met=not unmet(hz), verdict="", stages={}, spend=[])
                 results[name]["seconds"] = round(time.monotonic() - t0, 1)
                 continue
@@ -455,6 +474,7 @@ def main() -> int:
             row = take_apart(name, run, model, args.epochs, say, exceedance, args.cn0_mask)
             row["model"] = learned
             row["exceedance_by_cn0"] = by_cn0
+            row["held_out_epochs"] = epochs_ok
             if args.fixes_only:
                 row["horizon"], row["unmet"], row["met"], row["verdict"] = (
                     None,
@@ -486,6 +506,7 @@ def main() -> int:
             cells = [f"{100 * ex[f'{p:g}']:.2f} %" + (" > p" if ex[f"{p:g}"] > p else "") for p in BAND_P]
             b.add_row(band, *cells, "yes" if lo >= args.cn0_mask else "no")
         console.print(b)
+        _print_epochs(console, name, row["held_out_epochs"])
         if args.horizon_only:
             _print_horizon(console, name, row, m)
             continue
@@ -597,6 +618,7 @@ def main() -> int:
                 },
                 "horizon": v["horizon"],
                 "exceedance_by_cn0": v["exceedance_by_cn0"],
+                "held_out_epochs": v["held_out_epochs"],
                 "verdict": v["verdict"],
                 "unmet": v["unmet"],
                 "met": v["met"],

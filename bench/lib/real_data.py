@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from deploy.calibrate import CalibrationSource, calibrate
-from shared.gnss.error_model import ErrorModel, run_residuals
+from shared.gnss.error_model import ErrorModel, outliers_at_best_clock, run_residuals
+from shared.integrity.risk import pose_risk
 
 STATIONS = {
     "0759": (-3976219.5082, 3382372.5671, 3652512.9849),
@@ -70,6 +71,37 @@ def held_out_exceedance(
         ok = np.isfinite(lo) & used
         out[f"{p:g}"] = float((((res.value < lo) | (res.value > hi)) & ok).sum() / max(ok.sum(), 1))
     return out
+
+
+def held_out_epochs(
+    model: ErrorModel, src: CalibrationSource, risk: float = 0.01, cn0_band=(35.0, math.inf), q_max: int = 2
+) -> dict:
+    """What a fix relies on, on the evaluated data: per epoch (≥ 4 satellites in ``cn0_band`` with a
+    bound at ``risk``), the fewest residuals outside their bounds at the true position with the
+    clocks free (:func:`outliers_at_best_clock`); the share of epochs needing more than q of them
+    against the binomial rule's ``Pr(Binomial(m, p) > q)`` (mean over the epochs), q = 0 … q_max.
+    The per-measurement rate of :func:`held_out_exceedance` fixes the clock by the calibration's
+    rule; the positioner searches it, so this is the share its q must cover."""
+    run = src.run()
+    res = run_residuals(run.epochs, run.truth)
+    lo, hi = model.bounds(res.system, res.cn0, res.elevation, risk)
+    used = np.isfinite(lo) & (res.cn0 >= cn0_band[0]) & (res.cn0 < cn0_band[1])
+    system = np.array(res.system)
+    need, expected = [], {q: [] for q in range(q_max + 1)}
+    for t in np.unique(res.t[used]):
+        i = np.flatnonzero(used & (res.t == t))
+        if i.size < 4:
+            continue
+        need.append(outliers_at_best_clock(res.value[i], lo[i], hi[i], system[i]))
+        for q in expected:
+            expected[q].append(pose_risk(i.size, q, risk))
+    k = np.array(need)
+    return {
+        "epochs": int(k.size),
+        "risk": risk,
+        "over_q": {str(q): float((k > q).mean()) if k.size else None for q in expected},
+        "binomial": {str(q): float(np.mean(v)) if v else None for q, v in expected.items()},
+    }
 
 
 def learn(src: CalibrationSource, **kw) -> ErrorModel:
