@@ -16,6 +16,7 @@ from shared.estimators.horizon import (
     RobustEstimator,
     RoundResult,
     _heading_shift,
+    _slice_hulls,
 )
 from shared.estimators.pipeline import robust_rounds
 from shared.integrity.risk import misses_allowed
@@ -318,3 +319,29 @@ def test_a_learned_error_model_sets_what_the_configuration_leaves_at_its_default
     assert (kept.density, kept.eps_share) == (0.5, 0.0)
     partly = HorizonServiceConfig.model_validate({"robust": {"eps_share": 0.01}}).robust.for_learned_model()
     assert (partly.density, partly.eps_share) == (LEARNED_MODEL["density"], 0.01)
+
+
+def test_slice_hulls_equal_the_dense_test_of_every_box_against_every_slice():
+    """The prior's per-slice (e, n) hulls, each box visiting only the slices it meets, are those of
+    the dense (k, m) test (a box meets a slice when ``lo ≤ slice_hi`` and ``slice_lo ≤ hi``), with two
+    heading intervals per box, boxes on the whole circle, touching ends and slices no box meets."""
+    from shared.estimators.heading_slices import heading_slices
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        k = int(rng.integers(1, 40))
+        sl = heading_slices(-math.pi, math.pi, float(rng.uniform(0.05, 1.0)))
+        en = np.sort(rng.uniform(-50.0, 50.0, (k, 2, 2)), axis=2)
+        spans = []
+        for _ in range(2):
+            a = rng.uniform(-4.0, 4.0, k)
+            a[: k // 4] = rng.choice(sl[:, 1], k // 4)  # ends exactly on slice edges
+            spans.append((a, a + rng.uniform(0.0, 1.5, k)))
+        full = rng.random(k) < 0.1
+        lo, hi = _slice_hulls(en, sl, spans, full)
+        meet = np.repeat(full[:, None], sl.shape[0], axis=1)
+        for a, b in spans:
+            meet |= (a[:, None] <= sl[None, :, 1]) & (sl[None, :, 0] <= b[:, None])
+        want_lo = np.where(meet[..., None], en[:, None, :, 0], np.inf).min(axis=0)
+        want_hi = np.where(meet[..., None], en[:, None, :, 1], -np.inf).max(axis=0)
+        assert np.array_equal(lo, want_lo) and np.array_equal(hi, want_hi)

@@ -337,9 +337,35 @@ def _heading_shift(box: Array) -> float:
 _TURN_ERR = 1e-15
 
 
-def _meets(lo: Array, hi: Array, slices: Array) -> Array:
-    """Whether each interval [lo, hi] (k,) meets each slice (m, 2): (k, m)."""
-    return (lo[:, None] <= slices[None, :, 1]) & (slices[None, :, 0] <= hi[:, None])
+def _slice_hulls(
+    en: Array, slices: Array, spans: list[tuple[Array, Array]], full: Array | None = None
+) -> tuple[Array, Array]:
+    """The (e, n) hull, per heading slice, of the boxes whose headings meet it: ``en`` (k, 2, 2) the
+    boxes' (e, n) intervals, ``slices`` (m, 2) sorted and contiguous, each box's headings the union
+    of its intervals ``[lo, hi]`` in ``spans`` (each a pair of (k,) arrays; a box meets a slice when
+    ``lo ≤ slice_hi`` and ``slice_lo ≤ hi``), or the whole circle where ``full``. Lower and upper
+    ends (m, 2), ±inf where no box meets a slice. Each box visits only the slices it meets (a
+    contiguous run of indices), so a prior of 20,000 boxes over 180 slices costs a few milliseconds,
+    not the (k, m) tables' hundreds."""
+    m = slices.shape[0]
+    lo, hi = np.full((m, 2), np.inf), np.full((m, 2), -np.inf)
+    whole = np.zeros(en.shape[0], bool) if full is None else np.asarray(full, bool).reshape(-1)
+    if whole.any():
+        lo[:] = en[whole, :, 0].min(axis=0)
+        hi[:] = en[whole, :, 1].max(axis=0)
+    for a, b in spans:
+        j0 = np.searchsorted(slices[:, 1], a, side="left")  # the first slice whose upper end is ≥ a
+        j1 = np.searchsorted(slices[:, 0], b, side="right") - 1  # the last whose lower end is ≤ b
+        ok = (j0 <= j1) & ~whole
+        if not ok.any():
+            continue
+        n = (j1 - j0 + 1)[ok]
+        box = np.repeat(np.flatnonzero(ok), n)
+        idx = np.repeat(j0[ok], n) + (np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n))
+        for d in range(2):
+            np.minimum.at(lo[:, d], idx, en[box, d, 0])
+            np.maximum.at(hi[:, d], idx, en[box, d, 1])
+    return lo, hi
 
 
 @dataclass
@@ -677,8 +703,8 @@ class RobustEstimator:
             lo_h = iv.down(boxes[:, 2, 0] - n * (2 * math.pi)) - err
             hi_h = iv.up(boxes[:, 2, 1] - n * (2 * math.pi)) + err
             back_lo, back_hi = iv.down(lo_h - 2 * math.pi) - err, iv.up(hi_h - 2 * math.pi) + err
-            full = (hi_h - lo_h >= 2 * math.pi)[:, None]
-            meet = full | _meets(lo_h, hi_h, sl) | _meets(back_lo, back_hi, sl)
+            full = hi_h - lo_h >= 2 * math.pi
+            lo, hi = _slice_hulls(boxes[:, :2], sl, [(lo_h, hi_h), (back_lo, back_hi)], full)
         else:
             shift = _heading_shift(hull)
             if shift:
@@ -686,9 +712,7 @@ class RobustEstimator:
                 boxes[:, 2, 0], boxes[:, 2, 1] = iv.down(boxes[:, 2, 0]), iv.up(boxes[:, 2, 1])
                 hull = iv.box_hull(boxes)
             sl = heading_slices(hull[2, 0], hull[2, 1], float(p.eps[2]))
-            meet = _meets(boxes[:, 2, 0], boxes[:, 2, 1], sl)
-        lo = np.where(meet[..., None], boxes[:, None, :2, 0], np.inf).min(axis=0)  # (m, 2)
-        hi = np.where(meet[..., None], boxes[:, None, :2, 1], -np.inf).max(axis=0)
+            lo, hi = _slice_hulls(boxes[:, :2], sl, [(boxes[:, 2, 0], boxes[:, 2, 1])])
         roots = np.empty((sl.shape[0], 3, 2))
         roots[:, :2, 0] = np.maximum(lo, wide[:2, 0])
         roots[:, :2, 1] = np.minimum(hi, wide[:2, 1])
