@@ -316,7 +316,8 @@ def test_the_command_line_takes_one_risk_auto_or_several():
 def test_smooth_clocks_follow_the_drift_through_reflected_epochs_and_keep_the_jumps():
     """A clock drifting at 50 m/s with a 1 ms jump (~300 km), its epoch estimates off by up to 60 m
     in one epoch of five (the strong satellites reflected): the curve stays within 2 m of the
-    clock everywhere, the jump included; too few epochs keep their own estimates."""
+    clock everywhere, the jump included, also with every epoch recorded twice; too few epochs keep
+    their own estimates."""
     rng = np.random.default_rng(3)
     t = np.arange(0.0, 60.0, 1.0)
     clock = 1000.0 + 50.0 * t + np.where(t >= 30.0, 299_792.458, 0.0)
@@ -328,6 +329,9 @@ def test_smooth_clocks_follow_the_drift_through_reflected_epochs_and_keep_the_ju
     assert np.max(np.abs(est - clock)) > 20.0
     few = np.array([0.0, 30.0, 60.0])  # 30 s apart: no epoch has company within 10 s
     assert np.array_equal(smooth_clocks(few, np.array([1.0, 2.0, 9.0])), [1.0, 2.0, 9.0])
+    twice = np.repeat(t[:20], 2)  # every epoch twice (a repeated record): the same curve, no NaN
+    curve2 = smooth_clocks(twice, np.repeat(est[:20], 2))
+    assert np.all(np.isfinite(curve2)) and np.max(np.abs(curve2 - np.repeat(clock[:20], 2))) < 2.0
 
 
 def test_run_residuals_take_the_smooth_clock_not_one_epochs_reflected_median():

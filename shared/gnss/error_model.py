@@ -435,7 +435,10 @@ def smooth_clocks(
             continue
         x, y = t[w] - t[i], b[w]
         j, k = np.triu_indices(w.size, 1)
-        slope = float(np.median((y[k] - y[j]) / (x[k] - x[j])))
+        apart = x[k] != x[j]  # two estimates at one time (a repeated epoch) give no slope
+        if not apart.any():
+            continue
+        slope = float(np.median((y[k] - y[j])[apart] / (x[k] - x[j])[apart]))
         out[i] = float(np.median(y - slope * x))
     return out
 
