@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from deploy.calibrate import CalibrationSource, calibrate
-from shared.gnss.error_model import ErrorModel, outliers_at_best_clock, run_residuals
+from shared.gnss.error_model import ErrorModel, Residuals, outliers_at_best_clock, run_residuals
 from shared.integrity.risk import pose_risk
 
 STATIONS = {
@@ -57,13 +57,25 @@ def missing(srcs: dict[str, CalibrationSource], names=None) -> list[str]:
     return [n for n in names if not all(f.is_file() for f in srcs[n].measurement_files())]
 
 
+_RESIDUALS: dict[str, Residuals] = {}
+
+
+def residuals_of(src: CalibrationSource) -> Residuals:
+    """The recording's residuals at its truth (:func:`run_residuals`), read and computed once per
+    process: the benches judge several models, bands and risks on the same data."""
+    key = repr(src)
+    if key not in _RESIDUALS:
+        run = src.run()
+        _RESIDUALS[key] = run_residuals(run.epochs, run.truth)
+    return _RESIDUALS[key]
+
+
 def held_out_exceedance(
     model: ErrorModel, src: CalibrationSource, risks=(0.1, 0.05, 0.01), cn0_band=(35.0, math.inf)
 ) -> dict[str, float]:
     """Share of the evaluated data's residuals (C/N0 in ``cn0_band``, dB-Hz, from the mask of 35
     by default) outside the model's bounds at each risk."""
-    run = src.run()
-    res = run_residuals(run.epochs, run.truth)
+    res = residuals_of(src)
     used = (res.cn0 >= cn0_band[0]) & (res.cn0 < cn0_band[1])
     out = {}
     for p in risks:
@@ -82,14 +94,14 @@ def held_out_epochs(
     against the binomial rule's ``Pr(Binomial(m, p) > q)`` (mean over the epochs), q = 0 … q_max.
     The per-measurement rate of :func:`held_out_exceedance` fixes the clock by the calibration's
     rule; the positioner searches it, so this is the share its q must cover."""
-    run = src.run()
-    res = run_residuals(run.epochs, run.truth)
+    res = residuals_of(src)
     lo, hi = model.bounds(res.system, res.cn0, res.elevation, risk)
-    used = np.isfinite(lo) & (res.cn0 >= cn0_band[0]) & (res.cn0 < cn0_band[1])
+    used = np.flatnonzero(np.isfinite(lo) & (res.cn0 >= cn0_band[0]) & (res.cn0 < cn0_band[1]))
     system = np.array(res.system)
     need, expected = [], {q: [] for q in range(q_max + 1)}
-    for t in np.unique(res.t[used]):
-        i = np.flatnonzero(used & (res.t == t))
+    order = used[np.argsort(res.t[used], kind="stable")]
+    starts = np.flatnonzero(np.r_[True, np.diff(res.t[order]) != 0])
+    for i in np.split(order, starts[1:]):  # one epoch's residuals each
         if i.size < 4:
             continue
         need.append(outliers_at_best_clock(res.value[i], lo[i], hi[i], system[i]))
