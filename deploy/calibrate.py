@@ -37,6 +37,9 @@ RULE = (
     "is too many"
 )
 
+#: the range rates' bounds are widened by this much (m/s) on each side
+RATE_MARGIN = 0.05
+
 
 @dataclass
 class CalibrationSource:
@@ -92,9 +95,14 @@ def calibrate(
     confidence: float = 0.95,
     margin_m: float = 0.5,
     progress=print,
+    rate_margin: float = RATE_MARGIN,
 ) -> tuple[ErrorModel, Residuals]:
-    """The model learned from every source, and the pooled residuals."""
-    parts, recorded, odometry = [], [], []
+    """The model learned from every source, and the pooled residuals (of the ranges); the range
+    rates' bounds from the sources with Doppler (:mod:`shared.gnss.range_rate`), widened by
+    ``rate_margin`` (m/s) instead of ``margin_m``."""
+    from shared.gnss.range_rate import rate_residuals
+
+    parts, recorded, odometry, rate_parts = [], [], [], []
     for src in sources:
         src.check()
         t0 = time.perf_counter()
@@ -103,6 +111,9 @@ def calibrate(
         if not len(res):
             raise ValueError(f"{src.measurement_files()[0]}: no epoch with a true position to learn from")
         parts.append(res)
+        rates = rate_residuals(run.epochs, run.truth)
+        if len(rates):
+            rate_parts.append(rates)
         if src.kind == "smartloc":
             odo = learn_odometry(run.odometry, run.truth)
             if odo is not None:
@@ -111,10 +122,17 @@ def calibrate(
             recorded.append(Source(name=f.name, sha256=file_sha256(f), kind=src.kind, samples=len(res)))
         for f in src.nav:  # inputs too, though not measurements of the drive
             recorded.append(Source(name=f.name, sha256=file_sha256(f), kind="navigation", samples=0))
+        with_rates = f", {len(rates)} range rates" if len(rates) else ""
         progress(
-            f"{src.measurement_files()[0].name}: {len(res)} residuals ({time.perf_counter() - t0:.1f} s)"
+            f"{src.measurement_files()[0].name}: {len(res)} residuals{with_rates} "
+            f"({time.perf_counter() - t0:.1f} s)"
         )
     pooled = Residuals.concat(parts)
+    rate_bins = (
+        learn_bins(Residuals.concat(rate_parts), risks, cn0_edges, elevation_edges, confidence, rate_margin)
+        if rate_parts
+        else []
+    )
     model = ErrorModel(
         created=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         rule=RULE,
@@ -123,6 +141,7 @@ def calibrate(
         risks=sorted(risks, reverse=True),
         sources=recorded,
         bins=learn_bins(pooled, risks, cn0_edges, elevation_edges, confidence, margin_m),
+        rates=rate_bins,
         odometry=_widest(odometry),
     )
     return model, pooled

@@ -167,6 +167,26 @@ def satellites_at_reception(
     return rotate_z(pos, we * tau), dts, k
 
 
+def satellite_motion(
+    eph: Ephemeris, prns: list[str], t_rx: float, rho: Array, rx_ecef: Array, h: float = 0.05
+) -> tuple[Array, Array]:
+    """Velocities (m/s, (m, 3)) and clock drifts (s/s) of satellites ``prns`` at their emission time,
+    in the ECEF frame of reception as :func:`satellites_at_reception` gives their positions: central
+    differences of the broadcast orbit and clock over ± ``h`` s (the truncation error is below
+    10⁻³ m/s at h = 0.05 s: a GNSS orbit's acceleration is under 1 m/s²)."""
+    _, we, _ = SYSTEMS[eph.system]
+    k = np.array([eph.select(p, t_rx) for p in prns], dtype=np.int64)
+    t_tx = t_rx - rho / C
+    for _ in range(2):
+        t_tx = t_rx - rho / C - eph.clock(k, t_tx)
+    (p1, _), (p0, _) = eph.orbit(k, t_tx + h), eph.orbit(k, t_tx - h)
+    pos, _ = eph.orbit(k, t_tx)
+    tau = np.linalg.norm(pos - rx_ecef, axis=1) / C
+    vel = rotate_z((p1 - p0) / (2 * h), we * tau)
+    drift = (eph.clock(k, t_tx + h) - eph.clock(k, t_tx - h)) / (2 * h)
+    return vel, drift
+
+
 def rotate_z(pos: Array, angle: Array) -> Array:
     """Positions in the ECEF frame of ``angle / ω_E`` later (the Earth has turned east by ``angle``)."""
     c, s = np.cos(angle), np.sin(angle)

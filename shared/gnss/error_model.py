@@ -226,6 +226,9 @@ class ErrorModel(BaseModel):
     risks: list[float]
     sources: list[Source] = Field(default_factory=list)
     bins: list[PseudorangeBin] = Field(default_factory=list)
+    #: the bounds of the range rates (m/s, from the Doppler: :mod:`shared.gnss.range_rate`), by the same
+    #: rule and bins; empty when no source had Doppler
+    rates: list[PseudorangeBin] = Field(default_factory=list)
     odometry: OdometryModel | None = None
 
     @model_validator(mode="after")
@@ -282,6 +285,9 @@ class ErrorModel(BaseModel):
         for b in self.bins:
             lines.append("\n[[bins]]")
             lines += [f"{k} = {val(v)}" for k, v in b.model_dump().items()]
+        for b in self.rates:
+            lines.append("\n[[rates]]")
+            lines += [f"{k} = {val(v)}" for k, v in b.model_dump().items()]
         return "\n".join(lines) + "\n"
 
     # -- use ---------------------------------------------------------------------------------------
@@ -292,30 +298,36 @@ class ErrorModel(BaseModel):
         names = ", ".join(s.name for s in self.sources) or "no recorded source"
         return f"learned from {names}"
 
-    def bin_for(self, system: str, cn0: float, el_deg: float, risk: float) -> PseudorangeBin | None:
+    def bin_for(
+        self, system: str, cn0: float, el_deg: float, risk: float, rates: bool = False
+    ) -> PseudorangeBin | None:
         """The bin holding (C/N0, elevation) with a bound at ``risk``: the system's, else the pooled
         one; where that cell has too few residuals for ``risk``, the nearest pooled cell of lower C/N0
         (then lower elevation) that has one — errors grow as C/N0 and elevation fall, so a weaker
-        cell's bound is the conservative stand-in."""
+        cell's bound is the conservative stand-in. ``rates``: among the range rates' bins."""
+        bins = self.rates if rates else self.bins
         for want in (system, "*"):
-            for b in self.bins:
+            for b in bins:
                 if b.system == want and b.holds(cn0, el_deg) and b.at(risk) is not None:
                     return b
         weaker = [
             b
-            for b in self.bins
+            for b in bins
             if b.system == "*" and b.cn0[0] <= cn0 and b.elevation[0] <= el_deg and b.at(risk) is not None
         ]
         if not weaker:
             return None
         return max(weaker, key=lambda b: (b.cn0[0], b.elevation[0]))
 
-    def bounds(self, systems: Sequence[str], cn0: Array, el_deg: Array, risk: float) -> tuple[Array, Array]:
-        """Lower and upper error bounds (m) per satellite at ``risk``; NaN where none exists."""
+    def bounds(
+        self, systems: Sequence[str], cn0: Array, el_deg: Array, risk: float, rates: bool = False
+    ) -> tuple[Array, Array]:
+        """Lower and upper error bounds (m; m/s for ``rates``) per satellite at ``risk``; NaN where
+        none exists."""
         lo = np.full(len(systems), np.nan)
         hi = np.full(len(systems), np.nan)
         for i, s in enumerate(systems):
-            b = self.bin_for(s, float(cn0[i]), float(el_deg[i]), risk)
+            b = self.bin_for(s, float(cn0[i]), float(el_deg[i]), risk, rates)
             if b is not None:
                 lo[i], hi[i] = b.at(risk)  # type: ignore[misc]
         return lo, hi

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.gnss.ephemeris import C, EphemerisError, satellites_at_reception
+from shared.gnss.ephemeris import C, EphemerisError, satellite_motion, satellites_at_reception
 from shared.gnss.geodesy import LocalFrame, ecef_to_geodetic, enu_rotation
 from shared.gnss.rinex import Navigation, ObservationEpoch
 from shared.protocol.messages import GnssEpoch, Satellite
@@ -86,6 +86,10 @@ class CorrectedEpoch:
     elevation: Array  # rad
     iono: Array
     tropo: Array
+    #: the measured range rate (m/s) from the Doppler, the satellite's clock drift removed: −λ·D + c·ḋt_s
+    #: (NaN where the file has no Doppler); and the satellites' velocities (ECEF, m/s); None without any
+    rate: Array | None = None
+    sat_vel: Array | None = None
 
 
 def correct(
@@ -97,7 +101,8 @@ def correct(
     cfg = config or PseudorangeConfig()
     lat, lon, h = (float(v) for v in ecef_to_geodetic(rx_ecef))
     rot = enu_rotation(lat, lon)
-    prns, pos, rho, cn0, sysk = [], [], [], [], []
+    prns, pos, rho, cn0, sysk, rate, vel = [], [], [], [], [], [], []
+    with_doppler = ep.doppler is not None and bool(np.isfinite(ep.doppler).any())
     for system, eph in nav.ephemeris.items():
         idx = [i for i, p in enumerate(ep.prns) if p.startswith(system)]
         keep = []
@@ -116,6 +121,11 @@ def correct(
         rho.append(raw + C * dts)
         cn0.append(ep.cn0[keep])
         sysk += [system] * len(keep)
+        if with_doppler:
+            v, drift = satellite_motion(eph, [ep.prns[i] for i in keep], ep.t, raw, rx_ecef)
+            wavelength = C / (F_B1I if system == "C" else F_L1)
+            rate.append(-wavelength * ep.doppler[keep] + C * drift)  # type: ignore[index]
+            vel.append(v)
     if not prns:
         return CorrectedEpoch(ep.t, [], np.zeros((0, 3)), *(np.zeros(0) for _ in range(6)))
     sat = np.vstack(pos)
@@ -151,22 +161,29 @@ def correct(
         el[sel],
         iono[sel],
         tropo[sel],
+        np.concatenate(rate)[sel] if with_doppler else None,
+        np.vstack(vel)[sel] if with_doppler else None,
     )
 
 
 def to_message(ce: CorrectedEpoch, frame: LocalFrame, t: float | None = None) -> GnssEpoch:
     """The epoch as the bus carries it: satellite positions in the local ENU frame."""
     enu = frame.to_enu(ce.sat_ecef) if ce.prns else np.zeros((0, 3))
-    sats = [
-        Satellite(
-            prn=p,
-            pos=[float(x) for x in enu[i]],
-            rho=float(ce.rho[i]),
-            sigma=float(ce.sigma[i]),
-            cn0=float(min(max(ce.cn0[i], 0.0), 100.0)),
+    vel = ce.sat_vel @ frame.rot.T if ce.sat_vel is not None and ce.prns else None
+    sats = []
+    for i, p in enumerate(ce.prns):
+        has_rate = vel is not None and ce.rate is not None and bool(np.isfinite(ce.rate[i]))
+        sats.append(
+            Satellite(
+                prn=p,
+                pos=[float(x) for x in enu[i]],
+                rho=float(ce.rho[i]),
+                sigma=float(ce.sigma[i]),
+                cn0=float(min(max(ce.cn0[i], 0.0), 100.0)),
+                rate=float(ce.rate[i]) if has_rate else None,  # type: ignore[index]
+                vel=[float(x) for x in vel[i]] if has_rate else None,  # type: ignore[index]
+            )
         )
-        for i, p in enumerate(ce.prns)
-    ]
     return GnssEpoch(t=ce.t if t is None else t, sats=sats)
 
 

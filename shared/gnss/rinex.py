@@ -25,6 +25,8 @@ Array = np.ndarray
 #: code observables by preference: GPS L1 C/A, BeiDou B1I (RINEX 3.02 calls it C1I, 3.03+ C2I)
 CODES = {"G": ("C1C", "C1", "P1", "C1W"), "C": ("C2I", "C1I", "C2")}
 CN0 = {"C1C": "S1C", "C1": "S1", "P1": "S1", "C1W": "S1W", "C2I": "S2I", "C1I": "S1I", "C2": "S2"}
+#: the Doppler observable on the same signal as each code (Hz; positive when the satellite approaches)
+DOPPLER = {"C1C": "D1C", "C1": "D1", "P1": "D1", "C1W": "D1W", "C2I": "D2I", "C1I": "D1I", "C2": "D2"}
 
 
 class RinexError(ValueError):
@@ -34,12 +36,13 @@ class RinexError(ValueError):
 @dataclass
 class ObservationEpoch:
     """The code measurements of one epoch: GPST ``t`` (s), satellite ids, pseudoranges (m), C/N0
-    (dB-Hz, NaN where the file has none)."""
+    (dB-Hz, NaN where the file has none) and Doppler on the same signal (Hz, NaN where none)."""
 
     t: float
     prns: list[str]
     rho: Array
     cn0: Array
+    doppler: Array | None = None
 
 
 @dataclass
@@ -137,7 +140,7 @@ class Observations:
 
 
 def load_observations(path: str | Path, systems: tuple[str, ...] = ("G", "C")) -> Observations:
-    """Code pseudorange and C/N0 of each GPS/BeiDou satellite of each epoch, in time order."""
+    """Code pseudorange, C/N0 and Doppler of each GPS/BeiDou satellite of each epoch, in time order."""
     path = Path(path)
     obs = _load(path, use=set(systems))
     if "sv" not in obs.dims or obs.sizes.get("time", 0) == 0:
@@ -148,6 +151,7 @@ def load_observations(path: str | Path, systems: tuple[str, ...] = ("G", "C")) -
     svs = np.asarray(obs.sv.values).astype(str)
     rho = np.full((t.size, svs.size), np.nan)
     cn0 = np.full((t.size, svs.size), np.nan)
+    dop = np.full((t.size, svs.size), np.nan)
     for system in systems:
         cols = np.flatnonzero(np.char.startswith(svs, system))
         for code in CODES.get(system, ()):
@@ -163,11 +167,16 @@ def load_observations(path: str | Path, systems: tuple[str, ...] = ("G", "C")) -
                 c = cn0[:, cols]
                 c[take] = s[take]
                 cn0[:, cols] = c
+            if DOPPLER.get(code) in obs:
+                f = np.asarray(obs[DOPPLER[code]].values, dtype=float)[:, cols]
+                d = dop[:, cols]
+                d[take] = f[take]
+                dop[:, cols] = d
     epochs = []
     for i in range(t.size):
         ok = np.isfinite(rho[i]) & (rho[i] > 1e7)
         if ok.any():
-            epochs.append(ObservationEpoch(float(t[i]), list(svs[ok]), rho[i, ok], cn0[i, ok]))
+            epochs.append(ObservationEpoch(float(t[i]), list(svs[ok]), rho[i, ok], cn0[i, ok], dop[i, ok]))
     if not epochs:
         raise RinexError(f"{path}: no code pseudorange ({', '.join(c for s in systems for c in CODES[s])})")
     pos = obs.attrs.get("position")

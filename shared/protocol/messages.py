@@ -219,13 +219,23 @@ class Message(_Model):
 
 
 class Satellite(_Model):
-    """One tracked satellite of an epoch: position (ENU, m, at emission time) and its pseudorange."""
+    """One tracked satellite of an epoch: position (ENU, m, at emission time) and its pseudorange;
+    where the receiver measured its Doppler, the range rate (m/s, −λ·D with the satellite's clock
+    drift removed) and the satellite's velocity (ENU, m/s)."""
 
     prn: Annotated[str, Field(pattern=r"^[A-Z][0-9]{2}$")]
     pos: Vec3
     rho: float
     sigma: Annotated[float, Field(gt=0.0)]
     cn0: Annotated[float, Field(ge=0.0, le=100.0)]
+    rate: float | None = None
+    vel: Vec3 | None = None
+
+    @model_validator(mode="after")
+    def _rate_with_velocity(self) -> Satellite:
+        if (self.rate is None) != (self.vel is None):
+            raise ValueError("a range rate needs the satellite's velocity, and the reverse")
+        return self
 
 
 class GnssEpoch(Message):
@@ -282,6 +292,12 @@ class Fix(Message):
     # the epoch's weighted least-squares position (e, n) from the same satellites (debiased by the
     # error model where there is one): no part of the domain, the point estimate's evidence
     point: Point2 | None = None
+    # the epoch's range rates (Doppler) as constraints on the velocity, at the positioner's
+    # ``velocity_risk`` (shared.gnss.range_rate.rate_constraints: per satellite the intervals
+    # u_e, u_n, u_u, K, with drift ∈ K + v·u), ``rates_q`` of them tolerated wrong; None where there
+    # are none (no Doppler, or no bounds on it)
+    rates: Boxes(4) | None = None
+    rates_q: Annotated[int, Field(ge=0, le=MAX_SATELLITES)] = 0
 
 
 class ProtectionLevels(_Model):
