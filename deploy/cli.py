@@ -274,6 +274,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         else:
             load_scenario(args.scenario)
         model_path = _error_model_path(args.error_model, real=bool(measured))
+        rate_path = _rate_model_path(args.rate_model, model_path)
         if args.flat_height is not None and not args.flat_height[1] > 0:
             raise ValueError("--flat-height H DH: the margin DH must be positive")
         CpfConfig(particles=args.particles)
@@ -291,6 +292,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         smartloc=smartloc,
         flat_height=tuple(args.flat_height) if args.flat_height is not None else None,
         error_model=model_path,
+        rate_model=rate_path,
         measured_files=measured,
         allow_self_eval=args.allow_self_eval,
         no_prior_fixes=args.no_prior_fixes,
@@ -462,6 +464,23 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"odometry: dv_rel {o.dv_rel:g}, dv_abs {o.dv_abs:g} m/s, dw {o.dw:g} rad/s")
     print(f"model: {out} (overbounding plot {fig})")
     return 0
+
+
+def _rate_model_path(value: str | None, model: Path | None) -> Path | None:
+    """``--rate-model``: a model file (or shipped name) holding range-rate bounds; it needs an error
+    model beside it (the ranges' bounds)."""
+    from shared.gnss.error_model import ErrorModel, model_path
+
+    if value is None:
+        return None
+    if model is None:
+        raise ValueError("--rate-model needs an error model for the ranges (--error-model)")
+    path = model_path(value).resolve()
+    if not ErrorModel.load(path).rates:
+        raise ValueError(
+            f"--rate-model {value}: the model has no range-rate bounds (no Doppler in its sources)"
+        )
+    return path
 
 
 def _error_model_path(value: str | None, real: bool) -> Path | None:
@@ -1019,6 +1038,13 @@ def parser() -> argparse.ArgumentParser:
         help="pseudorange/odometry error model: a file from 'setloc calibrate', a shipped one (berlin = "
         "'default', hong-kong, geonet-3040, geonet-0759) or 'sigma' (Eq. 6 with the stated σ); default: "
         "'default' for real data, 'sigma' for the simulator",
+    )
+    ev.add_argument(
+        "--rate-model",
+        metavar="F",
+        help="the range rates' (Doppler) bounds of this model (a file from 'setloc calibrate' on a "
+        "recording with Doppler) instead of --error-model's: with them the SMHF spends a tenth of R on "
+        "the heading the fixes' velocity domains give",
     )
     ev.add_argument(
         "--allow-self-eval",

@@ -30,6 +30,9 @@ from typing import Any
 from shared.protocol.runlog import RUN_INFO, write_info, write_map
 
 DEFAULT_VEHICLE = "car1"
+#: with range-rate bounds in the error model, this share of the SMHF's R is spent on the heading from
+#: the fixes' velocity domains (the rest on the fixes: RobustConfig.heading_risk)
+HEADING_SHARE = 0.1
 
 
 @dataclass
@@ -59,6 +62,7 @@ class EvalSettings:
     smartloc: tuple[Path, Path] | None = None  # a smartLoc drive (input, truth) instead of a scenario
     flat_height: tuple[float, float] | None = None  # a smartLoc drive's height plane (H, DH)
     error_model: Path | None = None  # learned pseudorange (and odometry) bounds; None: Eq. 6 with σ
+    rate_model: Path | None = None  # the range rates' bounds of this model instead of error_model's
     measured_files: list[Path] = field(default_factory=list)  # the run's measurement and truth files
     allow_self_eval: bool = False  # run even when the model was learned from them (marked loudly)
     no_prior_fixes: bool = False  # also the positioner without the pose prior (fix containment)
@@ -71,9 +75,14 @@ class EvalSettings:
     faults: Any = None  # sim_feeder.faults.FaultPlan: faults injected into the run's epochs
 
     def model(self):  # -> ErrorModel | None
+        """The error model; with ``rate_model``, its range rates' bounds (and its sources) added."""
         from shared.gnss.error_model import ErrorModel
 
-        return ErrorModel.load(self.error_model) if self.error_model is not None else None
+        model = ErrorModel.load(self.error_model) if self.error_model is not None else None
+        if model is not None and self.rate_model is not None:
+            rates = ErrorModel.load(self.rate_model)
+            model = model.model_copy(update={"rates": rates.rates, "sources": model.sources + rates.sources})
+        return model
 
     def reused_files(self) -> list[str]:
         """The run's files the error model was learned from (by content: SHA-256)."""
@@ -215,9 +224,10 @@ class _Pool:
             self.bus.close()
 
 
-def _positioner_config(settings: EvalSettings, model, horizon_q: int = 1, **kw):
-    """The positioner's settings: its risk for the horizon's (R, o, q); with a learned model, its
-    per-measurement risk and coarser boxes."""
+def _positioner_config(settings: EvalSettings, model, horizon_q: int = 1, heading_risk: float = 0.0, **kw):
+    """The positioner's settings: its risk for the horizon's (R − ``heading_risk``, o, q); with a
+    learned model, its per-measurement risk and coarser boxes; with ``heading_risk``, the velocity
+    domains at that risk."""
     from shared.estimators.positioner import PositionerConfig
     from shared.integrity.risk import position_risk_for
 
@@ -228,9 +238,19 @@ def _positioner_config(settings: EvalSettings, model, horizon_q: int = 1, **kw):
         kw.setdefault("eps", (4.0, 4.0, 4.0, 4.0))
     if settings.fix_budget_s is not None:
         kw.setdefault("budget_s", settings.fix_budget_s)
+    if heading_risk > 0.0:
+        kw.setdefault("velocity_risk", heading_risk)
     return PositionerConfig(
-        risk=position_risk_for(settings.R, settings.o, horizon_q), cn0_mask=settings.cn0_mask, **extra, **kw
+        risk=position_risk_for(settings.R - heading_risk, settings.o, horizon_q),
+        cn0_mask=settings.cn0_mask,
+        **extra,
+        **kw,
     )
+
+
+def _has_rates(run) -> bool:
+    """Does any epoch of the run carry a range rate (a receiver's Doppler)?"""
+    return any(s.rate is not None for ep in run.epochs for s in ep.sats)
 
 
 def _smhf(run, settings: EvalSettings, q: int, progress, pool: _Pool, model=None):
@@ -248,13 +268,17 @@ def _smhf(run, settings: EvalSettings, q: int, progress, pool: _Pool, model=None
     )
     if model is not None:  # fixes tens to hundreds of metres wide: ε follows them (density is given)
         cfg = cfg.for_learned_model()
+        if model.rates and _has_rates(
+            run
+        ):  # a tenth of R on the heading from the rates, the rest on the fixes
+            cfg = cfg.model_copy(update={"heading_risk": HEADING_SHARE * settings.R})
     if run.drivable_map() is None:
         raise EvalError(f"{settings.scenario}: the SMHF needs a map or a height plane (--flat-height H DH)")
     pipe = SmhfPipeline(
         run.drivable_map(),
         run.odometry_bounds(),
         cfg,
-        _positioner_config(settings, model, horizon_q=q),
+        _positioner_config(settings, model, horizon_q=q, heading_risk=cfg.heading_risk),
         latency=Latency(settings.fix_latency_s, settings.round_latency_s),
         error_model=model,
         pose_prior=settings.pose_prior,
@@ -366,6 +390,8 @@ def _model_info(settings: EvalSettings) -> dict[str, Any]:
         "sources": [s.model_dump() for s in model.sources],
         "self_evaluation": bool(settings.reused_files()),
         "odometry": model.odometry.model_dump() if model.odometry is not None else None,
+        "rate_model": settings.rate_model.name if settings.rate_model else None,
+        "rate_bins": len(model.rates),
     }
 
 

@@ -15,6 +15,7 @@ from shared.estimators.horizon import (
     RobustConfig,
     RobustEstimator,
     RoundResult,
+    _arc_hull,
     _heading_shift,
     _slice_hulls,
 )
@@ -345,3 +346,70 @@ def test_slice_hulls_equal_the_dense_test_of_every_box_against_every_slice():
         want_lo = np.where(meet[..., None], en[:, None, :, 0], np.inf).min(axis=0)
         want_hi = np.where(meet[..., None], en[:, None, :, 1], -np.inf).max(axis=0)
         assert np.array_equal(lo, want_lo) and np.array_equal(hi, want_hi)
+
+
+def _with_rates(run, fixes: list[Fix], seed: int = 8) -> list[Fix]:
+    """``fixes`` each with the range rates of eight random satellites for the true velocity (the
+    track's speed along its heading), every error inside its ±0.2 m/s bound."""
+    from shared.gnss.range_rate import rate_constraints
+
+    tr, rng = run.track, np.random.default_rng(seed)
+    step = round(run.scenario.odometry.rate_hz / run.scenario.gnss.rate_hz)
+    out = []
+    for i, fix in enumerate(fixes):
+        k = min(i * step, tr.e.size - 1)
+        x = np.array([tr.e[k], tr.n[k], tr.u[k]])
+        v = np.array([tr.v[k] * math.cos(tr.psi[k]), tr.v[k] * math.sin(tr.psi[k]), 0.0])
+        az, el = rng.uniform(0, 2 * np.pi, 8), rng.uniform(np.radians(15), np.radians(80), 8)
+        pos = x + 2.2e7 * np.c_[np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)]
+        vel = rng.normal(0.0, 2000.0, (8, 3))
+        u = (pos - x) / np.linalg.norm(pos - x, axis=1)[:, None]
+        rate = ((vel - v) * u).sum(axis=1) + 120.0 + rng.uniform(-0.2, 0.2, 8)
+        box = np.c_[x - 300.0, x + 300.0]
+        c = rate_constraints(pos, vel, rate, np.full(8, -0.2), np.full(8, 0.2), box)
+        out.append(fix.model_copy(update={"rates": c.reshape(-1, 8), "rates_q": 0}))
+    return out
+
+
+def test_range_rates_cut_the_heading_and_keep_the_truth(offline_run):
+    """Fixes 300 m wide leave the heading open for a long time; the newest fix's range rates with the
+    odometry's speed cut it at once (the rounds' headings far narrower), every domain holds the
+    truth, and the domain still claims at most R (its fixes' risk and the rates')."""
+    run, _ = offline_run("paris-short")
+    widths, areas = {}, {}
+    for heading_risk in (0.0, 1e-4):
+        cfg = RobustConfig(q=1, eps_share=LEARNED_MODEL["eps_share"], density=0.1, heading_risk=heading_risk)
+        fixes = _with_rates(run, clean_fixes(run, cfg.r, half=150.0))
+        recs = [
+            r for _, r in zip(range(10), robust_rounds(run, fixes, cfg, every=2, budget_s=30.0), strict=False)
+        ]
+        assert len(recs) == 10 and all(r.inside and not r.empty for r in recs), "a round lost the truth"
+        assert all(heading_risk < r.pose.R <= cfg.R * (1 + 1e-9) for r in recs)
+        widths[heading_risk] = float(np.median([np.degrees(r.widths[2]) for r in recs]))
+        areas[heading_risk] = float(np.median([np.prod(r.widths[:2]) for r in recs]))
+    print(
+        f"heading width median {widths[0.0]:.0f}° → {widths[1e-4]:.0f}°, "
+        f"area {areas[0.0]:.0f} → {areas[1e-4]:.0f} m²"
+    )
+    assert widths[1e-4] < 0.5 * widths[0.0]
+    assert areas[1e-4] <= areas[0.0]
+
+
+def test_the_arc_hull_of_allowed_heading_slices_wraps_the_circle():
+    edges = np.linspace(-math.pi, math.pi, 37)
+    sl = np.c_[edges[:-1], edges[1:]]
+    allowed = np.zeros(36, bool)
+    allowed[[0, 1, 34, 35]] = True  # around ±π
+    lo, hi = _arc_hull(sl, allowed)
+    assert lo == pytest.approx(sl[34, 0]) and hi == pytest.approx(sl[1, 1] + 2 * math.pi)
+    allowed[:] = False
+    allowed[[10, 11, 20]] = True  # two arcs: the hull over the shorter way round holds both
+    lo, hi = _arc_hull(sl, allowed)
+    assert lo == pytest.approx(sl[10, 0]) and hi == pytest.approx(sl[20, 1])
+    assert _arc_hull(sl, np.ones(36, bool)) == (sl[0, 0], sl[-1, 1])
+
+
+def test_a_heading_risk_must_leave_risk_for_the_fixes():
+    with pytest.raises(ValueError, match="heading_risk"):
+        RobustConfig(R=1e-3, heading_risk=1e-3)
+    assert RobustConfig(heading_risk=1e-4).r < RobustConfig().r

@@ -63,12 +63,13 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.estimators.heading_slices import heading_slices, solve_slices
 from shared.estimators.history import OdometryBuffer, PositionBuffer
 from shared.estimators.horizon_contractor import HorizonContractor, propagate, relaxed_bounds
 from shared.estimators.point_estimate import MIN_POINTS, WINDOW_S, dead_reckon, fit_path, keep_in
+from shared.gnss.range_rate import heading_mask
 from shared.integrity.risk import pose_risk, position_risk_for
 from shared.intervals import interval as iv
 from shared.intervals.contractors import Chain, Contractor
@@ -138,10 +139,28 @@ class RobustConfig(BaseModel):
     #: least-squares positions fitted to the odometry's path and kept in the domain
     #: (:mod:`shared.estimators.point_estimate`; with a learned model). The domain is the same
     point: Literal["centre", "fitted"] = "centre"
+    #: the part of R spent on the heading from the range rates (the newest fix's rate constraints, at
+    #: this risk: the positioner's ``velocity_risk``); 0: none used, the default. The fixes then get
+    #: R − heading_risk (Eq. 12 inverted), and a domain misses the truth only if they fail or the
+    #: velocity domain does: R by the union bound
+    heading_risk: float = Field(0.0, ge=0.0, lt=1.0)
+    #: the rate constraints are used while at most this old (s, data time)
+    velocity_age_s: float = Field(10.0, gt=0.0)
+    #: the vertical speed (m/s) a road vehicle stays within (the rates see it)
+    v_up_max: float = Field(1.0, ge=0.0)
+    #: the antenna at most this far (m) from the odometry's reference point: its velocity has a
+    #: sideways part of at most |ω|·lever_m (the vehicle itself does not slip sideways)
+    lever_m: float = Field(1.0, ge=0.0)
+
+    @model_validator(mode="after")
+    def _heading_risk_below_r(self) -> RobustConfig:
+        if self.heading_risk >= self.R:
+            raise ValueError(f"heading_risk {self.heading_risk:g} must be below R {self.R:g}")
+        return self
 
     @property
     def r(self) -> float:
-        return position_risk_for(self.R, self.o, self.q)
+        return position_risk_for(self.R - self.heading_risk, self.o, self.q)
 
     def for_learned_model(self) -> RobustConfig:
         """These settings for fixes bounded by a learned error model (tens to hundreds of metres
@@ -326,6 +345,34 @@ def _rows_between(odo: Array, a: float, b: float) -> Array | None:
     return rows
 
 
+#: rate constraints of an epoch up to this long (s) after the last odometry sample are used, the turn
+#: since bounded by the last yaw rate
+_AHEAD_S = 0.2
+
+
+def _arc_hull(slices: Array, allowed: Array) -> tuple[float, float]:
+    """The shortest interval of headings holding every allowed slice of ``slices`` (n, 2), contiguous
+    slices covering [−π, π]: the circle less its longest run of disallowed slices (the upper end
+    beyond π where the allowed arc wraps)."""
+    n = slices.shape[0]
+    if allowed.all():
+        return float(slices[0, 0]), float(slices[-1, 1])
+    # the longest circular run of disallowed slices: start the walk just after an allowed one
+    start = int(np.flatnonzero(allowed)[-1]) + 1
+    order = (start + np.arange(n)) % n
+    best_len, best_end, run = 0, 0, 0
+    for k, i in enumerate(order):
+        run = 0 if allowed[i] else run + 1
+        if run > best_len:
+            best_len, best_end = run, k
+    first = order[(best_end + 1) % n]  # the first allowed slice after the gap
+    last = order[(best_end - best_len) % n]  # the last allowed slice before it
+    lo, hi = float(slices[first, 0]), float(slices[last, 1])
+    if hi <= lo:
+        hi = float(iv.up(hi + 2 * math.pi)) + 1e-12
+    return lo, hi
+
+
 def _heading_shift(box: Array) -> float:
     """The multiple of 2π that brings the midpoint of the box's heading interval into [−π, π)."""
     mid = 0.5 * (box[2, 0] + box[2, 1])
@@ -453,6 +500,8 @@ class RobustEstimator:
             "overruns": 0,
             "odometry_gaps": 0,
             "priors_adopted": 0,
+            "heading_cut": 0,
+            "velocity_inconsistent": 0,
         }
         self.gaps = SampleGaps()
         #: Time kept back from each round's solvers for what follows them (the union, the outlier
@@ -462,6 +511,8 @@ class RobustEstimator:
         self.eps_scale = 1.0
         #: the fixes' least-squares positions (t, e, n), newest last, for the point estimate
         self.ls_points: deque[tuple[float, float, float]] = deque(maxlen=256)
+        #: the newest fix's rate constraints (t, (m, 4, 2), q) when ``heading_risk`` is spent on them
+        self.velocity: tuple[float, Array, int] | None = None
 
     def warm_up(self) -> None:
         """Compile the kernels before the first round (so that no round pays for a compilation)."""
@@ -483,6 +534,7 @@ class RobustEstimator:
         self.forget_t = -math.inf
         self.eps_scale = 1.0
         self.ls_points.clear()
+        self.velocity = None
 
     def forget_fixes(self, t: float) -> int:
         """Drop the buffered fixes of data time ≤ ``t`` (built with the map while the vehicle may have
@@ -536,6 +588,9 @@ class RobustEstimator:
         place; the oldest leaves when the store is full)."""
         if fix.point is not None:
             self._keep_ls_point(fix.t, fix.point)
+        newer = self.velocity is None or fix.t > self.velocity[0]
+        if self.config.heading_risk > 0.0 and fix.rates is not None and fix.t > self.forget_t and newer:
+            self.velocity = (fix.t, np.asarray(fix.rates, dtype=float).reshape(-1, 4, 2), fix.rates_q)
         if fix.status not in ("ok", "timeout") or fix.hull is None:
             return "ignored"
         if fix.t <= self.forget_t:
@@ -671,7 +726,46 @@ class RobustEstimator:
         x0[2] = (-math.pi, math.pi)
         if not np.isfinite(x0).all():  # no point lies in o − q of them: proven empty
             x0[:2] = (1.0, -1.0)
+        sl = heading_slices(iv.down(-math.pi), iv.up(math.pi), float(p.eps[2]))
+        allowed = self._heading_allowed(p, sl)
+        if allowed is not None:
+            x0[2] = _arc_hull(sl, allowed)
         return x0
+
+    def _heading_allowed(self, p: HorizonProblem, slices: Array) -> Array | None:
+        """Which heading slices now (n, 2) the newest fix's range rates allow (:func:`heading_mask`):
+        the heading then is the heading now less the odometry's turn since (each yaw rate within
+        ± dw), the speed then the odometry's within its bounds; None when there are no rate
+        constraints of the last ``velocity_age_s``, or when they allow no heading at all (more
+        rates wrong than their q, or the odometry wrong: no evidence then, and counted)."""
+        cfg = self.config
+        if cfg.heading_risk <= 0.0 or self.velocity is None:
+            return None
+        t_v, constraints, q_v = self.velocity
+        dw = self.bounds["dw"]
+        if p.t - cfg.velocity_age_s <= t_v <= p.t:
+            rows = _rows_between(p.odom, t_v, p.t)
+            if rows is None:
+                return None
+            dt = np.diff(np.r_[rows[:, 0], p.t])
+            turn_lo = iv.down(float(((rows[:, 2] - dw) * dt).sum()) - 1e-9)
+            turn_hi = iv.up(float(((rows[:, 2] + dw) * dt).sum()) + 1e-9)
+            v, w = float(rows[0, 1]), float(rows[0, 2])
+        elif p.t < t_v <= p.t + _AHEAD_S:  # an epoch a little after the last odometry sample
+            v, w = float(p.odom[-1, 1]), float(p.odom[-1, 2])
+            reach = iv.up((abs(w) + dw) * (t_v - p.t) + 1e-9)
+            turn_lo, turn_hi = -reach, reach
+        else:
+            return None
+        dv = abs(v) * self.bounds["dv_rel"] + self.bounds["dv_abs"]
+        lateral = (abs(w) + dw) * cfg.lever_m
+        then = np.c_[iv.down(slices[:, 0] - turn_hi), iv.up(slices[:, 1] - turn_lo)]
+        allowed = heading_mask(constraints, q_v, then, v - dv, v + dv, lateral, cfg.v_up_max)
+        if not allowed.any():
+            self.counts["velocity_inconsistent"] += 1
+            return None
+        self.counts["heading_cut"] += 1
+        return allowed
 
     def _prior(self, p: HorizonProblem, wide: Array) -> Array | None:
         """The last domain propagated to now (Eq. 1), box by box, as one initial box per heading
@@ -717,6 +811,9 @@ class RobustEstimator:
         roots[:, :2, 0] = np.maximum(lo, wide[:2, 0])
         roots[:, :2, 1] = np.minimum(hi, wide[:2, 1])
         roots[:, 2] = sl
+        allowed = self._heading_allowed(p, sl)
+        if allowed is not None:
+            roots = roots[allowed]
         return roots[~iv.box_empty(roots)]  # none left: the prior disagrees with the history
 
     def estimate(self, budget_s: float | None = None, solver: Solver | None = None) -> PoseDomain | None:
@@ -949,7 +1046,7 @@ class RobustEstimator:
             boxes=boxes.reshape(-1, 6),
             hull=None if hull is None else hull.reshape(-1),
             point=point,
-            R=pose_risk(max(o, cfg.q + 1), cfg.q, self.r),
+            R=pose_risk(max(o, cfg.q + 1), cfg.q, self.r) + cfg.heading_risk,
             timed_out=timed_out,
             o=o,
             q=cfg.q,

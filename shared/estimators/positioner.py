@@ -46,6 +46,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from shared.gnss.error_model import ErrorModel, debiased_epoch
 from shared.gnss.pseudorange import epoch_least_squares
 from shared.gnss.pseudorange_kernel import PseudorangeKernel, QRelaxedClockTest
+from shared.gnss.range_rate import epoch_rates, rate_constraints
 from shared.integrity.risk import pose_risk, position_risk_for, pseudorange_alpha
 from shared.intervals import interval as iv
 from shared.intervals.contractors import Chain, Contractor, Fixpoint, QRelax
@@ -98,6 +99,10 @@ class PositionerConfig(BaseModel):
     # ten times the work of a fix in the prior. False: the pose prior whenever there is one (such fixes
     # count only for the pose's lineage); the fixes are independent only when there is no pose
     independent_fixes: bool = False
+    #: with an error model that bounds range rates (Doppler): the risk of each epoch's rate constraints
+    #: (:func:`shared.gnss.range_rate.rate_constraints`, carried in the fix for the horizon's heading);
+    #: 0: none computed
+    velocity_risk: float = Field(0.0, ge=0.0, lt=1.0)
 
 
 def choose_risk(m_at: dict[float, int], r: float, need: int, q_max: int) -> tuple[float, int] | None:
@@ -308,8 +313,44 @@ class Positioner:
                 fix = None  # else solved (or proven inconsistent) without the pose: nothing to add
         if fix is None:
             fix = self._solve(epoch, used, en, from_pose, t0, budget)
+        update = {}
         point = self._least_squares(epoch)
-        return fix if point is None else fix.model_copy(update={"point": point})
+        if point is not None:
+            update["point"] = point
+        rates = self._rate_constraints(epoch)
+        if rates is not None:
+            update["rates"], update["rates_q"] = rates[0].reshape(-1, 8), rates[1]
+        return fix.model_copy(update=update) if update else fix
+
+    def _rate_constraints(self, epoch: GnssEpoch) -> tuple[Array, int] | None:
+        """The epoch's range rates as constraints on the velocity (:func:`rate_constraints`, (m, 4, 2))
+        and the q of them tolerated wrong at ``velocity_risk``, the lines of sight enclosed over the
+        whole region (no fix's risk enters them); None without rate bounds, rates or a (p, q) that
+        fits. (p, q): among the model's risks, the fewest rates
+        tolerated wrong (the binomial rule at ``velocity_risk``), then the largest p — a rule of the
+        satellites' bins alone, fixed before their errors are seen. A wrong rate tolerated costs
+        more than a wider bound: with three unknowns (ve, vn, drift) the union over the subsets that
+        leave q out is wide, while the rates' bounds hardly widen from p = 0.01 to 0.001."""
+        cfg, model = self.config, self.error_model
+        if cfg.velocity_risk <= 0.0 or model is None or not model.rates:
+            return None
+        idx, pos, vel, rate, cn0 = epoch_rates(epoch)
+        if not idx.size:
+            return None
+        d = pos - self.region.mean(axis=1)
+        el = np.degrees(np.arcsin(d[:, 2] / np.linalg.norm(d, axis=1)))
+        systems = [epoch.sats[i].prn[0] for i in idx]
+        best = None  # (q, −p, p, ok, lo, hi)
+        for p in model.risks:
+            lo, hi = model.bounds(systems, cn0, el, p, rates=True)
+            ok = np.isfinite(lo) & (cn0 >= cfg.cn0_mask)
+            chosen = choose_risk({p: int(ok.sum())}, cfg.velocity_risk, 3, cfg.q_max)
+            if chosen is not None and (best is None or (chosen[1], -p) < best[:2]):
+                best = (chosen[1], -p, p, ok, lo, hi)
+        if best is None:
+            return None
+        q, _, _, ok, lo, hi = best
+        return rate_constraints(pos[ok], vel[ok], rate[ok], lo[ok], hi[ok], self.region), q
 
     def _least_squares(self, epoch: GnssEpoch) -> list[float] | None:
         """The epoch's weighted least-squares (e, n): the satellites of the mask, debiased and weighted
