@@ -55,6 +55,9 @@ CASES = [
 #: the faults of the ``faults`` case (s from the drive's first epoch): a reflection the model never saw
 #: on the satellite every fix trusts most, then a tunnel
 FAULTS = ["--fault-bias", "30", "10", "250", "--fault-outage", "60", "30"]
+#: the range rates' (Doppler) bounds of a case, learned on another recording with Doppler (Berlin's
+#: file has none; the Hong Kong drive's come from the Hong Kong static point: bench/range_rates.py)
+RATE_MODELS = {"hong-kong": "hong-kong-static"}
 FAULTS_END_S = 90.0
 
 
@@ -150,7 +153,9 @@ def main() -> int:
     results: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as scratch:
         models: dict[str, Path] = {}
-        for learned in sorted({c[2] for c in cases}):
+        for learned in sorted(
+            {c[2] for c in cases} | {RATE_MODELS[c[0]] for c in cases if c[0] in RATE_MODELS}
+        ):
             path = Path(scratch) / f"{learned}.toml"
             # a station's C/N0 is not in its file (all 45 dB-Hz): one bin, not two elevation bins
             extra = {"elevation_edges": []} if learned.startswith("geonet") else {}
@@ -165,6 +170,7 @@ def main() -> int:
                 *(sys.executable, "-m", "deploy.cli", "eval"),
                 *eval_args(evaluated, srcs[evaluated], args.duration, kind),
                 *("--error-model", str(models[learned]), "--out", str(out), "--quiet"),
+                *(("--rate-model", str(models[RATE_MODELS[case]])) if case in RATE_MODELS else ()),
             ]
             res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
             if res.returncode != 0:
@@ -173,6 +179,8 @@ def main() -> int:
                 continue
             s = json.loads((out / "summary.json").read_text())
             row: dict = {"model": learned, "kind": kind, "seconds": round(time.perf_counter() - t0, 1)}
+            if case in RATE_MODELS:
+                row["rate_model"] = RATE_MODELS[case]
             row["exceedance"] = held_out_exceedance(ErrorModel.load(models[learned]), srcs[evaluated])
             row["held_out_epochs"] = held_out_epochs(ErrorModel.load(models[learned]), srcs[evaluated])
             static_key = next((k for k in s if k.startswith("positioner_q")), None)
@@ -246,7 +254,7 @@ def main() -> int:
                 same = (sm["hpe_median_same_epochs_m"], sm["wls_hpe_median_same_epochs_m"])
                 hpe += " (WLS's epochs: {:.0f} vs {:.0f})".format(*same)
         t.add_row(
-            f"{name} ← {r['model']}",
+            f"{name} ← {r['model']}" + (f" (rates ← {r['rate_model']})" if r.get("rate_model") else ""),
             " / ".join(pct(ex[k]) for k in ("0.1", "0.05", "0.01")) + _epochs_cell(r["held_out_epochs"]),
             f"{pct(fx['containment'])} / {fx['fixes']} ({fx['misses']}/{fx['allowed']})" if fx else "–",
             f"{fx['box_median_m']:.1f} m" if fx else "–",
