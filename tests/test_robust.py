@@ -351,8 +351,6 @@ def test_slice_hulls_equal_the_dense_test_of_every_box_against_every_slice():
 def _with_rates(run, fixes: list[Fix], seed: int = 8) -> list[Fix]:
     """``fixes`` each with the range rates of eight random satellites for the true velocity (the
     track's speed along its heading), every error inside its ±0.2 m/s bound."""
-    from shared.gnss.range_rate import rate_constraints
-
     tr, rng = run.track, np.random.default_rng(seed)
     step = round(run.scenario.odometry.rate_hz / run.scenario.gnss.rate_hz)
     out = []
@@ -365,9 +363,8 @@ def _with_rates(run, fixes: list[Fix], seed: int = 8) -> list[Fix]:
         vel = rng.normal(0.0, 2000.0, (8, 3))
         u = (pos - x) / np.linalg.norm(pos - x, axis=1)[:, None]
         rate = ((vel - v) * u).sum(axis=1) + 120.0 + rng.uniform(-0.2, 0.2, 8)
-        box = np.c_[x - 300.0, x + 300.0]
-        c = rate_constraints(pos, vel, rate, np.full(8, -0.2), np.full(8, 0.2), box)
-        out.append(fix.model_copy(update={"rates": c.reshape(-1, 8), "rates_q": 0}))
+        rows = np.c_[pos, vel, rate, np.full(8, -0.2), np.full(8, 0.2)]
+        out.append(fix.model_copy(update={"rates": rows, "rates_q": 0}))
     return out
 
 

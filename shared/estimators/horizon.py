@@ -69,7 +69,7 @@ from shared.estimators.heading_slices import heading_slices, solve_slices
 from shared.estimators.history import OdometryBuffer, PositionBuffer
 from shared.estimators.horizon_contractor import HorizonContractor, propagate, relaxed_bounds
 from shared.estimators.point_estimate import MIN_POINTS, WINDOW_S, dead_reckon, fit_path, keep_in
-from shared.gnss.range_rate import heading_mask
+from shared.gnss.range_rate import heading_mask, rate_constraints
 from shared.integrity.risk import pose_risk, position_risk_for
 from shared.intervals import interval as iv
 from shared.intervals.contractors import Chain, Contractor
@@ -511,8 +511,10 @@ class RobustEstimator:
         self.eps_scale = 1.0
         #: the fixes' least-squares positions (t, e, n), newest last, for the point estimate
         self.ls_points: deque[tuple[float, float, float]] = deque(maxlen=256)
-        #: the newest fix's rate constraints (t, (m, 4, 2), q) when ``heading_risk`` is spent on them
+        #: the newest fix's range rates (t, (m, 9) rows of Fix.rates, q) when ``heading_risk`` is spent
+        #: on them, and the heights the antenna may be at (the map's)
         self.velocity: tuple[float, Array, int] | None = None
+        self.heights = drivable.bounds[2].copy() if drivable is not None else np.array([-1e3, 1e4])
 
     def warm_up(self) -> None:
         """Compile the kernels before the first round (so that no round pays for a compilation)."""
@@ -590,7 +592,7 @@ class RobustEstimator:
             self._keep_ls_point(fix.t, fix.point)
         newer = self.velocity is None or fix.t > self.velocity[0]
         if self.config.heading_risk > 0.0 and fix.rates is not None and fix.t > self.forget_t and newer:
-            self.velocity = (fix.t, np.asarray(fix.rates, dtype=float).reshape(-1, 4, 2), fix.rates_q)
+            self.velocity = (fix.t, np.asarray(fix.rates, dtype=float), fix.rates_q)
         if fix.status not in ("ok", "timeout") or fix.hull is None:
             return "ignored"
         if fix.t <= self.forget_t:
@@ -727,21 +729,24 @@ class RobustEstimator:
         if not np.isfinite(x0).all():  # no point lies in o − q of them: proven empty
             x0[:2] = (1.0, -1.0)
         sl = heading_slices(iv.down(-math.pi), iv.up(math.pi), float(p.eps[2]))
-        allowed = self._heading_allowed(p, sl)
+        allowed = self._heading_allowed(p, sl, x0[:2])
         if allowed is not None:
             x0[2] = _arc_hull(sl, allowed)
         return x0
 
-    def _heading_allowed(self, p: HorizonProblem, slices: Array) -> Array | None:
+    def _heading_allowed(self, p: HorizonProblem, slices: Array, en_now: Array) -> Array | None:
         """Which heading slices now (n, 2) the newest fix's range rates allow (:func:`heading_mask`):
         the heading then is the heading now less the odometry's turn since (each yaw rate within
-        ± dw), the speed then the odometry's within its bounds; None when there are no rate
-        constraints of the last ``velocity_age_s``, or when they allow no heading at all (more
-        rates wrong than their q, or the odometry wrong: no evidence then, and counted)."""
+        ± dw), the speed then the odometry's within its bounds, the antenna then within ``en_now``
+        (2, 2: the round's initial box, which holds the truth whenever the fixes do: no risk is
+        added by it) grown by the farthest the odometry reaches since, at the map's heights; None
+        when there are no rate constraints of the last ``velocity_age_s``, or when they allow no
+        heading at all (more rates wrong than their q, or the odometry wrong: no evidence then,
+        and counted)."""
         cfg = self.config
-        if cfg.heading_risk <= 0.0 or self.velocity is None:
+        if cfg.heading_risk <= 0.0 or self.velocity is None or not (en_now[:, 0] <= en_now[:, 1]).all():
             return None
-        t_v, constraints, q_v = self.velocity
+        t_v, sats, q_v = self.velocity
         dw = self.bounds["dw"]
         if p.t - cfg.velocity_age_s <= t_v <= p.t:
             rows = _rows_between(p.odom, t_v, p.t)
@@ -751,12 +756,19 @@ class RobustEstimator:
             turn_lo = iv.down(float(((rows[:, 2] - dw) * dt).sum()) - 1e-9)
             turn_hi = iv.up(float(((rows[:, 2] + dw) * dt).sum()) + 1e-9)
             v, w = float(rows[0, 1]), float(rows[0, 2])
+            speed = np.abs(rows[:, 1]) * (1.0 + self.bounds["dv_rel"]) + self.bounds["dv_abs"]
+            moved = float((speed * dt).sum())
         elif p.t < t_v <= p.t + _AHEAD_S:  # an epoch a little after the last odometry sample
             v, w = float(p.odom[-1, 1]), float(p.odom[-1, 2])
             reach = iv.up((abs(w) + dw) * (t_v - p.t) + 1e-9)
             turn_lo, turn_hi = -reach, reach
+            moved = (abs(v) * (1.0 + self.bounds["dv_rel"]) + self.bounds["dv_abs"]) * (t_v - p.t)
         else:
             return None
+        box = np.empty((3, 2))
+        box[:2, 0], box[:2, 1] = iv.down(en_now[:, 0] - moved - 0.1), iv.up(en_now[:, 1] + moved + 0.1)
+        box[2] = self.heights
+        constraints = rate_constraints(sats[:, 0:3], sats[:, 3:6], sats[:, 6], sats[:, 7], sats[:, 8], box)
         dv = abs(v) * self.bounds["dv_rel"] + self.bounds["dv_abs"]
         lateral = (abs(w) + dw) * cfg.lever_m
         then = np.c_[iv.down(slices[:, 0] - turn_hi), iv.up(slices[:, 1] - turn_lo)]
@@ -811,7 +823,7 @@ class RobustEstimator:
         roots[:, :2, 0] = np.maximum(lo, wide[:2, 0])
         roots[:, :2, 1] = np.minimum(hi, wide[:2, 1])
         roots[:, 2] = sl
-        allowed = self._heading_allowed(p, sl)
+        allowed = self._heading_allowed(p, sl, wide[:2])
         if allowed is not None:
             roots = roots[allowed]
         return roots[~iv.box_empty(roots)]  # none left: the prior disagrees with the history

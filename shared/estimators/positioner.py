@@ -46,7 +46,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from shared.gnss.error_model import ErrorModel, debiased_epoch
 from shared.gnss.pseudorange import epoch_least_squares
 from shared.gnss.pseudorange_kernel import PseudorangeKernel, QRelaxedClockTest
-from shared.gnss.range_rate import epoch_rates, rate_constraints
+from shared.gnss.range_rate import epoch_rates
 from shared.integrity.risk import pose_risk, position_risk_for, pseudorange_alpha
 from shared.intervals import interval as iv
 from shared.intervals.contractors import Chain, Contractor, Fixpoint, QRelax
@@ -99,9 +99,8 @@ class PositionerConfig(BaseModel):
     # ten times the work of a fix in the prior. False: the pose prior whenever there is one (such fixes
     # count only for the pose's lineage); the fixes are independent only when there is no pose
     independent_fixes: bool = False
-    #: with an error model that bounds range rates (Doppler): the risk of each epoch's rate constraints
-    #: (:func:`shared.gnss.range_rate.rate_constraints`, carried in the fix for the horizon's heading);
-    #: 0: none computed
+    #: with an error model that bounds range rates (Doppler): the risk of each epoch's rates with their
+    #: bounds (carried in the fix for the horizon's heading: :mod:`shared.gnss.range_rate`); 0: none
     velocity_risk: float = Field(0.0, ge=0.0, lt=1.0)
 
 
@@ -317,16 +316,15 @@ class Positioner:
         point = self._least_squares(epoch)
         if point is not None:
             update["point"] = point
-        rates = self._rate_constraints(epoch)
+        rates = self._rates(epoch)
         if rates is not None:
-            update["rates"], update["rates_q"] = rates[0].reshape(-1, 8), rates[1]
+            update["rates"], update["rates_q"] = rates
         return fix.model_copy(update=update) if update else fix
 
-    def _rate_constraints(self, epoch: GnssEpoch) -> tuple[Array, int] | None:
-        """The epoch's range rates as constraints on the velocity (:func:`rate_constraints`, (m, 4, 2))
-        and the q of them tolerated wrong at ``velocity_risk``, the lines of sight enclosed over the
-        whole region (no fix's risk enters them); None without rate bounds, rates or a (p, q) that
-        fits. (p, q): among the model's risks, the fewest rates
+    def _rates(self, epoch: GnssEpoch) -> tuple[Array, int] | None:
+        """The epoch's range rates with their bounds at ``velocity_risk`` (rows of ``Fix.rates``:
+        position, velocity, rate, lower, upper) and the q of them tolerated wrong; None without rate
+        bounds, rates or a (p, q) that fits. (p, q): among the model's risks, the fewest rates
         tolerated wrong (the binomial rule at ``velocity_risk``), then the largest p — a rule of the
         satellites' bins alone, fixed before their errors are seen. A wrong rate tolerated costs
         more than a wider bound: with three unknowns (ve, vn, drift) the union over the subsets that
@@ -350,7 +348,7 @@ class Positioner:
         if best is None:
             return None
         q, _, _, ok, lo, hi = best
-        return rate_constraints(pos[ok], vel[ok], rate[ok], lo[ok], hi[ok], self.region), q
+        return np.c_[pos[ok], vel[ok], rate[ok], lo[ok], hi[ok]], q
 
     def _least_squares(self, epoch: GnssEpoch) -> list[float] | None:
         """The epoch's weighted least-squares (e, n): the satellites of the mask, debiased and weighted

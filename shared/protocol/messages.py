@@ -292,11 +292,11 @@ class Fix(Message):
     # the epoch's weighted least-squares position (e, n) from the same satellites (debiased by the
     # error model where there is one): no part of the domain, the point estimate's evidence
     point: Point2 | None = None
-    # the epoch's range rates (Doppler) as constraints on the velocity, at the positioner's
-    # ``velocity_risk`` (shared.gnss.range_rate.rate_constraints: per satellite the intervals
-    # u_e, u_n, u_u, K, with drift ∈ K + v·u), ``rates_q`` of them tolerated wrong; None where there
+    # the epoch's range rates (Doppler) with their bounds at the positioner's ``velocity_risk``, a
+    # row per satellite: its position and velocity (ECEF → local ENU), the rate, its lower and upper
+    # error bound (shared.gnss.range_rate), ``rates_q`` of them tolerated wrong; None where there
     # are none (no Doppler, or no bounds on it)
-    rates: Boxes(4) | None = None
+    rates: Columns(9) | None = None
     rates_q: Annotated[int, Field(ge=0, le=MAX_SATELLITES)] = 0
 
 
