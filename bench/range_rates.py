@@ -9,8 +9,9 @@ not learned from, and how much could the heading they give narrow the domains?
    is usable where its exceedance stays within p. The truth's velocity is itself coarse (1 Hz
    positions): so also, per epoch, the fewest rates outside their bounds at the *best* velocity and
    drift (the velocity domain non-empty at that q: :func:`shared.gnss.range_rate.velocity_domain`,
-   the antenna within 50 m of the truth), against the binomial rule's ``Pr(Binomial(m, p) > q)``,
-   as ``bench/real_width.py`` checks the pseudoranges with the clocks free.
+   the antenna within 50 m of the truth), and the same with the velocity within ± 1.5 m/s of the
+   truth's, against the binomial rule's ``Pr(Binomial(m, p) > q)``, as ``bench/real_width.py``
+   checks the pseudoranges with the clocks free.
 2. **The ceiling.** ``setloc eval``'s SMHF (q = 1) on the Hong Kong drive (model learned on Berlin),
    as is and with every round told the true heading within ± 5° (``bench/lib/heading_oracle``: an
    oracle, no product setting): what a perfect heading constraint could narrow at most.
@@ -42,7 +43,13 @@ sys.path.insert(0, str(ROOT))
 from bench.lib.real_data import learn, missing, sources  # noqa: E402
 from deploy.calibrate import RATE_MARGIN  # noqa: E402
 from shared.gnss.error_model import learn_bins  # noqa: E402
-from shared.gnss.range_rate import epoch_rates, rate_residuals, velocity_domain  # noqa: E402
+from shared.gnss.range_rate import (  # noqa: E402
+    epoch_rates,
+    rate_constraints,
+    rate_residuals,
+    truth_velocity,
+    velocity_domain,
+)
 from shared.integrity.risk import pose_risk  # noqa: E402
 
 RISKS = (0.05, 0.01)
@@ -73,20 +80,23 @@ def exceedance_by_band(bins, res) -> dict:
     return out
 
 
-def epochs_at_best_velocity(bins, run, risk: float = 0.01, q_max: int = 2) -> dict:
+def epochs_at_best_velocity(bins, run, risk: float = 0.01, q_max: int = 2, near_mps: float = 1.5) -> dict:
     """Per epoch of ``run`` (≥ 4 rates at ≥ :data:`MASK` dB-Hz with a bound at ``risk``): the fewest
     rates outside their bounds at the best velocity and drift — the smallest q whose velocity domain
-    is non-empty (more than ``q_max``: counted as q_max + 1) —, the share of epochs needing more than
-    q against the binomial rule's mean ``Pr(Binomial(m, p) > q)``."""
+    is non-empty (more than ``q_max``: counted as q_max + 1) —, and the same with the horizontal
+    velocity within ``near_mps`` of the truth's (the central difference of 1 Hz positions, itself
+    that coarse), the shares of epochs needing more than q against the binomial rule's mean
+    ``Pr(Binomial(m, p) > q)``. The first is what the heading test needs to find any heading, the
+    second bounds how often it could keep a wrong one."""
     from shared.gnss.error_model import ErrorModel, TruthTable
 
     model = ErrorModel(risks=[risk], bins=bins)
     table = TruthTable(run.truth)
-    need, expected = [], {q: [] for q in range(q_max + 1)}
+    need, near, expected = [], [], {q: [] for q in range(q_max + 1)}
     for ep in run.epochs:
-        x = table.at(ep.t)
+        x, v_true = table.at(ep.t), truth_velocity(table, ep.t)
         idx, pos, vel, rate, cn0 = epoch_rates(ep)
-        if x is None or idx.size < 4:
+        if x is None or v_true is None or idx.size < 4:
             continue
         d = pos - x
         el = np.degrees(np.arcsin(d[:, 2] / np.linalg.norm(d, axis=1)))
@@ -95,20 +105,21 @@ def epochs_at_best_velocity(bins, run, risk: float = 0.01, q_max: int = 2) -> di
         use = np.isfinite(lo) & (cn0 >= MASK)
         if use.sum() < 4:
             continue
-        box = np.c_[x - 50.0, x + 50.0]
-        k = next(
-            (q for q in range(q_max + 1)
-             if velocity_domain(pos[use], vel[use], rate[use], lo[use], hi[use], q, box, eps=0.5).shape[0]),
-            q_max + 1,
-        )  # fmt: skip
-        need.append(k)
+        c = rate_constraints(pos[use], vel[use], rate[use], lo[use], hi[use], np.c_[x - 50.0, x + 50.0])
+        domains = [velocity_domain(c, q, eps=0.5) for q in range(q_max + 1)]
+        lo_v, hi_v = v_true[None, :2] - near_mps, v_true[None, :2] + near_mps
+        close = [b[((b[:, :, 0] <= hi_v) & (b[:, :, 1] >= lo_v)).all(axis=1)] for b in domains]
+        need.append(next((q for q, b in enumerate(domains) if b.shape[0]), q_max + 1))
+        near.append(next((q for q, b in enumerate(close) if b.shape[0]), q_max + 1))
         for q in expected:
             expected[q].append(pose_risk(int(use.sum()), q, risk))
-    k = np.array(need)
+    k, kn = np.array(need), np.array(near)
     return {
         "epochs": int(k.size),
         "risk": risk,
+        "near_truth_mps": near_mps,
         "over_q": {str(q): float((k > q).mean()) if k.size else None for q in expected},
+        "over_q_near_truth": {str(q): float((kn > q).mean()) if kn.size else None for q in expected},
         "binomial": {str(q): float(np.mean(v)) if v else None for q, v in expected.items()},
     }
 
@@ -177,13 +188,18 @@ def main() -> int:
             table.add_row(band, p, str(cell["n"]), width, pct(mine["exceedance"]), pct(cell["exceedance"]))
     console.print(table)
     best_v = epochs_at_best_velocity(bins, drive)
-    console.print(
-        f"held out, per epoch at the best velocity (p = 0.01, {best_v['epochs']} epochs): more than "
-        + ", ".join(
-            f"{q} outliers {100 * best_v['over_q'][q]:.1f} % (binomial {100 * best_v['binomial'][q]:.2f} %)"
-            for q in best_v["over_q"]
+    per_epoch = Table(title=f"Held out per epoch (p = 0.01, {best_v['epochs']} epochs): more than q out")
+    near = f"within ± {best_v['near_truth_mps']:g} m/s of the truth's"
+    for col in ("q", "at the best velocity", near, "binomial"):
+        per_epoch.add_column(col, justify="right")
+    for q in best_v["over_q"]:
+        per_epoch.add_row(
+            q,
+            f"{100 * best_v['over_q'][q]:.1f} %",
+            f"{100 * best_v['over_q_near_truth'][q]:.1f} %",
+            f"{100 * best_v['binomial'][q]:.2f} %",
         )
-    )
+    console.print(per_epoch)
     with tempfile.TemporaryDirectory() as scratch:
         model_path = Path(scratch) / "berlin.toml"
         learn(srcs["berlin"]).save(model_path)

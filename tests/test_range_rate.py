@@ -226,3 +226,24 @@ def test_a_model_keeps_its_range_rate_bounds_apart_from_the_ranges(tmp_path):
     assert np.isnan(
         ErrorModel(risks=[0.01], bins=model.bins).bounds(["G"], [42.0], [50.0], 0.01, rates=True)[0][0]
     )
+
+
+def test_the_benchs_per_epoch_count_finds_the_one_wrong_rate():
+    """``bench/range_rates.py``'s held-out check per epoch: exact rates need no rate left out; a
+    3 m/s error on one satellite at one epoch makes that epoch (alone) need one, at the best velocity
+    and with the velocity near the truth's alike."""
+    from types import SimpleNamespace
+
+    from bench.range_rates import epochs_at_best_velocity
+    from shared.gnss.error_model import PseudorangeBin
+
+    bins = [PseudorangeBin(system="*", cn0=(0.0, 99.0), elevation=(0.0, 90.0), n=1000, risk=[0.01],
+                           lower=[-0.2], upper=[0.2])]  # fmt: skip
+    epochs, truth = _synthetic_drive()
+    clean = epochs_at_best_velocity(bins, SimpleNamespace(epochs=epochs, truth=truth))
+    assert clean["epochs"] == 11 and clean["over_q"]["0"] == 0.0 and clean["over_q_near_truth"]["0"] == 0.0
+    epochs, truth = _synthetic_drive({2: 3.0})
+    one = epochs_at_best_velocity(bins, SimpleNamespace(epochs=epochs, truth=truth))
+    for key in ("over_q", "over_q_near_truth"):
+        assert one[key]["0"] == pytest.approx(1 / 11) and one[key]["1"] == 0.0
+    assert 0.0 < one["binomial"]["0"] < 0.1

@@ -168,7 +168,9 @@ def heading_mask(
     return _consistent(constraints, q, v)
 
 
-def _truth_velocity(table: TruthTable, t: float) -> Array | None:
+def truth_velocity(table: TruthTable, t: float) -> Array | None:
+    """The true velocity (ENU, m/s) at ``t``: the central difference of the truth's positions over
+    ± TRUTH_VELOCITY_HALF_S (zero at a static point); None outside the truth."""
     if table.static:
         return np.zeros(3) if table.at(t) is not None else None
     a, b = table.at(t - TRUTH_VELOCITY_HALF_S), table.at(t + TRUTH_VELOCITY_HALF_S)
@@ -186,7 +188,7 @@ def rate_residuals(epochs: Sequence[GnssEpoch], truth: Sequence[Truth]) -> Resid
         idx, pos, vel, rate, cn0 = epoch_rates(ep)
         if idx.size < 3:
             continue
-        x, v = table.at(ep.t), _truth_velocity(table, ep.t)
+        x, v = table.at(ep.t), truth_velocity(table, ep.t)
         if x is None or v is None:
             continue
         d = pos - x
