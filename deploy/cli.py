@@ -166,11 +166,17 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
 def cmd_view(args: argparse.Namespace) -> int:
     from deploy.view import ViewError, serve
+    from deploy.view_access import AccessError, check_token
 
     base = _base_config(args)
     logging.basicConfig(level=logging.WARNING)
     if args.max_boxes < 1:
         print("setloc view: --max-boxes must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        token = check_token(args.host, args.token or os.environ.get("SETLOC_VIEW_TOKEN"))
+    except AccessError as err:
+        print(f"setloc view: {err}", file=sys.stderr)
         return 2
     try:
         with Bus(base.bus) as bus:
@@ -183,6 +189,7 @@ def cmd_view(args: argparse.Namespace) -> int:
                 max_boxes=args.max_boxes,
                 heading_scale=max(args.heading_scale, 0.0),
                 duration_s=args.duration,
+                token=token,
             )
     except (BusError, ViewError) as err:
         print(f"setloc view: {err}", file=sys.stderr)
@@ -967,7 +974,14 @@ def parser() -> argparse.ArgumentParser:
     one_or_fleet = vw.add_mutually_exclusive_group()
     one_or_fleet.add_argument("--vehicle", help="one vehicle (default: SETLOC_VEHICLE or car1)")
     one_or_fleet.add_argument("--fleet", action="store_true", help="every vehicle on the bus")
-    vw.add_argument("--host", default="127.0.0.1", help="address the two servers listen on")
+    vw.add_argument(
+        "--host", default="127.0.0.1", help="address both servers listen on (beyond loopback: needs --token)"
+    )
+    vw.add_argument(
+        "--token",
+        help="the token every request of the page must carry (default: SETLOC_VIEW_TOKEN; auto: draw one);"
+        " needed beyond loopback, where Foxglove stays on loopback",
+    )
     vw.add_argument("--port", type=int, default=8765, help="Foxglove WebSocket port (0: any free one)")
     vw.add_argument("--http-port", type=int, default=8080, help="the browser page's port (0: any free one)")
     vw.add_argument("--max-boxes", type=int, default=300, help="boxes per domain drawn (more are merged)")

@@ -40,6 +40,7 @@ from shapely.ops import unary_union
 
 from deploy import scene
 from deploy.foxglove_export import FoxgloveLog
+from deploy.view_access import Gate, foxglove_host
 from shared.protocol import keys
 from shared.protocol.messages import Fix, Integrity, MapData, PoseDomain, Truth
 from shared.transport.bus import Bus
@@ -129,6 +130,7 @@ class Viewer:
         }
         self.map_wanted = threading.Event()
         self.stop = threading.Event()
+        self.gate: Gate | None = None  # the page's door (its refusals are counted in the summary)
 
         def key(stream: str) -> str:  # one vehicle's stream, or every vehicle's
             return keys.stream(vehicle, stream) if vehicle else f"{keys.ROOT}/*/{stream}"
@@ -292,6 +294,7 @@ class Viewer:
                 "maps": sorted(self.maps),
                 "foxglove_messages": dict(sorted(self.fox.counts.items())),
                 "pages": dict(self.stats["pages"]),
+                "refused": self.gate.refused if self.gate is not None else 0,
             }
 
 
@@ -309,7 +312,7 @@ class _MapListener:
         pass
 
 
-def _handler(viewer: Viewer) -> type[BaseHTTPRequestHandler]:
+def _handler(viewer: Viewer, gate: Gate) -> type[BaseHTTPRequestHandler]:
     static = files("deploy") / "view_static"
 
     class Handler(BaseHTTPRequestHandler):
@@ -320,6 +323,10 @@ def _handler(viewer: Viewer) -> type[BaseHTTPRequestHandler]:
 
         def _send(self, body: bytes, ctype: str, status: int = 200) -> None:
             self.send_response(status)
+            if getattr(self, "set_cookie", False):
+                self.send_header("Set-Cookie", gate.cookie())
+            if status == HTTPStatus.UNAUTHORIZED:
+                self.send_header("WWW-Authenticate", 'Bearer realm="setloc view"')
             self.send_header("Content-Type", ctype)
             self.send_header("Content-Length", str(len(body)))
             self.send_header("Cache-Control", "no-store")
@@ -329,8 +336,18 @@ def _handler(viewer: Viewer) -> type[BaseHTTPRequestHandler]:
         def _json(self, obj: Any, status: int = 200) -> None:
             self._send(json.dumps(obj).encode(), "application/json", status)
 
+        def _admitted(self) -> bool:
+            """Whether the request carries the view's token (always, without one); answered if not."""
+            ok, self.set_cookie = gate.admits(urlparse(self.path).query, self.headers)
+            if not ok:
+                log.debug("refused %s %s: no valid token", self.command, urlparse(self.path).path)
+                self._json({"error": "this view needs its token: open the address it printed"}, 401)
+            return ok
+
         def do_GET(self) -> None:
             url = urlparse(self.path)
+            if not self._admitted():
+                return
             if url.path in STATIC:
                 name, ctype = STATIC[url.path]
                 self._send((static / name).read_bytes(), f"{ctype}; charset=utf-8")
@@ -345,6 +362,8 @@ def _handler(viewer: Viewer) -> type[BaseHTTPRequestHandler]:
                 self._json({"error": f"no such page: {url.path}"}, HTTPStatus.NOT_FOUND)
 
         def do_POST(self) -> None:
+            if not self._admitted():
+                return
             if urlparse(self.path).path != "/stats":
                 self._json({"error": "POST /stats only"}, HTTPStatus.NOT_FOUND)
                 return
@@ -362,6 +381,8 @@ def _handler(viewer: Viewer) -> type[BaseHTTPRequestHandler]:
         def _events(self, vehicle: str | None) -> None:
             """Server-sent events: every new frame of the vehicle (or of all), newest only."""
             self.send_response(200)
+            if self.set_cookie:
+                self.send_header("Set-Cookie", gate.cookie())
             self.send_header("Content-Type", "text/event-stream")
             self.send_header("Cache-Control", "no-store")
             self.send_header("Connection", "close")
@@ -401,22 +422,28 @@ def serve(
     heading_scale: float = 5.0,
     duration_s: float | None = None,
     stop: threading.Event | None = None,
+    token: str | None = None,
 ) -> int:
-    """Run both servers until ``stop`` (SIGINT/SIGTERM) or ``duration_s``."""
+    """Run both servers until ``stop`` (SIGINT/SIGTERM) or ``duration_s``; with ``token``
+    (:func:`deploy.view_access.check_token`), every request of the page needs it and the Foxglove
+    server stays on loopback when ``host`` reaches beyond it."""
     from shared.transport.bus import stop_event
 
     stop = stop or stop_event()
     ctx = foxglove.Context()
     viewer = Viewer(bus, vehicle, max_boxes, ctx, heading_scale)
+    gate = Gate(token)
+    viewer.gate = gate
+    fox_host = foxglove_host(host, token)
     try:
         fox = foxglove.start_server(
-            name="setloc view", host=host, port=port, context=ctx, server_listener=_MapListener(viewer)
+            name="setloc view", host=fox_host, port=port, context=ctx, server_listener=_MapListener(viewer)
         )
     except Exception as exc:
         viewer.stop.set()
-        raise ViewError(f"cannot start the Foxglove server on {host}:{port}: {exc}") from None
+        raise ViewError(f"cannot start the Foxglove server on {fox_host}:{port}: {exc}") from None
     try:
-        http = ThreadingHTTPServer((host, http_port), _handler(viewer))
+        http = ThreadingHTTPServer((host, http_port), _handler(viewer, gate))
     except OSError as exc:
         fox.stop()
         viewer.stop.set()
@@ -425,8 +452,15 @@ def serve(
     threading.Thread(target=http.serve_forever, name="view-http", daemon=True).start()
     who = f"vehicle {vehicle}" if vehicle else "every vehicle"
     print(f"setloc view ({who}):", flush=True)
-    print(f"  browser:  http://{host}:{http.server_address[1]}/", flush=True)
-    print(f"  Foxglove: ws://{host}:{fox.port} (Open connection > Foxglove WebSocket)", flush=True)
+    query = f"?token={token}" if token else ""
+    print(f"  browser:  http://{host}:{http.server_address[1]}/{query}", flush=True)
+    print(f"  Foxglove: ws://{fox_host}:{fox.port} (Open connection > Foxglove WebSocket)", flush=True)
+    if fox_host != host:
+        print(
+            "  (Foxglove stays on loopback: its protocol cannot check a token; from another host,"
+            f" ssh -L {fox.port}:{fox_host}:{fox.port} to this one)",
+            flush=True,
+        )
     t_end = time.monotonic() + duration_s if duration_s else None
     try:
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):

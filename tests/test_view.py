@@ -10,6 +10,7 @@ import time
 import urllib.error
 import urllib.request
 
+import pytest
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from tests.foxglove_ws import FoxgloveClient
@@ -24,10 +25,12 @@ def start_view(procs, *extra: str, vehicle: str = V, env: dict[str, str] | None 
     view = procs.start(*argv, env=env, clean=env is not None)
     http = fox = None
     deadline = time.monotonic() + 30
+    view.said = []  # what it printed before serving
     while (http is None or fox is None) and time.monotonic() < deadline:
         line = view.stdout.readline().decode()
         if not line:
             break
+        view.said.append(line)
         if m := re.search(r"browser:\s+http://127\.0\.0\.1:(\d+)/", line):
             http = int(m.group(1))
         if m := re.search(r"Foxglove:\s+ws://127\.0\.0\.1:(\d+)", line):
@@ -120,3 +123,63 @@ def test_view_says_when_its_port_is_taken(router, procs):
         assert view.wait(timeout=30) == 1
         out = view.stdout.read().decode()
     assert f"cannot serve the page on 127.0.0.1:{port}" in out and "Traceback" not in out
+
+
+def test_a_view_beyond_loopback_needs_a_token(procs):
+    """Bound beyond loopback without a token (or with a weak one) the view refuses to start, says
+    why and binds nothing; the rule itself, host by host."""
+    from deploy.view_access import AccessError, beyond_loopback, check_token, foxglove_host
+
+    for argv, said in (
+        (("--host", "0.0.0.0"), "reaches beyond this machine"),
+        (("--host", "0.0.0.0", "--token", "short"), "at least 16 characters"),
+    ):
+        view = procs.start(
+            "-m", "deploy.cli", "view", "--port", "0", "--http-port", "0", *argv, env={}, clean=True
+        )
+        assert view.wait(timeout=30) == 2
+        out = view.stdout.read().decode()
+        assert said in out and "Traceback" not in out, out
+    assert not any(map(beyond_loopback, ("127.0.0.1", "localhost", "::1", "127.0.0.2")))
+    assert all(map(beyond_loopback, ("0.0.0.0", "::", "", "10.1.2.3")))
+    assert len(check_token("0.0.0.0", "auto")) >= 16 and check_token("127.0.0.1", None) is None
+    with pytest.raises(AccessError, match="characters"):
+        check_token("127.0.0.1", "a;b" * 8)  # would break the cookie
+    assert (
+        foxglove_host("0.0.0.0", "x" * 16) == "127.0.0.1"
+        and foxglove_host("127.0.0.1", "x" * 16) == "127.0.0.1"
+    )
+
+
+def test_the_page_admits_only_requests_with_its_token(router, procs):
+    """With a token every request needs it: in the query (the printed address: the answer sets the
+    cookie), as a bearer token, or as the cookie; without, or wrong, 401 and counted."""
+    token = "t0ken-for-the-view-test"
+    view, http, _ = start_view(procs, "--token", token, "--duration", "30")
+    base = f"http://127.0.0.1:{http}"
+
+    def ask(path: str, **headers: str) -> tuple[int, dict]:
+        req = urllib.request.Request(base + path, headers=headers)
+        try:
+            with urllib.request.urlopen(req, timeout=10) as r:
+                return r.status, dict(r.headers)
+        except urllib.error.HTTPError as err:
+            return err.code, dict(err.headers)
+
+    for path in ("/", "/map.json", "/stats.json", "/events"):
+        assert ask(path)[0] == 401, path
+    assert ask("/?token=wrong-token-of-16-chars")[0] == 401
+    status, headers = ask(f"/?token={token}")
+    assert status == 200 and headers["Set-Cookie"].startswith(f"setloc_view_token={token};")
+    assert "HttpOnly" in headers["Set-Cookie"] and "SameSite=Strict" in headers["Set-Cookie"]
+    assert ask("/map.json", Cookie=f"setloc_view_token={token}")[0] == 200
+    assert ask("/stats.json", Authorization=f"Bearer {token}")[0] == 200
+    assert ask("/stats.json", Cookie="setloc_view_token=nope; other=1")[0] == 401
+    status, body = 0, b""
+    req = urllib.request.Request(base + "/stats.json", headers={"Authorization": f"Bearer {token}"})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        status, body = r.status, r.read()
+    assert status == 200 and json.loads(body)["refused"] == 6
+    assert any(f"/?token={token}" in line for line in view.said), view.said
+    out = procs.stop(view)
+    assert "Traceback" not in out, out
