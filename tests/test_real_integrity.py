@@ -67,6 +67,40 @@ def berlin(tmp_path_factory) -> dict:
     )  # fmt: skip
 
 
+@pytest.fixture(scope="module")
+def hong_kong_rates(tmp_path_factory) -> dict:
+    """The same two minutes of the Hong Kong drive, with the range rates' bounds learned on the Hong
+    Kong static point (the other recording with Doppler): the heading from the rates."""
+    static = GNSS / "hk-tst-static"
+    if not static.is_dir():
+        pytest.skip(f"the Hong Kong static recording is not here ({static} is absent)")
+    out = tmp_path_factory.mktemp("hk-rates")
+    res = run_cli(
+        "calibrate", "--obs", str(static / "2020_06_03_TST_03.obs"), "--nav", str(static / "hksc155d.20n"),
+        "--nav", str(static / "hksc155d.20b"), "--truth", str(static / "groundTruth_TST.csv"),
+        "--out", str(out / "hk-static.toml"),
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    return _eval(
+        out / "run",
+        "--obs", str(HK / "COM3_190428_124409.obs"), "--nav", str(HK / "hksc1180.19n"),
+        "--nav", str(HK / "hksc1180.19b"), "--systems", "G,C", "--truth", str(HK / "groundTruth_TST.csv"),
+        "--odometry-from-truth", "--flat-height", "3", "6", "--duration", "120", "--q", "1",
+        "--rate-model", str(out / "hk-static.toml"),
+    )  # fmt: skip
+
+
+def test_the_heading_from_the_range_rates_narrows_and_keeps_the_truth(hong_kong, hong_kong_rates):
+    """A tenth of R spent on the heading the Doppler gives: the domains still hold the truth within
+    R, and they are narrower than without (on these two minutes 233 → 177 m radius mean)."""
+    assert hong_kong_rates["error_model"]["rate_model"] == "hk-static.toml"
+    f, base = hong_kong_rates["smhf_q1"], hong_kong["smhf_q1"]
+    assert f["availability"] == 1.0 and f["stated_risk"] <= 1e-3 * (1 + 1e-9)
+    _within(f["misses"], f["epochs"], 1e-3)
+    print(f"radius mean {base['conf_radius_mean_m']:.0f} → {f['conf_radius_mean_m']:.0f} m")
+    assert f["conf_radius_mean_m"] < base["conf_radius_mean_m"]
+
+
 def _within(misses: int, n: int, risk: float) -> None:
     allowed = misses_allowed(n, risk)
     assert misses <= allowed, f"{misses} misses of {n}, {allowed} allowed at risk {risk:.3g}"
