@@ -261,3 +261,15 @@ ends_run = true
     assert proc.returncode == 1, out
     assert "pose stream of car1 stopped: no pose for" in out and "resumed after" in out, out
     assert "pose stream of car1 stopped 1 time(s), longest 3." in out and "run was NOT healthy" in out, out
+
+
+def test_the_router_runs_enough_receive_threads_and_keeps_a_given_runtime():
+    """``setloc router`` asks Zenoh for RX_THREADS receive threads (a lost link's lingering close
+    blocks one: two starved the other links) unless the environment already sets the runtime."""
+    from deploy.router import RX_THREADS, runtime_env
+
+    env: dict[str, str] = {}
+    assert runtime_env(env) == env["ZENOH_RUNTIME"] == f"(rx: (worker_threads: {RX_THREADS}))"
+    assert RX_THREADS >= 4
+    mine = {"ZENOH_RUNTIME": "(rx: (worker_threads: 3))"}
+    assert runtime_env(mine) == "(rx: (worker_threads: 3))"

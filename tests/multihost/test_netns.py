@@ -62,10 +62,11 @@ def test_pipeline_across_three_hosts_survives_a_cut_link_to_the_workers(tmp_path
                 "--record",
                 "--run-dir",
                 str(run_dir),
-                # the cut lasts 10 s; in some runs (before and after the views were added) the vehicle's
-                # pose stream through the router stalls for ~8 s of it: said below, not a failure here
+                # the vehicle's 20 Hz pose stream never waits on the workers' link: a gap of 2 s fails
+                # the run (with the router's two default receive threads it stopped for ~8 s in 4 of 8
+                # runs: deploy/router.py RX_THREADS)
                 "--pose-gap",
-                "15",
+                "2",
                 *client,
             ],
             env_for("vehicle"),
@@ -86,9 +87,13 @@ def test_pipeline_across_three_hosts_survives_a_cut_link_to_the_workers(tmp_path
     workers_log = workers.text(200)
 
     run = read_run(run_dir)
-    pose_at = [tw for tw, _ in run.stream("pose")]
+    pose_at = [tw for tw, _ in run.stream("pose") if t_cut - 1.0 <= tw <= t_restore + 8.0]
     longest = max(b - a for a, b in itertools.pairwise(pose_at))
-    print(f"\nlongest gap of the recorded pose stream: {longest:.2f} s")
+    print(f"\nlongest gap of the recorded pose stream around the cut: {longest:.2f} s")
+    assert longest <= 0.5, f"the vehicle's poses stopped for {longest:.2f} s while the workers were cut off"
+    modes = {m.mode for tw, m in run.stream("pose") if t_cut <= tw <= t_restore}
+    print(f"pose modes during the cut: {sorted(modes)}")
+    assert modes <= {"robust", "predicting", "degraded"}, modes
     rounds = run.stream("pose/robust")
     truth = {round(m.t, 3): m for _, m in run.stream("truth")}
     assert run.skipped == 0 and rounds, f"no robust round recorded ({run.first_skip})"
