@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from shared.protocol.messages import (
     MAX_BOXES,
     MESSAGE_TYPES,
+    Fix,
     GnssEpoch,
     MessageError,
     Odometry,
@@ -95,6 +96,22 @@ def test_rejects_inverted_bounds() -> None:
     assert "lower bound" in _reason(_tamper(pose, boxes=b.tobytes()), PoseDomain)
     with pytest.raises(ValueError, match="lower bound"):
         PoseDomain(t=0.0, source="x", mode="robust", boxes=b, R=0.1)
+
+
+def test_a_fix_range_rates_are_bounded_per_satellite() -> None:
+    """A fix's range rates: a row per satellite (at most 64), each lower bound at most its upper one;
+    otherwise the fix is refused, not used with an inverted bound."""
+    fix = samples()["fix"]
+    rows = np.c_[
+        np.full((8, 3), 2e7), np.full((8, 3), 3e3), np.full(8, -120.0), np.full(8, -0.2), np.full(8, 0.2)
+    ]
+    good = fix.model_copy(update={"rates": rows, "rates_q": 1})
+    assert decode(encode(good), Fix).rates.shape == (8, 9)
+    bad = rows.copy()
+    bad[3, 7], bad[3, 8] = 0.3, -0.3
+    assert "lower bound" in _reason(encode(fix.model_copy(update={"rates": bad})), Fix)
+    many = np.repeat(rows, 9, axis=0)
+    assert "at most 64" in _reason(encode(fix.model_copy(update={"rates": many})), Fix)
 
 
 def test_rejects_oversized_lists() -> None:

@@ -299,6 +299,17 @@ class Fix(Message):
     rates: Columns(9) | None = None
     rates_q: Annotated[int, Field(ge=0, le=MAX_SATELLITES)] = 0
 
+    @model_validator(mode="after")
+    def _rates_are_bounded(self) -> Fix:
+        """A satellite a row, each rate's lower bound at most its upper one (an inverted bound would
+        silently count as a wrong rate and spend the q tolerated)."""
+        if self.rates is not None:
+            if self.rates.shape[0] > MAX_SATELLITES:
+                raise ValueError(f"rates: {self.rates.shape[0]} rows, at most {MAX_SATELLITES} satellites")
+            if (self.rates[:, 7] > self.rates[:, 8]).any():
+                raise ValueError("rates: a lower bound is above its upper bound")
+        return self
+
 
 class ProtectionLevels(_Model):
     """Protection levels of a pose domain (m, and rad for the heading half-width)."""
