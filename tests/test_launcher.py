@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import signal
@@ -263,13 +264,14 @@ ends_run = true
     assert "pose stream of car1 stopped 1 time(s), longest 3." in out and "run was NOT healthy" in out, out
 
 
-def test_the_router_runs_enough_receive_threads_and_keeps_a_given_runtime():
-    """``setloc router`` asks Zenoh for RX_THREADS receive threads (a lost link's lingering close
-    blocks one: two starved the other links) unless the environment already sets the runtime."""
+def test_the_router_runs_enough_receive_threads_and_keeps_a_given_runtime(router, bus):
+    """``setloc router`` runs RX_THREADS receive threads (a lost link's lingering close blocks one:
+    Zenoh's two starved the other links), counted in the running router once a session has joined
+    it; a runtime the environment already gives is kept."""
     from deploy.router import RX_THREADS, runtime_env
 
-    env: dict[str, str] = {}
-    assert runtime_env(env) == env["ZENOH_RUNTIME"] == f"(rx: (worker_threads: {RX_THREADS}))"
     assert RX_THREADS >= 4
+    names = [Path(f).read_text().strip() for f in glob.glob(f"/proc/{router.pid}/task/*/comm")]
+    assert sum(n.startswith("rx-") for n in names) >= RX_THREADS, sorted(names)
     mine = {"ZENOH_RUNTIME": "(rx: (worker_threads: 3))"}
     assert runtime_env(mine) == "(rx: (worker_threads: 3))"
