@@ -317,13 +317,14 @@ def _handler(viewer: Viewer, gate: Gate) -> type[BaseHTTPRequestHandler]:
 
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
+        set_cookie = False  # this answer sets the token's cookie (the token came in the query)
 
         def log_message(self, fmt: str, *args: Any) -> None:  # the access log: debug only
             log.debug(fmt, *args)
 
         def _send(self, body: bytes, ctype: str, status: int = 200) -> None:
             self.send_response(status)
-            if getattr(self, "set_cookie", False):
+            if self.set_cookie:
                 self.send_header("Set-Cookie", gate.cookie())
             if status == HTTPStatus.UNAUTHORIZED:
                 self.send_header("WWW-Authenticate", 'Bearer realm="setloc view"')

@@ -175,7 +175,6 @@ def test_the_page_admits_only_requests_with_its_token(router, procs):
     assert ask("/map.json", Cookie=f"setloc_view_token={token}")[0] == 200
     assert ask("/stats.json", Authorization=f"Bearer {token}")[0] == 200
     assert ask("/stats.json", Cookie="setloc_view_token=nope; other=1")[0] == 401
-    status, body = 0, b""
     req = urllib.request.Request(base + "/stats.json", headers={"Authorization": f"Bearer {token}"})
     with urllib.request.urlopen(req, timeout=10) as r:
         status, body = r.status, r.read()
