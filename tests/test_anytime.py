@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import copy
 import itertools
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +27,7 @@ from shared.intervals import interval as iv
 from shared.intervals.interval import pose_contains
 from shared.map.drivable import DrivableMap
 from shared.map.pose_road import pose_road
+from shared.protocol.messages import Odometry, PoseDomain, decode_json
 from sim_feeder.generate import simulate
 from sim_feeder.scenario import load_scenario
 from tests.test_heading_slices import problem, sample_consistent
@@ -175,15 +178,64 @@ def test_a_smaller_round_budget_only_widens_and_keeps_the_truth(run, q, bad, unt
         assert pose_contains(boxes, truth), f"the truth lost at {k} calls a solve"
 
 
-def window_misses(q: int, budget_s: float, t0: float, t1: float) -> tuple[int, int, int]:
+def state_before_261(q: int | None = None) -> tuple[RobustEstimator, np.ndarray]:
+    """The horizon of paris-loop before its round at t = 261.6 s, rebuilt from ``data/cut_chain_261
+    .json`` (a run with rounds cut at 20 ms and a positioner at 0.1 s): its odometry, its fixes (the
+    lineage's own after 213.1 s, solved inside its poses; the newest, at 261.5 s, 9–11 m off the
+    truth) and its last domain; with the true pose at 261.6 s."""
+    data = json.loads((Path(__file__).parent / "data" / "cut_chain_261.json").read_text())
+    scn = load_scenario("paris-loop")
+    scn.route.duration_s = 1.0
+    city = simulate(scn)
+    est = RobustEstimator(
+        city.odometry_bounds(), city.drivable_map(), RobustConfig(q=data["q"] if q is None else q)
+    )
+    for t, speed, yaw_rate in data["odometry"]:
+        est.on_odometry(Odometry(t=t, speed=speed, yaw_rate=yaw_rate))
+    for f in data["fixes"]:
+        est.positions.add(f["t"], np.array(f["box"]), f["prior"], f["chain"])
+    est.last = decode_json(json.dumps(data["last"]), PoseDomain)
+    return est, np.array(data["truth"])
+
+
+@pytest.mark.parametrize("q", [0, 1])
+def test_a_wrong_fix_of_the_lineage_own_is_held_by_a_cut_round(q):
+    """The round at 261.6 s of paris-loop that lost the truth live: no independent fix since the
+    lineage began, so no restart can hedge a cut step; the finished round proves the q-step empty and
+    answers with its relaxation inside the prior (naming the fix at 261.5 s). Cut at 0–1 kernel calls,
+    the q-step alone was the answer and the truth was outside it; now it is hedged by that relaxation,
+    and every answer holds the next, larger budget's."""
+    est, truth = state_before_261(q)
+    keep = {id(x): x for x in (est.road, est.raster)}
+    answers = []
+    for k in (0, 1, 2, 4, 8, 10**6):
+        e = copy.deepcopy(est, memo=dict(keep))
+        pose = e.estimate(budget_s=30.0, solver=e.local_solver(max_calls=k))
+        assert pose is not None
+        answers.append((k, pose.boxes.reshape(-1, 3, 2)))
+        assert pose_contains(answers[-1][1], truth), f"the truth lost at {k} calls a solve"
+    assert not pose.timed_out, "the unbounded round did not finish"
+    for (k1, a), (k2, b) in itertools.pairwise(answers):
+        assert hull_holds(a, b), f"the round at {k1} calls does not hold the round at {k2} calls"
+
+
+def window_misses(
+    q: int, budget_s: float, t0: float, t1: float, fix_budget_s: float = 0.3, round_s: float | None = None
+) -> tuple[int, int, int]:
     """paris-loop's data between ``t0`` and ``t1`` through the live pipeline (cold at ``t0``) with
-    rounds cut at ``budget_s``: (poses claimed, of them missing the truth, rounds cut)."""
+    rounds cut at ``budget_s``, the positioner's at ``fix_budget_s`` and a round's result reaching the
+    predictor ``round_s`` after its start (None: as long as it took): (poses claimed, of them missing
+    the truth, rounds cut)."""
     scn = load_scenario("paris-loop")
     scn.route.duration_s = t1 + 1.0
     sim = simulate(scn)
     cfg = RobustConfig(q=q, budget_s=budget_s)
     pipe = SmhfPipeline(
-        sim.drivable_map(), sim.odometry_bounds(), cfg, PositionerConfig(risk=cfg.r), latency=Latency()
+        sim.drivable_map(),
+        sim.odometry_bounds(),
+        cfg,
+        PositionerConfig(risk=cfg.r, budget_s=fix_budget_s),
+        latency=Latency(round_s=round_s),
     )
     pipe.warm_up()
     truth = {round(m.t, 6): m for m in sim.truth}

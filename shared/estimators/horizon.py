@@ -28,7 +28,8 @@ steps:
    is left of the time, and the answer is the union of both (every answer a longer budget could
    give lies in it). A lineage is questioned only by independent fixes it has not used, those
    after its first round (before, they were that round's own); too few of them for a restart: the
-   cut chain step is the answer.
+   cut chain step hedged by its own relaxation inside the prior (q + 1), the answer a finished
+   step could have given instead (a wrong fix of the lineage's own, solved inside its pose).
 3. A round proven empty (the prior rejected and no restart possible, or the restart empty at q + 1)
    is returned with no boxes: nothing can be claimed from these fixes.
 
@@ -129,8 +130,8 @@ class RobustConfig(BaseModel):
     #: (0: a round per fix, the live default; longer spacings make long offline evaluations cheaper)
     round_every_s: float = Field(0.0, ge=0.0)
     drop_outliers: bool = True
-    #: the share of a round's time the step inside the prior may take when a restart could follow it
-    #: (a cut step is hedged by the restart, with the rest of the time)
+    #: the share of a round's time the step inside the prior may take when a hedge could follow it
+    #: (a cut step is hedged by the restart, or its own relaxation, with the rest of the time)
     chain_share: float = Field(0.7, gt=0.0, le=1.0)
     #: a cut step inside the prior is hedged by a restart (its answer ∪ the restart's); False: the cut
     #: step is the answer (the prior, the last answer, is trusted; only a finished round rejects it)
@@ -502,6 +503,7 @@ class RobustEstimator:
             "priors_adopted": 0,
             "heading_cut": 0,
             "velocity_inconsistent": 0,
+            "relaxed_hedges": 0,
         }
         self.gaps = SampleGaps()
         #: Time kept back from each round's solvers for what follows them (the union, the outlier
@@ -855,7 +857,9 @@ class RobustEstimator:
         chain = None
         if prior is not None:
             assert pa is not None and last is not None
-            chain = self._chain_step(rnd, pa, prior, last, share=1.0 if pc is None else cfg.chain_share)
+            # a hedge may follow a cut step: the restart, or (none possible) the step's relaxation
+            hedged = pc is not None or pa.o - (pa.q + 1) >= cfg.min_fixes
+            chain = self._chain_step(rnd, pa, prior, last, share=cfg.chain_share if hedged else 1.0)
             if chain is None:
                 self.counts["prior_rejected"] += 1  # proven: no pose of the prior satisfies the fixes
         if chain is not None and chain.finished:
@@ -867,8 +871,8 @@ class RobustEstimator:
         restart = self._restart(rnd, pc, chain is not None, since) if pc is not None else None
         if chain is None:
             return self._finish(rnd, t0, full, restart, pc, None if restart is None else restart.lineage)
-        if restart is None:  # no restart possible: the cut chain step is all there is
-            return self._finish(rnd, t0, full, chain, pa, chain.lineage)
+        if restart is None:  # no restart possible: the cut chain step, hedged by its own relaxation
+            return self._finish(rnd, t0, full, self._relaxed_hedge(rnd, pa, chain), pa, chain.lineage)
         if not restart.boxes.shape[0]:  # proven empty at q + 1: so is the chain step (a subset)
             return self._finish(rnd, t0, full, restart, pc, None)
         both = _Step(
@@ -908,6 +912,24 @@ class RobustEstimator:
         if not named or min(named) <= last.t:
             return None
         return _Step(res.boxes, p1, True, last.chain, list(p.fix_t), excluded=named)
+
+    def _relaxed_hedge(self, rnd: _Round, p: HorizonProblem, chain: _Step) -> _Step:
+        """A chain step cut at q, with no restart to hedge it, hedged by its relaxation inside the
+        prior (q + 1, the rest of the time): finished, the q-step could have been proven empty and the
+        relaxed one been the answer (its fixes that reject it newer than the prior, see
+        :meth:`_chain_step`), which the cut q-step need not hold — a wrong fix solved inside the pose
+        prior, the lineage's own, is seen only so. The answer is the union of both."""
+        q1 = p.q + 1
+        if chain.problem.q != p.q or p.o - q1 < self.config.min_fixes:
+            return chain  # relaxed already, or no relaxation a finished round could answer with
+        p1 = dataclasses.replace(p, q=q1)
+        prior1 = self._prior(p1, self._wide_x0(p1))
+        if prior1 is None or not prior1.shape[0]:
+            return chain
+        self.counts["relaxed_hedges"] += 1
+        res = rnd.solve(self._for_domain(p1, prior1), prior1, 1.0)
+        boxes = np.concatenate([chain.boxes.reshape(-1, 3, 2), res.boxes.reshape(-1, 3, 2)])
+        return _Step(boxes, p1, False, chain.lineage, chain.fix_t)
 
     def _restart(self, rnd: _Round, p: HorizonProblem, hedge: bool, since: float) -> _Step | None:
         """The round from the independent fixes alone (those after ``since``; a new lineage): at q,
@@ -966,7 +988,11 @@ class RobustEstimator:
         cfg = self.config
         boxes = step.boxes.reshape(-1, 3, 2) if step is not None else np.empty((0, 3, 2))
         outliers: list[float] = []
-        if step is not None and boxes.shape[0]:
+        # a cut answer names its rejecting fixes only while the round has time left: the test costs a
+        # horizon contraction of the answer's hull (~15 ms on a wide one), and naming none only keeps
+        # a fix in the buffer (later rounds relax for it), never loses a pose
+        name = step is not None and (step.finished or bool(step.excluded) or rnd.left() > 0.0)
+        if step is not None and boxes.shape[0] and name:
             # the fixes that reject every box of the answer (cut or not: its boxes hold every pose the
             # round allows, so this is a proof over them) are wrong if the answer holds the truth:
             # outliers of a q-round, exclusions of a more relaxed one; they leave the buffer
