@@ -178,7 +178,7 @@ def test_a_smaller_round_budget_only_widens_and_keeps_the_truth(run, q, bad, unt
         assert pose_contains(boxes, truth), f"the truth lost at {k} calls a solve"
 
 
-def state_before_261(q: int | None = None) -> tuple[RobustEstimator, np.ndarray]:
+def state_before_261(q: int | None = None, **config) -> tuple[RobustEstimator, np.ndarray]:
     """The horizon of paris-loop before its round at t = 261.6 s, rebuilt from ``data/cut_chain_261
     .json`` (a run with rounds cut at 20 ms and a positioner at 0.1 s): its odometry, its fixes (the
     lineage's own after 213.1 s, solved inside its poses; the newest, at 261.5 s, 9–11 m off the
@@ -188,7 +188,9 @@ def state_before_261(q: int | None = None) -> tuple[RobustEstimator, np.ndarray]
     scn.route.duration_s = 1.0
     city = simulate(scn)
     est = RobustEstimator(
-        city.odometry_bounds(), city.drivable_map(), RobustConfig(q=data["q"] if q is None else q)
+        city.odometry_bounds(),
+        city.drivable_map(),
+        RobustConfig(q=data["q"] if q is None else q, **config),
     )
     for t, speed, yaw_rate in data["odometry"]:
         est.on_odometry(Odometry(t=t, speed=speed, yaw_rate=yaw_rate))
@@ -217,6 +219,21 @@ def test_a_wrong_fix_of_the_lineage_own_is_held_by_a_cut_round(q):
     assert not pose.timed_out, "the unbounded round did not finish"
     for (k1, a), (k2, b) in itertools.pairwise(answers):
         assert hull_holds(a, b), f"the round at {k1} calls does not hold the round at {k2} calls"
+
+
+def test_a_hedged_answer_is_covered_by_at_most_max_boxes():
+    """A cut step and its hedge each answer up to ``max_boxes``; their union is covered by at most
+    that many hulls (a pose message holds at most 20,000 boxes: two full answers crashed the round),
+    the truth still inside."""
+    est, truth = state_before_261(0, max_boxes=16)
+    hedged = 0
+    for k in (0, 1, 2, 4):
+        e = copy.deepcopy(est, memo={id(x): x for x in (est.road, est.raster)})
+        pose = e.estimate(budget_s=30.0, solver=e.local_solver(max_calls=k))
+        assert pose is not None and 0 < pose.boxes.shape[0] <= 16, (k, pose.boxes.shape)
+        assert pose_contains(pose.boxes, truth), f"the truth lost at {k} calls a solve"
+        hedged += e.counts["relaxed_hedges"]
+    assert hedged, "no round was hedged: the union was not tested"
 
 
 def window_misses(

@@ -987,6 +987,9 @@ class RobustEstimator:
         """The round's pose; a finished answer's decisions (the fixes it names leave the buffer)."""
         cfg = self.config
         boxes = step.boxes.reshape(-1, 3, 2) if step is not None else np.empty((0, 3, 2))
+        # a union of two steps' answers (a hedge) may hold up to twice max_boxes: their cover by at
+        # most max_boxes hulls (a message holds at most MAX_BOXES)
+        boxes = iv.merge_boxes(boxes, cfg.max_boxes)
         outliers: list[float] = []
         # a cut answer names its rejecting fixes only while the round has time left: the test costs a
         # horizon contraction of the answer's hull (~15 ms on a wide one), and naming none only keeps
