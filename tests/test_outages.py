@@ -2,7 +2,8 @@
 outage (a tunnel, ``paris-tunnel``), a 10 s odometry gap (``paris-odometry-gap``) and a street missing
 from the map (``paris-offmap``). During the tunnel the pose
 degrades, its domain grows and keeps the truth, the alarms say why, and the rounds resume after it;
-across the odometry gap no domain is carried and none claims a risk for it. Each prints its figures."""
+across the odometry gap the domain is carried by the vehicle's dynamics alone and keeps the truth.
+Each prints its figures."""
 
 from __future__ import annotations
 
@@ -74,30 +75,33 @@ def test_a_tunnel_degrades_the_pose_which_keeps_the_truth_and_recovers():
     )
 
 
-def test_nothing_is_carried_across_an_odometry_gap():
+def test_the_domain_is_carried_across_an_odometry_gap():
     run, pipe, out = run_scenario("paris-odometry-gap")
     (a, b) = run.scenario.odometry.gaps[0]
     poses, rounds, integrity = (out[s] for s in ("pose", "pose/robust", "integrity"))
     assert not any(a <= p.t < b for p in poses), "a pose for a time without odometry"
     assert not any(a <= r.t < b for r in rounds), "a round for a time without odometry"
+    before = [p for p in poses if p.t < a][-1]
     after = [p for p in poses if p.t >= b]
-    assert after[0].mode == "initializing" and after[0].R == 1.0 and after[0].boxes.shape[0] == 0
+    # carried by the dynamics alone: a claim, wider than before the gap, of the same lineage
+    assert after[0].mode == "degraded" and after[0].R == before.R and after[0].chain == before.chain
+    assert after[0].pl.horizontal > before.pl.horizontal
     claimed = [p for p in poses if p.mode != "initializing"]
     assert all(pose_contains(p.boxes, truth(run, p.t)) for p in claimed), "a miss"
-    # the first round after the gap uses only fixes after it
+    # the rounds after the gap go on inside the carried domain, from fixes after it
     first = min((r for r in rounds if r.t >= b), key=lambda r: r.t)
-    assert min(first.fix_t) >= b, first.fix_t
-    assert pipe.predictor.counts["odometry_gaps"] == 1 and pipe.horizon.core.counts["odometry_gaps"] == 1
+    assert min(first.fix_t) >= b and first.chain == before.chain, (first.fix_t, first.chain)
+    assert pipe.predictor.counts["gaps_carried"] == 1 and pipe.horizon.core.counts["odometry_gaps"] == 1
+    assert pipe.horizon.core.counts["priors_adopted"] >= 1
     alarms = set().union(*(set(m.alarms) for m in integrity if b <= m.t < b + 5.0))
     assert "odometry_gap" in alarms, alarms
-    # it starts again as at the start of the run: three fixes that do not overlap, at 5 m/s
-    start = min(p.t for p in poses if p.mode == "robust") - poses[0].t
     resumed = min(p.t for p in after if p.mode == "robust") - b
-    assert resumed <= 2.0 * start + 10.0, (resumed, start)
+    assert resumed <= 40.0, resumed  # ~9.5 s on an idle host; the fixes inside the wide domain cost more
     print(
-        f"\nodometry gap {a:g}–{b:g} s: no pose and no round inside it; initializing for {resumed:.1f} s "
-        f"after it (the run's own start: {start:.1f} s; first round on {len(first.fix_t)} fixes, all "
-        f"after the gap); {len(claimed)} poses with a claim, 0 misses"
+        f"\nodometry gap {a:g}–{b:g} s: no pose and no round inside it; carried across it (HPL "
+        f"{before.pl.horizontal:.1f} → {after[0].pl.horizontal:.1f} m, degraded, R {after[0].R:.0e}); "
+        f"robust again {resumed:.1f} s after it (first round on {len(first.fix_t)} fixes, all after "
+        f"the gap, lineage kept); {len(claimed)} poses with a claim, 0 misses"
     )
 
 

@@ -195,3 +195,56 @@ def test_compiled_summary_matches_the_reference():
     assert np.array_equal(hull, iv.box_hull(boxes))
     ref = protection_levels(boxes, point)
     assert np.allclose(pl, [ref.horizontal, ref.along, ref.cross, ref.heading])
+
+
+BOUNDS = {"dv_rel": 0.02, "dv_abs": 0.05, "dw": 0.01}
+
+
+def _carried(config: PredictorConfig, gap_s: float, speed: float = 5.0, seed: int = 0):
+    """A predictor with a state of random boxes (no map), odometry at ``speed`` up to t = 2 s, then
+    nothing for ``gap_s``: the state before the gap, the predictor, the pose after it."""
+    rng = np.random.default_rng(seed)
+    pred = Predictor(BOUNDS, None, config)
+    for k in range(21):
+        pred.on_odometry(Odometry(t=0.05 * k, speed=speed, yaw_rate=0.0))
+    lo = rng.uniform(-50.0, 50.0, (6, 3))
+    boxes = np.stack([lo, lo + rng.uniform(0.5, 20.0, (6, 3))], axis=-1)
+    boxes[:, 2] = np.clip(boxes[:, 2], -3.0, 3.0)
+    robust = PoseDomain(t=1.0, source="horizon", mode="robust", boxes=boxes.reshape(-1, 6), R=1e-3, chain=0.5)
+    assert pred.on_robust(robust)
+    for k in range(21, 41):
+        pred.on_odometry(Odometry(t=0.05 * k, speed=speed, yaw_rate=0.0))
+    before, t_before = pred.boxes.copy(), pred.t
+    after = pred.on_odometry(Odometry(t=t_before + gap_s, speed=speed, yaw_rate=0.0))
+    return before, t_before, pred, after
+
+
+@pytest.mark.parametrize("gap_s,speed", [(10.0, 5.0), (1.0, 15.0), (25.0, 0.0)])
+def test_a_domain_carried_across_an_odometry_gap_holds_every_pose_the_dynamics_allow(gap_s, speed):
+    """Across a gap the state is carried by the dynamics alone: from any pose it held, any heading and
+    any displacement up to the reach (min of top speed and last speed plus acceleration) lands in
+    the carried domain, which claims the robust estimate's risk (its mode by its age); points on the
+    reach's edge and inside it."""
+    before, _, pred, after = _carried(PredictorConfig(), gap_s, speed)
+    assert after is not None and after.R == 1e-3 and after.chain == 0.5
+    assert after.mode == ("degraded" if gap_s + 1.0 > 3.0 else "predicting")  # by the estimate's age
+    assert pred.counts["gaps_carried"] == 1 and pred.counts["odometry_gaps"] == 1
+    reach = pred.gap_reach(gap_s)
+    v0 = speed * (1 + BOUNDS["dv_rel"]) + BOUNDS["dv_abs"]
+    assert reach >= min(20.0 * gap_s, v0 * gap_s + 4.0 * gap_s**2)
+    rng = np.random.default_rng(1)
+    boxes = after.boxes.reshape(-1, 3, 2)
+    for _ in range(3000):
+        b = before[rng.integers(before.shape[0])]
+        start = rng.uniform(b[:2, 0], b[:2, 1])
+        ang, r = rng.uniform(-np.pi, np.pi), reach * (1.0 if rng.random() < 0.3 else np.sqrt(rng.random()))
+        pose = np.array([start[0] + r * np.cos(ang), start[1] + r * np.sin(ang), rng.uniform(-np.pi, np.pi)])
+        assert pose_contains(boxes, pose), (pose, reach)
+
+
+def test_a_gap_longer_than_the_carry_starts_again():
+    for limit, gap in ((5.0, 6.0), (0.0, 2.0)):  # longer than the limit; 0: nothing is carried
+        cfg = PredictorConfig(gap_carry_max_s=limit)
+        _, _, pred, after = _carried(cfg, gap)
+        assert after is not None and after.mode == "initializing" and after.R == 1.0
+        assert pred.counts["gaps_carried"] == 0 and pred.counts["odometry_gaps"] == 1

@@ -98,7 +98,7 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
     gaps = pst.counters.get("odometry_gaps", 0)
     if mode == "peer":
         assert robust_after > 0 and gaps == 0, (robust_after, pst.counters)
-    else:  # the odometry of the outage is lost: nothing is carried across it, the state starts again
+    else:  # the odometry of the outage is lost: the state is carried across it by the dynamics alone
         assert gaps == 1, pst.counters
     # the recorder: what it counted as received is what its log holds
     procs.stop(started["recorder"])
@@ -109,5 +109,5 @@ def test_a_router_restart_is_survived(bus, procs, wait_for, tmp_path, monkeypatc
         f"came back; {len(missing)} of {len(every)} poses lost, all in the outage; recorder "
         f"{logged} messages = {counted} received; the monitor counted stale_pose {stale_outage} times in "
         f"the outage, cleared after it; {robust_after} robust poses after it "
-        f"({gaps} odometry gap: the state started again)"
+        f"({gaps} odometry gap, carried {pst.counters.get('gaps_carried', 0)})"
     )

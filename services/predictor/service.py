@@ -11,6 +11,7 @@ A pose is in the ring buffer before it is published, so a query after a pose arr
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -70,12 +71,22 @@ class PredictorService(Service):
                 self.counters.inc("in")
                 t0 = time.perf_counter()
                 with self.core_lock:
-                    gaps = self.core.counts["odometry_gaps"]
+                    gaps, carried = self.core.counts["odometry_gaps"], self.core.counts["gaps_carried"]
                     pose = self.core.on_odometry(msg)
                     gapped = self.core.counts["odometry_gaps"] > gaps
+                    carried = self.core.counts["gaps_carried"] > carried
                 if gapped:
                     self.counters.inc("odometry_gaps")
-                    self.log.warning("odometry gap before t = %.3f s: the state starts again there", msg.t)
+                    if carried:
+                        self.counters.inc("gaps_carried")
+                        self.log.warning(
+                            "odometry gap before t = %.3f s: the state carried across it by the "
+                            "dynamics alone (HPL %.0f m)",
+                            msg.t,
+                            pose.pl.horizontal if pose is not None and pose.pl is not None else math.nan,
+                        )
+                    else:
+                        self.log.warning("odometry gap before t = %.3f s: the state starts again", msg.t)
                 if pose is None:
                     self.counters.inc("odometry_out_of_order")
                     return

@@ -648,7 +648,9 @@ class RobustEstimator:
         cfg = self.config
         q = cfg.q if q is None else q
         odo = self.odometry.array()
-        need = max(q + 1, cfg.min_fixes)
+        # a round inside a lineage's prior needs only q + 1 of its fixes (the prior bounds it: one
+        # fix that agrees narrows it); one from the fixes alone needs ``min_fixes``
+        need = q + 1 if chain is not None else max(q + 1, cfg.min_fixes)
         if len(self.positions) < need or odo.shape[0] < 2:
             return None
         t_now = float(odo[-1, 0])

@@ -120,7 +120,11 @@ class HorizonStage:
             self.counters.inc("odometry_out_of_order")
         if self.core.counts["odometry_gaps"] > gaps:
             self.counters.inc("odometry_gaps")
-            self.log.warning("odometry gap before t = %.3f s: the horizon starts again from there", odo.t)
+            self.log.warning(
+                "odometry gap before t = %.3f s: the horizon's fixes end there (its prior: the "
+                "predictor's domain carried across it)",
+                odo.t,
+            )
         return ok
 
     def on_pose(self, pose: PoseDomain) -> None:

@@ -27,7 +27,13 @@ the next robust estimate (of fixes after that) is on probation for ``off_map_loo
 are drawn but claim nothing (``initializing``, R = 1, ``off_map``), so that one built while the
 vehicle is still off the map and emptying within that time never claims its risk. One that lasts
 (a wrong one can, where streets repeat) is taken: an unmapped stretch longer than ``off_map_max_s``
-is beyond what this shows. Each prediction
+is beyond what this shows.
+
+**Across an odometry gap** the motion is unknown: the state is carried by the vehicle's dynamics
+alone (:meth:`Predictor._carry`: any heading, any position within the reach that the stated top
+speed and acceleration allow), cut by the road, and keeps its claim — wider, never less sound while
+the vehicle keeps within them. Estimates for times before the gap are refused (the odometry cannot
+catch them up across it). Each prediction
 is a :class:`PoseDomain` with its protection levels (§VII-C): horizontal, the largest distance
 from the point estimate to the domain; along- and cross-track, the same projected on the heading
 of the point estimate and across it; heading, the largest heading distance.
@@ -69,6 +75,14 @@ class PredictorConfig(BaseModel):
     exact_road: bool = False  # also with the exact facet contractor after the raster (slower, tighter)
     off_map_lookback_s: float = Field(10.0, gt=0.0)  # the vehicle left the map at most this before it emptied
     off_map_max_s: float = Field(30.0, gt=0.0)  # dead reckoning without the map for at most this long
+    #: across an odometry gap the state is carried by the vehicle's dynamics alone (see
+    #: :meth:`Predictor._carry`): its top speed (m/s) and its largest forward acceleration (m/s²),
+    #: stated, never measured (the top speed the positioner's prior assumes too), across a gap at most
+    #: ``gap_carry_max_s`` long (0: nothing is carried, the state starts again after a gap)
+    speed_max: float = Field(20.0, gt=0.0)
+    accel_max: float = Field(8.0, gt=0.0)
+    gap_carry_max_s: float = Field(30.0, ge=0.0)
+    gap_cells: int = Field(48, ge=1, le=256)  # the carried domain's grid, per axis
 
     @model_validator(mode="after")
     def _lookback_in_buffer(self) -> PredictorConfig:
@@ -210,6 +224,7 @@ class Predictor:
             "robust_empty": 0,
             "emptied": 0,
             "odometry_gaps": 0,
+            "gaps_carried": 0,
         }
 
     def reset(self) -> None:
@@ -247,6 +262,56 @@ class Predictor:
             out = self.road(out)
         out = out[~iv.box_empty(out)]
         return iv.merge_boxes(out, self.config.max_boxes)
+
+    def gap_reach(self, dt: float) -> float:
+        """The farthest (m) the vehicle may go in ``dt`` s without odometry: at most its top speed,
+        and at most the last sample's speed (the upper end of its bound) plus ``accel_max``, so
+        min(v_max·dt, v₀·dt + a_max·dt²/2), rounded up."""
+        cfg = self.config
+        reach = cfg.speed_max * dt
+        if self.odo.rows:
+            v = abs(self.odo.rows[-1][1])
+            v0 = v * (1.0 + self.bounds["dv_rel"]) + self.bounds["dv_abs"]
+            reach = min(reach, v0 * dt + 0.5 * cfg.accel_max * dt * dt)
+        return float(iv.up(reach * (1.0 + 1e-12) + 1e-6))
+
+    def _carry(self, t: float) -> Array | None:
+        """The state carried across an odometry gap to ``t``, by the dynamics alone: any heading, and
+        every position within :meth:`gap_reach` of one the state holds (the grid's cells of the
+        grown hull that come that near one of its boxes), then the road. None when there is no
+        state, or the gap is longer than ``gap_carry_max_s``. Sound whenever the
+        state held the truth and the vehicle kept within the stated speed and acceleration: the gap
+        adds no risk, only width."""
+        cfg = self.config
+        if self.boxes is None or self.t is None or not self.boxes.shape[0]:
+            return None
+        dt = t - self.t
+        if not 0.0 < dt <= cfg.gap_carry_max_s:
+            return None
+        reach = self.gap_reach(dt)
+        boxes = self.boxes
+        hull = iv.box_hull(boxes)
+        n = cfg.gap_cells
+        lo_e, hi_e = iv.down(hull[0, 0] - reach), iv.up(hull[0, 1] + reach)
+        lo_n, hi_n = iv.down(hull[1, 0] - reach), iv.up(hull[1, 1] + reach)
+        ge, gn = np.linspace(lo_e, hi_e, n + 1), np.linspace(lo_n, hi_n, n + 1)
+        ge[0], ge[-1], gn[0], gn[-1] = lo_e, hi_e, lo_n, hi_n
+        cells = np.empty((n * n, 3, 2))
+        cells[:, 0, 0], cells[:, 0, 1] = np.repeat(ge[:-1], n), np.repeat(ge[1:], n)
+        cells[:, 1, 0], cells[:, 1, 1] = np.tile(gn[:-1], n), np.tile(gn[1:], n)
+        cells[:, 2] = (iv.down(-math.pi), iv.up(math.pi))
+        # a cell is kept when some box comes within the reach of it (the gap between intervals: 0
+        # where they meet); the comparison is given a margin so that rounding keeps a cell, never drops one
+        c, b = cells[:, None, :2], boxes[None, :, :2]
+        gap = np.maximum(np.maximum(c[..., 0] - b[..., 1], b[..., 0] - c[..., 1]), 0.0)  # (cells, k, 2)
+        near = (np.hypot(gap[..., 0], gap[..., 1]) <= reach * (1.0 + 1e-9) + 1e-6).any(axis=1)
+        out = cells[near]
+        if self.raster is not None:
+            out = self.raster(out)
+        if self.road is not None:
+            out = self.road(out)
+        out = out[~iv.box_empty(out)]
+        return iv.merge_boxes(out, self.config.max_boxes) if out.shape[0] else None
 
     def _odometry_since(self, t: float) -> Array | None:
         """Buffered odometry rows from the last sample at or before ``t`` to now; None if ``t`` is
@@ -312,13 +377,18 @@ class Predictor:
             return None
         self.counts["odometry"] += 1
         if self.gaps.observe(odo.t) is not None:
-            # no odometry over the gap: the motion is unknown, the state cannot be carried across it
+            # no odometry over the gap: the motion over it is bounded by the dynamics alone
             self.counts["odometry_gaps"] += 1
             off = self.off_map_since is not None or self.suspect or self._in_probation()
+            carried = None if off else self._carry(odo.t)
+            robust = self.robust
             self.reset()
             self.valid_from = odo.t
             if off:  # it may still be off the map: the estimates after the gap go on probation
                 self.suspect, self.back_t = True, odo.t
+            if carried is not None and robust is not None:
+                self.boxes, self.t, self.robust = carried, odo.t, robust
+                self.counts["gaps_carried"] += 1
         self.odo.t.append(odo.t)
         self.odo.rows.append((odo.t, odo.speed, odo.yaw_rate))
         cut = bisect.bisect_left(self.odo.t, odo.t - self.config.odometry_buffer_s)
