@@ -219,6 +219,22 @@ def cmd_foxglove(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fleet_list(text: str) -> list[str]:
+    """Vehicle ids, comma-separated, each with an optional ``=SCENARIO`` of its own."""
+    entries = [v.strip() for v in text.split(",") if v.strip()]
+    if not entries:
+        raise argparse.ArgumentTypeError("give at least one vehicle id")
+    for entry in entries:
+        vehicle, _, scenario = entry.partition("=")
+        try:
+            keys.check_vehicle(vehicle)
+        except keys.InvalidKey as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+        if "=" in entry and not scenario:
+            raise argparse.ArgumentTypeError(f"{entry!r}: give a scenario after '=' (or leave '=' out)")
+    return entries
+
+
 def _id_list(text: str) -> list[str]:
     ids = [v.strip() for v in text.split(",") if v.strip()]
     if not ids:
@@ -860,8 +876,9 @@ def parser() -> argparse.ArgumentParser:
     one_or_fleet.add_argument("--vehicle", help="vehicle id (default: SETLOC_VEHICLE or car1)")
     one_or_fleet.add_argument(
         "--vehicles",
-        type=_id_list,
-        help="a fleet on one stack: vehicle ids, comma-separated (vehicle processes run once per vehicle)",
+        type=_fleet_list,
+        help="a fleet on one stack: vehicle ids, comma-separated (vehicle processes run once per vehicle); "
+        "V=SCENARIO gives a vehicle a scenario of its own (default: --scenario, else the stack's)",
     )
     up.add_argument("--run-dir", help="run folder (default: runs/<date-time>)")
     up.add_argument("--duration", type=float, help="stop after this many seconds")

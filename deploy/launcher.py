@@ -20,7 +20,9 @@ substituted. Every process gets the launcher's environment plus ``SETLOC_VEHICLE
 A fleet (``setloc up --vehicles car1,car2``) runs one copy of every process whose ``cmd`` names
 ``{vehicle}`` per vehicle (its log prefix ``name@vehicle``, its ``{run_dir}`` the run folder's
 ``<vehicle>/`` with its own ``run.json``), and one of every other process (the router, the worker
-pool) for all of them. The run is complete when every ``ends_run`` process has exited cleanly.
+pool) for all of them. ``car2=paris-offmap`` gives a vehicle its own ``{scenario}`` (and so its own
+map: its recorder keeps the one its feeder serves on ``setloc/<vehicle>/map``). The run is complete
+when every ``ends_run`` process has exited cleanly.
 
 Exit codes: 0 the run was healthy (every process started and stopped cleanly, and no vehicle's pose
 stream stopped for more than ``pose_gap_s`` once it had begun, while its feeder still ran); 1 a process
@@ -163,14 +165,17 @@ class Launcher:
         self._last_put: dict[str, float | None] = {}  # vehicle → its last pose's put time (HLC)
         self._pose_gaps: dict[str, list[float]] = {}  # vehicle → the gaps over pose_gap_s (s)
         self._stopped: set[str] = set()  # vehicles whose pose stream is stopped now
-        self.vehicle = keys.check_vehicle(vehicle)
         self.is_fleet = fleet is not None
-        self.fleet = [keys.check_vehicle(v) for v in (fleet or [vehicle])]
+        # a fleet's entries are V or V=SCENARIO (a vehicle on a scenario, and so a map, of its own)
+        entries = [e.partition("=") for e in (fleet or [vehicle])]
+        self.fleet = [keys.check_vehicle(v) for v, _, _ in entries]
+        self.vehicle = keys.check_vehicle(self.fleet[0] if fleet else vehicle)
+        self.scenario = scenario or stack.scenario
+        self.scenarios = {v: sc or self.scenario for v, _, sc in entries}
         if len(set(self.fleet)) != len(self.fleet):
             raise StackError(f"a vehicle appears twice in the fleet {','.join(self.fleet)}")
         self.run_dir = run_dir
         self.record = record
-        self.scenario = scenario or stack.scenario
         self.ready_timeout_s = ready_timeout_s
         self.bus_config = bus_config or BusConfig()
         self.quiet = quiet
@@ -182,7 +187,7 @@ class Launcher:
             if record or not p.record
             for v in (self.fleet if p.per_vehicle else [self.vehicle])
         ]
-        self.env = dict(os.environ, SETLOC_VEHICLE=vehicle, PYTHONUNBUFFERED="1")
+        self.env = dict(os.environ, SETLOC_VEHICLE=self.vehicle, PYTHONUNBUFFERED="1")
         self.width = max(len(c.label) for c in self.children)
 
     def vehicle_dir(self, vehicle: str) -> Path:
@@ -194,9 +199,9 @@ class Launcher:
             "vehicle": vehicle,
             "run_dir": str(self.vehicle_dir(vehicle) if spec.per_vehicle else self.run_dir),
             "instance": spec.instance,
-            "scenario": self.scenario or "",
+            "scenario": (self.scenarios.get(vehicle) if spec.per_vehicle else self.scenario) or "",
         }
-        if "{scenario}" in " ".join(spec.cmd) and not self.scenario:
+        if "{scenario}" in " ".join(spec.cmd) and not subst["scenario"]:
             raise StackError(f"{spec.name} needs a scenario: give --scenario or 'scenario' in the stack file")
         argv = [sys.executable if a == "python" else a.format(**subst) for a in spec.cmd]
         if spec.ready == "none":
@@ -329,7 +334,7 @@ class Launcher:
                     kind="realtime",
                     stack=self.stack.description,
                     vehicle=vehicle,
-                    scenario=self.scenario,
+                    scenario=self.scenarios.get(vehicle),
                     started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 )
         healthy = True
@@ -497,7 +502,7 @@ def up(
     from shared.transport.service import ServiceConfig
 
     base = load_config(ServiceConfig)  # vehicle and bus settings from the environment
-    vehicle = vehicles[0] if vehicles else vehicle or base.vehicle
+    vehicle = vehicles[0].partition("=")[0] if vehicles else vehicle or base.vehicle
     try:
         spec = load_stack(find_stack(stack))
         launcher = Launcher(

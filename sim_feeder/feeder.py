@@ -1,9 +1,9 @@
 """The feeder process: publishes a simulated (or recorded) run on the bus, in real time or faster.
 
 It publishes ``gnss/epoch``, ``odom`` and ``truth`` of its vehicle at the scenario's rates, divided
-by ``speed``; serves the map on ``setloc/map/<map_id>``; can record what it publishes to an MCAP
-file; or replays a recording exactly (same messages, same order, same relative timing). It stops
-by itself at the end of the run (``exit_when_done``).
+by ``speed``; serves the map on ``setloc/map/<map_id>`` and ``setloc/<vehicle>/map``; can record
+what it publishes to an MCAP file; or replays a recording exactly (same messages, same order, same
+relative timing). It stops by itself at the end of the run (``exit_when_done``).
 """
 
 from __future__ import annotations
@@ -118,8 +118,7 @@ class SimFeeder(Service):
             for note in run.notes:
                 self.log.warning("%s", note)
             if drivable is not None:
-                self.map = run.map_data()
-                self.bus.queryable(keys.map_key(self.map.map_id), self._answer_map)
+                self._serve_map(run.map_data())
             self.events = [(t, keys.stream(cfg.vehicle, s), m) for t, s, m in run.events()]
         else:
             scn = load_scenario(cfg.scenario)
@@ -135,14 +134,19 @@ class SimFeeder(Service):
                 run.city.map_id,
             )
             print(histogram_text(run), file=sys.stderr, flush=True)
-            self.map = run.map_data()
-            self.bus.queryable(keys.map_key(self.map.map_id), self._answer_map)
+            self._serve_map(run.map_data())
             self.events = [(t, keys.stream(cfg.vehicle, s), m) for t, s, m in run.events()]
         # every publisher up front, so that routes are up before the first message (else it is lost)
         for _, key, msg in self.events:
             self._publisher(key, msg)
         self.recorder = McapRecorder(cfg.record) if cfg.record else None
         self.published = 0
+
+    def _serve_map(self, map_data: MapData) -> None:
+        """Answer the map on ``setloc/map/<map_id>`` and on this vehicle's ``setloc/<vehicle>/map``."""
+        self.map = map_data
+        self.bus.queryable(keys.map_key(map_data.map_id), self._answer_map)
+        self.bus.queryable(keys.vehicle_map(self.config.vehicle), self._answer_map)
 
     def _answer_map(self, _req: Request) -> MapData | None:
         return self.map

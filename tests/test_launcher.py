@@ -237,11 +237,50 @@ cmd = ["python", "-m", "tests.procs.crasher", "--vehicle", "{vehicle}", "--set",
         assert (tmp_path / "run" / v / "recording.json").exists()
 
 
+def test_each_vehicle_of_a_fleet_keeps_its_own_map(tmp_path: Path, endpoint: str) -> None:
+    """Two vehicles on two scenarios (two maps served on setloc/map/*): each feeder runs its
+    vehicle's scenario, and each recorder keeps its own vehicle's map, not the first to answer."""
+    from shared.protocol.runlog import read_map
+    from sim_feeder.provider import map_data
+
+    stack = _stack(
+        tmp_path,
+        """
+[[process]]
+name = "recorder"
+cmd = ["python", "-m", "services.recorder", "--vehicle", "{vehicle}", "--set", "run_dir={run_dir}"]
+record = true
+
+[[process]]
+name = "sim_feeder"
+cmd = ["python", "-m", "sim_feeder", "--vehicle", "{vehicle}", "--set", "scenario={scenario}",
+       "--set", "duration_s=20", "--set", "speed=0.2"]
+""",
+    )
+    scenarios = {"va": "paris-short", "vb": "paris-offmap"}
+    ids = {v: map_data(sc).map_id for v, sc in scenarios.items()}
+    assert len(set(ids.values())) == 2
+    proc = _up(stack, "--vehicles", ",".join(f"{v}={sc}" for v, sc in scenarios.items()), "--record")
+    head = _wait_line(proc, "stack is up", timeout=120)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not all((tmp_path / "run" / v / "map.data").exists() for v in ids):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    for v, sc in scenarios.items():
+        info = json.loads((tmp_path / "run" / v / "run.json").read_text())
+        assert info["scenario"] == sc, info
+        kept = read_map(tmp_path / "run" / v)
+        assert kept is not None and kept.map_id == ids[v], (v, kept and kept.map_id, head + out)
+
+
 def test_a_fleet_names_each_vehicle_once() -> None:
     out = setloc_cli("up", "--stack", "local", "--vehicles", "a,b,a")
     assert out.returncode == 2 and "appears twice" in out.stderr
     out = setloc_cli("up", "--stack", "local", "--vehicles", "a,pool")
     assert out.returncode == 2 and "reserved" in out.stderr
+    out = setloc_cli("up", "--stack", "local", "--vehicles", "a,b=")
+    assert out.returncode == 2 and "give a scenario after '='" in out.stderr
 
 
 def test_a_stopped_pose_stream_makes_the_run_not_healthy(tmp_path: Path, endpoint: str) -> None:

@@ -3,8 +3,10 @@
 ``<run_dir>/bus.msgpack`` is a stream of msgpack arrays ``[t_received, key, payload]`` holding every
 valid message as it came over the bus; ``<run_dir>/recording.json`` counts them per key, with the
 drops, when the recorder stops. Invalid messages are not written: they are counted and logged.
-``<run_dir>/map.data`` is the map served on ``setloc/map/*`` (the first one to answer; asked again
-every few seconds until one does), for the views of the run (``foxglove.mcap``, ``setloc view``).
+``<run_dir>/map.data`` is the vehicle's map, for the views of the run (``foxglove.mcap``, ``setloc
+view``): the one its feeder serves on ``setloc/<vehicle>/map``; where nothing answers there for
+``own_map_wait_s`` (30 s), the one map served on ``setloc/map/*`` if only one is (a fleet on several
+maps: none of them, until the vehicle's own answers). Asked again every few seconds until it is kept.
 
 Flush policy: what was received is handed to the operating system at least every
 ``flush_period_s`` (0.5 s) — on the message that finds the last flush older, and from a timer when
@@ -31,6 +33,10 @@ from shared.transport.service import Service, ServiceConfig
 class RecorderConfig(ServiceConfig):
     run_dir: str = "runs/latest"
     flush_period_s: float = Field(0.5, gt=0.0)
+    #: how long the vehicle's own ``setloc/<vehicle>/map`` is waited for before the one map served on
+    #: ``setloc/map/*`` is taken instead (a vehicle's feeder may start after its recorder, and in a
+    #: fleet another vehicle's map may be the only one served by then)
+    own_map_wait_s: float = Field(30.0, ge=0.0)
 
 
 class RecorderService(Service):
@@ -53,10 +59,26 @@ class RecorderService(Service):
         threading.Thread(target=self._keep_map, name="recorder-map", daemon=True).start()
 
     def _keep_map(self) -> None:
-        """Ask for the map until one is served (or the recorder stops); keep it as ``map.data``."""
+        """Ask for the vehicle's map until it is kept as ``map.data`` (see the module)."""
+        cfg: RecorderConfig = self.config  # type: ignore[assignment]
+        vehicle, since = cfg.vehicle, time.monotonic()
+        warned = False
         while not self.stop.is_set():
             try:
-                replies = self.bus.get(f"{keys.ROOT}/map/*", MapData, timeout=3.0)
+                replies = self.bus.get(keys.vehicle_map(vehicle), MapData, timeout=3.0)
+                if not replies and time.monotonic() - since >= cfg.own_map_wait_s:
+                    served = self.bus.get(f"{keys.ROOT}/map/*", MapData, timeout=3.0)
+                    ids = {m.map_id for _, m in served}
+                    if len(ids) == 1:
+                        replies = served[:1]
+                    elif ids and not warned:
+                        warned = True
+                        self.log.warning(
+                            "%d maps served (%s), none on %s: waiting for the vehicle's own",
+                            len(ids),
+                            ", ".join(sorted(ids)),
+                            keys.vehicle_map(vehicle),
+                        )
             except Exception as err:  # BusError, or the session closing under a stopping process
                 if self.stop.is_set():
                     return

@@ -107,6 +107,12 @@ def map_key(map_id: str) -> str:
     return f"{ROOT}/map/{check_id(map_id, 'map id')}"
 
 
+def vehicle_map(vehicle: str) -> str:
+    """Queryable key of the map a vehicle's sensors are on (the same :class:`MapData` as its
+    ``setloc/map/<map_id>``): what a recorder of that vehicle keeps, whatever else a fleet serves."""
+    return f"{ROOT}/{check_vehicle(vehicle)}/map"
+
+
 def parse(key: str) -> tuple[str, str]:
     """Split a concrete key into ``(scope, rest)``, e.g. ``("car1", "pose/robust")``."""
     parts = key.split("/", 2)
