@@ -88,7 +88,8 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 
 BENCHES := bench/bus_latency.py bench/sivia_gps.py bench/positioner.py bench/horizon.py bench/predictor.py bench/fleet.py \
-           bench/real_integrity.py bench/real_width.py bench/range_rates.py bench/realtime.py bench/width.py bench/view.py bench/budget.py
+           bench/real_integrity.py bench/real_width.py bench/range_rates.py bench/realtime.py bench/width.py bench/view.py bench/budget.py \
+           bench/hostile_tls.py
 
 # every bench, then docs/RESULTS.md's "Last JSON line" blocks rewritten from their last lines
 bench: $(STAMP) chromium

@@ -176,3 +176,25 @@ def sivia_job():
         np.array([0.5, 0.5, 0.1]),
     )
     return problem.job("acl-test", V, np.array([[[0.0, 5.0], [0.0, 5.0], [-3.2, 3.2]]]), 1.0, 100)
+
+
+def test_a_compromised_estimator_under_tls(tmp_path):
+    """An authenticated client gone bad (an ``estimator`` certificate of the deployment's CA, the
+    role with the most keys) attacks every key it can reach for a minute (``tests/hostile_tls.py``;
+    ten minutes: ``bench/hostile_tls.py``): every process stays up, every predictor pose with a
+    claim holds the truth, and no process's memory runs away."""
+    from tests.hostile_tls import run_attack
+
+    a = run_attack(tmp_path, minutes=1.0, sample_s=10.0)
+    assert all(a.alive.values()), a.alive
+    assert a.claimed > 0.8 * 20 * a.duration_s, (a.claimed, a.poses)
+    assert not a.misses, f"{len(a.misses)} poses missed the truth, first at t = {a.misses[0]}"
+    assert sum(a.sent.values()) > 1000, a.sent
+    for s, samples in a.rss.items():
+        start, end = samples[0][1], samples[-1][1]
+        assert end < 1.5 * start + 50.0, f"{s}: RSS {start:.0f} → {end:.0f} MB in a minute"
+    print(
+        f"\ncompromised estimator under TLS, {a.duration_s:.0f} s: {sum(a.sent.values()):,} messages sent; "
+        f"{a.claimed} predictor poses with a claim, 0 misses; RSS "
+        + ", ".join(f"{s} {v[0][1]:.0f} → {v[-1][1]:.0f} MB" for s, v in a.rss.items())
+    )
