@@ -124,7 +124,9 @@ class RobustConfig(BaseModel):
     #: paper's 3D SIVIA on (e, n, ψ) (Alg. 2, the reference)
     method: Literal["slices", "sivia"] = "slices"
     raster_cell: float | None = Field(0.25, gt=0.0)  # road raster inside the passes (None: off)
-    min_fixes: int = Field(3, ge=1)  # no domain from fewer buffered fixes (nor from ≤ q)
+    #: no round from the fixes alone with fewer buffered fixes (nor from ≤ q); a round inside a
+    #: lineage's prior needs q + 1 of its fixes (the prior bounds it)
+    min_fixes: int = Field(3, ge=1)
     prior: bool = True  # use the previous domain, propagated, as the prior
     #: the round schedule: a round at the first fix at least this long after the last round's fix
     #: (0: a round per fix, the live default; longer spacings make long offline evaluations cheaper)
