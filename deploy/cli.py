@@ -235,18 +235,6 @@ def _fleet_list(text: str) -> list[str]:
     return entries
 
 
-def _id_list(text: str) -> list[str]:
-    ids = [v.strip() for v in text.split(",") if v.strip()]
-    if not ids:
-        raise argparse.ArgumentTypeError("give at least one vehicle id")
-    for v in ids:
-        try:
-            keys.check_vehicle(v)
-        except keys.InvalidKey as err:
-            raise argparse.ArgumentTypeError(str(err)) from None
-    return ids
-
-
 def _q_list(text: str) -> list[int]:
     try:
         qs = sorted({int(x) for x in text.split(",") if x.strip()})

@@ -645,8 +645,8 @@ class RobustEstimator:
         """The data of a round of lineage ``chain`` that tolerates ``q`` wrong fixes (the configured
         q by default): the buffered fixes that are evidence for it (the independent ones, and those
         solved inside the poses of that lineage; ``chain`` None: a restart, from the independent
-        fixes alone, those after ``since``); None while they are too few (fewer than ``min_fixes``
-        or ≤ q within the odometry, fewer than 2 samples)."""
+        fixes alone, those after ``since``); None while they are too few (≤ q within the odometry,
+        or, from the fixes alone, fewer than ``min_fixes``; fewer than 2 samples)."""
         cfg = self.config
         q = cfg.q if q is None else q
         odo = self.odometry.array()
@@ -862,7 +862,7 @@ class RobustEstimator:
         if prior is not None:
             assert pa is not None and last is not None
             # a hedge may follow a cut step: the restart, or (none possible) the step's relaxation
-            hedged = pc is not None or pa.o - (pa.q + 1) >= cfg.min_fixes
+            hedged = pc is not None or self._relaxable(pa)
             chain = self._chain_step(rnd, pa, prior, last, share=cfg.chain_share if hedged else 1.0)
             if chain is None:
                 self.counts["prior_rejected"] += 1  # proven: no pose of the prior satisfies the fixes
@@ -895,15 +895,13 @@ class RobustEstimator:
         is proven empty (the fixes reject the prior). Proven empty at q, a round relaxed by one more
         fix, still inside the prior, may name the fixes that reject it: it is the answer when every
         one of them is newer than the prior (which was then built without them)."""
-        cfg = self.config
         if prior.shape[0]:  # (none left: the fixes' reach already rejects every pose of the prior)
             res = rnd.solve(self._for_domain(p, prior), prior, share)
             if res.boxes.shape[0] or not res.converged:
                 return _Step(res.boxes, p, res.converged, last.chain, list(p.fix_t))
-        q1 = p.q + 1
-        if p.o - q1 < cfg.min_fixes:
+        if not self._relaxable(p):
             return None
-        p1 = dataclasses.replace(p, q=q1)
+        p1 = dataclasses.replace(p, q=p.q + 1)
         prior1 = self._prior(p1, self._wide_x0(p1))
         if prior1 is None or not prior1.shape[0]:
             return None
@@ -917,16 +915,20 @@ class RobustEstimator:
             return None
         return _Step(res.boxes, p1, True, last.chain, list(p.fix_t), excluded=named)
 
+    def _relaxable(self, p: HorizonProblem) -> bool:
+        """Whether ``p`` relaxed by one more fix still asks ``min_fixes`` of them to agree (a relaxed
+        step inside the prior is an answer only then)."""
+        return p.o - (p.q + 1) >= self.config.min_fixes
+
     def _relaxed_hedge(self, rnd: _Round, p: HorizonProblem, chain: _Step) -> _Step:
         """A chain step cut at q, with no restart to hedge it, hedged by its relaxation inside the
         prior (q + 1, the rest of the time): finished, the q-step could have been proven empty and the
         relaxed one been the answer (its fixes that reject it newer than the prior, see
         :meth:`_chain_step`), which the cut q-step need not hold — a wrong fix solved inside the pose
         prior, the lineage's own, is seen only so. The answer is the union of both."""
-        q1 = p.q + 1
-        if chain.problem.q != p.q or p.o - q1 < self.config.min_fixes:
+        if chain.problem.q != p.q or not self._relaxable(p):
             return chain  # relaxed already, or no relaxation a finished round could answer with
-        p1 = dataclasses.replace(p, q=q1)
+        p1 = dataclasses.replace(p, q=p.q + 1)
         prior1 = self._prior(p1, self._wide_x0(p1))
         if prior1 is None or not prior1.shape[0]:
             return chain
