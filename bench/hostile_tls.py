@@ -46,11 +46,10 @@ def main() -> int:
     for s, samples in a.rss.items():
         g1, g2 = a.growth(s)
         levelled[s] = g2 <= max(LEVEL_MB, LEVEL_SHARE * g1)
-        mid = min(samples, key=lambda x: abs(x[0] - 0.5 * a.duration_s))[1]
         t.add_row(
             s,
             f"{samples[0][1]:.0f}",
-            f"{mid:.0f}",
+            f"{a.halfway(s):.0f}",
             f"{samples[-1][1]:.0f}",
             f"{g1:+.0f} / {g2:+.0f}",
             f"{a.plateau(s):.0f}",

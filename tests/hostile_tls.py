@@ -68,10 +68,13 @@ class Attack:
     sent: dict[str, int] = field(default_factory=dict)
     alive: dict[str, bool] = field(default_factory=dict)
 
+    def halfway(self, service: str) -> float:
+        """The RSS (MB) sampled nearest the middle of the attack."""
+        return min(self.rss[service], key=lambda x: abs(x[0] - 0.5 * self.duration_s))[1]
+
     def growth(self, service: str) -> tuple[float, float]:
         """RSS growth (MB) over the first half of the attack and over the second."""
-        s = self.rss[service]
-        mid = min(s, key=lambda x: abs(x[0] - 0.5 * self.duration_s))[1]
+        s, mid = self.rss[service], self.halfway(service)
         return mid - s[0][1], s[-1][1] - mid
 
     def plateau(self, service: str) -> float:
@@ -98,10 +101,11 @@ def run_attack(
     env = dict(base, SETLOC_BUS__TLS_DIR=str(certs), PYTHONUNBUFFERED="1")
     client = dict(env, SETLOC_BUS__CONNECT=ep, SETLOC_BUS__CONFIG_FILE=str(ZENOH / "client-tls.json5"))
     procs: dict[str, subprocess.Popen] = {}
+    logs = contextlib.ExitStack()  # each process's log file, closed once they have all stopped
     scn = f'scenario="{scenario}"'
 
     def start(name: str, argv: list[str], e: dict[str, str], out=None) -> subprocess.Popen:
-        log = open(workdir / f"{name}.log", "wb")  # noqa: SIM115 (closed with the process below)
+        log = logs.enter_context(open(workdir / f"{name}.log", "wb"))  # noqa: SIM115 (the ExitStack closes it)
         procs[name] = subprocess.Popen(
             [sys.executable, *argv], cwd=ROOT, env=e, stdout=out or log, stderr=log
         )
@@ -211,6 +215,7 @@ def run_attack(
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(timeout=5)
+        logs.close()
         if viewer is not None:
             with contextlib.suppress(Exception):
                 viewer.close()

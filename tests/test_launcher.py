@@ -209,15 +209,20 @@ def test_unknown_stack_name() -> None:
     )
 
 
-def test_a_fleet_runs_each_vehicle_process_once_per_vehicle(tmp_path: Path, endpoint: str) -> None:
-    stack = _stack(
-        tmp_path,
-        """
+#: a recorder per vehicle, started with --record
+RECORDER = """
 [[process]]
 name = "recorder"
 cmd = ["python", "-m", "services.recorder", "--vehicle", "{vehicle}", "--set", "run_dir={run_dir}"]
 record = true
+"""
 
+
+def test_a_fleet_runs_each_vehicle_process_once_per_vehicle(tmp_path: Path, endpoint: str) -> None:
+    stack = _stack(
+        tmp_path,
+        RECORDER
+        + """
 [[process]]
 name = "crasher"
 cmd = ["python", "-m", "tests.procs.crasher", "--vehicle", "{vehicle}", "--set", "crash_after_s=1000"]
@@ -245,12 +250,8 @@ def test_each_vehicle_of_a_fleet_keeps_its_own_map(tmp_path: Path, endpoint: str
 
     stack = _stack(
         tmp_path,
-        """
-[[process]]
-name = "recorder"
-cmd = ["python", "-m", "services.recorder", "--vehicle", "{vehicle}", "--set", "run_dir={run_dir}"]
-record = true
-
+        RECORDER
+        + """
 [[process]]
 name = "sim_feeder"
 cmd = ["python", "-m", "sim_feeder", "--vehicle", "{vehicle}", "--set", "scenario={scenario}",

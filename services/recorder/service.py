@@ -56,29 +56,18 @@ class RecorderService(Service):
         self.flushed_at = time.monotonic()
         self.bus.subscribe(keys.vehicle_streams(cfg.vehicle), keys.model_for_key, self._on_message)
         self.log.info("recording %s into %s", keys.vehicle_streams(cfg.vehicle), self.run_dir)
+        self._said_several = False  # that several maps are served and none is the vehicle's
         threading.Thread(target=self._keep_map, name="recorder-map", daemon=True).start()
 
     def _keep_map(self) -> None:
         """Ask for the vehicle's map until it is kept as ``map.data`` (see the module)."""
         cfg: RecorderConfig = self.config  # type: ignore[assignment]
-        vehicle, since = cfg.vehicle, time.monotonic()
-        warned = False
+        since = time.monotonic()
         while not self.stop.is_set():
             try:
-                replies = self.bus.get(keys.vehicle_map(vehicle), MapData, timeout=3.0)
+                replies = self.bus.get(keys.vehicle_map(cfg.vehicle), MapData, timeout=3.0)
                 if not replies and time.monotonic() - since >= cfg.own_map_wait_s:
-                    served = self.bus.get(f"{keys.ROOT}/map/*", MapData, timeout=3.0)
-                    ids = {m.map_id for _, m in served}
-                    if len(ids) == 1:
-                        replies = served[:1]
-                    elif ids and not warned:
-                        warned = True
-                        self.log.warning(
-                            "%d maps served (%s), none on %s: waiting for the vehicle's own",
-                            len(ids),
-                            ", ".join(sorted(ids)),
-                            keys.vehicle_map(vehicle),
-                        )
+                    replies = self._the_one_map_served()
             except Exception as err:  # BusError, or the session closing under a stopping process
                 if self.stop.is_set():
                     return
@@ -90,6 +79,23 @@ class RecorderService(Service):
                 self.log.info("kept the map of %s (%s) as %s", key, map_data.map_id, self.run_dir / MAP_FILE)
                 return
             self.stop.wait(3.0)
+
+    def _the_one_map_served(self) -> list[tuple[str, MapData]]:
+        """The map on ``setloc/map/*`` when a single one is served (as a reply list); none when
+        several are (said once: which of them is this vehicle's is unknown)."""
+        served = self.bus.get(f"{keys.ROOT}/map/*", MapData, timeout=3.0)
+        ids = {m.map_id for _, m in served}
+        if len(ids) == 1:
+            return served[:1]
+        if ids and not self._said_several:
+            self._said_several = True
+            self.log.warning(
+                "%d maps served (%s), none on %s: waiting for the vehicle's own",
+                len(ids),
+                ", ".join(sorted(ids)),
+                keys.vehicle_map(self.config.vehicle),
+            )
+        return []
 
     def _on_message(self, msg: Message, key: str) -> None:
         t_wall, payload = time.time(), encode(msg)
